@@ -1,0 +1,267 @@
+"""The Fable quadruped: MJCF loading, physics options, and batched robot variants.
+
+Three containers (STYLE.md):
+* `RobotConfig` (static, frozen): physics options and the model option "fixed joint angle".
+* `Variant` (batchable pytree of arrays): what differs between robots of a robustness grid —
+  hip damping, encoder-noise level and a piecewise-constant ground-friction schedule.
+* `RobotIndex` (static numpy ints): where the hips, feet and torso live inside the model.
+
+Batching follows mujoco_playground's domain randomisation: `batch_model` returns a batched
+`mjx.Model` **and** its `in_axes` tree, where only `dof_damping` and `geom_friction` carry a batch axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+MODEL_PATH = Path(__file__).parent / "models" / "fable_quadruped.xml"
+LEGS = ("lf", "rf", "lh", "rh")  # Table 1 order: legs 1..4
+HIP_JOINTS = tuple(f"{leg}_hip" for leg in LEGS)
+FEET = tuple(f"{leg}_foot" for leg in LEGS)
+MODULES = tuple(f"{leg}_module" for leg in LEGS)
+LEG_LENGTH = 0.0457 + 0.060  # joint 1 -> foot centre, m
+FOOT_HALF = 0.005  # half side of the 1 cm foot box, m
+MOTOR_LIMIT = 1.56  # N m, effort limit of a Fable module
+
+_SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
+_CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
+
+
+def _check(cond: bool, key: str, msg: str) -> None:
+    if not cond:
+        raise ValueError(f"robot.{key}: {msg}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotConfig:
+    """Physics and model options. Defaults are the measured choice of docs/physics.md.
+
+    timestep: physics step, s. control_period: controller period, s (an integer multiple of timestep).
+    iterations / ls_iterations: constraint-solver and line-search iterations. fixed_joint_deg: the
+    baked angle of joint 1 (90 = legs down). armature: reflected rotor inertia of a hip, kg m^2.
+    hip_damping (N m s/rad) and hip_frictionloss (N m) are the nominal robot's joint values.
+    """
+
+    timestep: float = 0.002
+    control_period: float = 0.01
+    solver: str = "newton"
+    cone: str = "pyramidal"
+    iterations: int = 4
+    ls_iterations: int = 8
+    fixed_joint_deg: float = 90.0
+    armature: float = 0.001
+    hip_damping: float = 0.15
+    hip_frictionloss: float = 0.1
+    ground_friction: float = 1.0
+
+    def __post_init__(self):
+        _check(0.0 < self.timestep <= 0.01, "timestep", f"must lie in (0, 0.01] s, got {self.timestep}")
+        ratio = self.control_period / self.timestep
+        _check(
+            self.control_period >= self.timestep and abs(ratio - round(ratio)) < 1e-6,
+            "control_period",
+            f"must be a positive integer multiple of timestep={self.timestep}, got {self.control_period}",
+        )
+        _check(self.solver in _SOLVERS, "solver", f"must be one of {sorted(_SOLVERS)}, got {self.solver!r}")
+        _check(self.cone in _CONES, "cone", f"must be one of {sorted(_CONES)}, got {self.cone!r}")
+        _check(1 <= self.iterations <= 100, "iterations", f"must lie in [1, 100], got {self.iterations}")
+        _check(1 <= self.ls_iterations <= 100, "ls_iterations", f"must lie in [1, 100], got {self.ls_iterations}")
+        _check(0.0 < self.fixed_joint_deg <= 90.0, "fixed_joint_deg", f"must lie in (0, 90], got {self.fixed_joint_deg}")
+        _check(self.armature >= 0.0, "armature", f"must be >= 0, got {self.armature}")
+        _check(self.hip_damping >= 0.0, "hip_damping", f"must be >= 0, got {self.hip_damping}")
+        _check(self.hip_frictionloss >= 0.0, "hip_frictionloss", f"must be >= 0, got {self.hip_frictionloss}")
+        _check(0.0 <= self.ground_friction <= 5.0, "ground_friction", f"must lie in [0, 5], got {self.ground_friction}")
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control step."""
+        return int(round(self.control_period / self.timestep))
+
+
+def _module_quat(leg: str, fixed_joint_deg: float) -> np.ndarray:
+    """Orientation of a module's joint-1 frame for a fixed joint-1 angle.
+
+    The MJCF is written for 90 deg (legs down, identity). For angle a the frame turns about the body's
+    long axis (x) by (90 - a) deg, outward: +x rotation on the left (y > 0), -x on the right, so a = 0
+    points the legs straight out sideways.
+    """
+    sign = 1.0 if leg[0] == "l" else -1.0
+    half = math.radians(sign * (90.0 - fixed_joint_deg)) / 2.0
+    return np.array([math.cos(half), math.sin(half), 0.0, 0.0])
+
+
+def load_model(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -> mujoco.MjModel:
+    """Compile the Fable MJCF with the physics options of `cfg` (native MuJoCo, float64)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"robot model not found: {path}")
+    spec = mujoco.MjSpec.from_file(str(path))
+    spec.option.timestep = cfg.timestep
+    spec.option.iterations = cfg.iterations
+    spec.option.ls_iterations = cfg.ls_iterations
+    spec.option.solver = _SOLVERS[cfg.solver]
+    spec.option.cone = _CONES[cfg.cone]
+    for leg, module in zip(LEGS, MODULES):
+        spec.body(module).quat = _module_quat(leg, cfg.fixed_joint_deg)
+    for name in HIP_JOINTS:
+        joint = spec.joint(name)
+        joint.armature = cfg.armature
+        joint.damping = [cfg.hip_damping, 0.0, 0.0]  # linear term only (mujoco 4 takes a polynomial)
+        joint.frictionloss = cfg.hip_frictionloss
+    for geom in spec.geoms:
+        geom.friction = [cfg.ground_friction, geom.friction[1], geom.friction[2]]
+    # Standing height: the feet just touch the floor for the chosen joint-1 angle.
+    height = LEG_LENGTH * math.sin(math.radians(cfg.fixed_joint_deg)) + FOOT_HALF
+    key = spec.keys[0]
+    qpos = np.array(key.qpos)
+    qpos[2] = height
+    key.qpos = qpos
+    spec.body("torso").pos = [0.0, 0.0, height]
+    return spec.compile()
+
+
+class RobotIndex(NamedTuple):
+    """Static indices into the model (numpy ints; closed over, never traced)."""
+
+    hip_qpos: np.ndarray  # shape=(4,), qpos addresses of the hips
+    hip_dof: np.ndarray  # shape=(4,), dof addresses of the hips
+    friction_geoms: np.ndarray  # floor + every colliding robot geom
+    torso_body: int
+    key_qpos: np.ndarray  # standing keyframe, shape=(nq,)
+    joint_low: np.ndarray  # shape=(4,), rad
+    joint_high: np.ndarray  # shape=(4,), rad
+
+
+def robot_index(m: mujoco.MjModel) -> RobotIndex:
+    jid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in HIP_JOINTS]
+    collide = np.nonzero((m.geom_contype != 0) | (m.geom_conaffinity != 0))[0]
+    return RobotIndex(
+        hip_qpos=np.asarray(m.jnt_qposadr[jid]),
+        hip_dof=np.asarray(m.jnt_dofadr[jid]),
+        friction_geoms=collide,
+        torso_body=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "torso"),
+        key_qpos=np.array(m.key_qpos[0]),
+        joint_low=np.array(m.jnt_range[jid, 0]),
+        joint_high=np.array(m.jnt_range[jid, 1]),
+    )
+
+
+class Variant(NamedTuple):
+    """One robot-in-an-environment, batchable (stack along axis 0 for a batch).
+
+    hip_damping: (), N m s/rad, all four hips. noise_level: (), encoder noise as a fraction of the
+    signal (0.1 = 10 %). friction_times: (S,), s, the start time of each friction segment
+    (friction_times[0] = 0). friction_values: (S,), the ground friction coefficient in each segment.
+    """
+
+    hip_damping: jax.Array
+    noise_level: jax.Array
+    friction_times: jax.Array
+    friction_values: jax.Array
+
+    @property
+    def n_segments(self) -> int:
+        return self.friction_values.shape[-1]
+
+
+def make_variant(
+    hip_damping: float = 0.15,
+    noise_level: float = 0.0,
+    friction: float | tuple[tuple[float, float], ...] = 1.0,
+) -> Variant:
+    """A single variant. `friction` is a coefficient or a schedule ((t0=0, mu0), (t1, mu1), ...)."""
+    if isinstance(friction, (int, float)):
+        schedule = ((0.0, float(friction)),)
+    else:
+        schedule = tuple((float(t), float(mu)) for t, mu in friction)
+    times = np.array([t for t, _ in schedule])
+    values = np.array([mu for _, mu in schedule])
+    if times.size == 0 or times[0] != 0.0 or np.any(np.diff(times) <= 0):
+        raise ValueError(f"friction schedule: times must start at 0 and increase strictly, got {times.tolist()}")
+    if np.any(values < 0) or np.any(values > 5):
+        raise ValueError(f"friction schedule: coefficients must lie in [0, 5], got {values.tolist()}")
+    if not 0.0 <= noise_level <= 1.0:
+        raise ValueError(f"noise_level must lie in [0, 1] (fraction of the signal), got {noise_level}")
+    if hip_damping < 0:
+        raise ValueError(f"hip_damping must be >= 0, got {hip_damping}")
+    return Variant(
+        hip_damping=jnp.asarray(hip_damping, jnp.float32),
+        noise_level=jnp.asarray(noise_level, jnp.float32),
+        friction_times=jnp.asarray(times, jnp.float32),
+        friction_values=jnp.asarray(values, jnp.float32),
+    )
+
+
+def stack_variants(variants: list[Variant]) -> Variant:
+    """Stack single variants into a batch (all must have the same number of friction segments)."""
+    if not variants:
+        raise ValueError("stack_variants: need at least one variant")
+    segments = {v.n_segments for v in variants}
+    if len(segments) != 1:
+        raise ValueError(f"stack_variants: all variants need the same number of friction segments, got {segments}")
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *variants)
+
+
+def random_robots(
+    key: jax.Array,
+    n: int,
+    damping_range: tuple[float, float] = (0.08, 0.25),
+    noise_range: tuple[float, float] = (0.0, 0.10),
+) -> tuple[jax.Array, jax.Array]:
+    """The paper's perturbed robot population: (hip_damping (n,), noise_level (n,))."""
+    k_damp, k_noise = jax.random.split(key)
+    damping = jax.random.uniform(k_damp, (n,), minval=damping_range[0], maxval=damping_range[1])  # U(0.08, 0.25)
+    noise = jax.random.uniform(k_noise, (n,), minval=noise_range[0], maxval=noise_range[1])  # U(0, 0.10)
+    return damping, noise
+
+
+def grid(hip_damping, noise_level, frictions) -> Variant:
+    """Cartesian product robots x frictions, robot-major: index = robot * n_frictions + friction."""
+    damping = np.asarray(hip_damping, np.float32).reshape(-1)
+    noise = np.asarray(noise_level, np.float32).reshape(-1)
+    mu = np.asarray(frictions, np.float32).reshape(-1)
+    if damping.shape != noise.shape:
+        raise ValueError(f"grid: hip_damping {damping.shape} and noise_level {noise.shape} differ in shape")
+    n_r, n_f = damping.size, mu.size
+    return Variant(
+        hip_damping=jnp.asarray(np.repeat(damping, n_f)),
+        noise_level=jnp.asarray(np.repeat(noise, n_f)),
+        friction_times=jnp.zeros((n_r * n_f, 1), jnp.float32),
+        friction_values=jnp.asarray(np.tile(mu, n_r)[:, None]),
+    )
+
+
+def apply_variant(mx: mjx.Model, index: RobotIndex, variant: Variant, friction: jax.Array | None = None) -> mjx.Model:
+    """Write one variant's hip damping and (current) ground friction into a model (pure)."""
+    mu = variant.friction_values[0] if friction is None else friction
+    damping = mx.dof_damping.at[index.hip_dof].set(variant.hip_damping)
+    geom_friction = mx.geom_friction.at[index.friction_geoms, 0].set(mu)
+    return mx.tree_replace({"dof_damping": damping, "geom_friction": geom_friction})
+
+
+def batch_model(mx: mjx.Model, index: RobotIndex, variants: Variant) -> tuple[mjx.Model, mjx.Model]:
+    """A model batched over the leading axis of `variants`, and its in_axes tree.
+
+    Only `dof_damping` (V, nv) and `geom_friction` (V, ngeom, 3) carry a batch axis; the friction
+    written is each variant's first segment (the rollout updates it when the schedule moves on).
+    """
+    per = jax.vmap(lambda v: apply_variant(mx, index, v))(variants)
+    batched = mx.tree_replace({"dof_damping": per.dof_damping, "geom_friction": per.geom_friction})
+    in_axes = jax.tree.map(lambda _: None, mx)
+    in_axes = in_axes.tree_replace({"dof_damping": 0, "geom_friction": 0})
+    return batched, in_axes
+
+
+def friction_at(variant: Variant, t: jax.Array) -> jax.Array:
+    """Piecewise-constant ground friction of a schedule at time t (s)."""
+    seg = jnp.sum(t >= variant.friction_times) - 1
+    return variant.friction_values[jnp.clip(seg, 0, variant.n_segments - 1)]

@@ -1,0 +1,288 @@
+"""One robot, one parameter set: CPG -> encoder -> PID -> torque -> MJX physics, as one `lax.scan`.
+
+The rollout is written for a single robot; `evaluate` batches it with `vmap` over individuals and over
+variants under one `jit` (DESIGN.md, "Architecture"). Metrics stream in the scan carry; traces are kept
+only on request, decimated.
+
+Per control step k (period dt_c, `substeps` physics steps of `timestep` each):
+
+    theta_ref = clip(CPG step, joint range)                         (cpg.py, Eqs. 1-4)
+    q_meas    = q + noise_level * |q| * eps,  eps ~ N(0, 1) fresh     (encoder, "% of the signal")
+    u_fb      = PID(theta_ref - q_meas)                              (pid.py)
+    torque    = clip(u_fb, +-1.56 N m)                               (Eq. 10 without u_im)
+    physics   = substeps x mjx.step with ctrl = torque, friction from the variant's schedule
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mjx_fable import cpg, pid, robot
+
+# A hip speed above this (rad/s) or a non-finite state marks a rollout as exploded.
+EXPLODED_QVEL = 1e3
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Static rollout settings. Times in seconds.
+
+    duration: length of a rollout. window_start/window_end: the time window over which the distance is
+    measured (the paper uses the whole run as fitness and 30-50 s in the tests; window_end=None means
+    duration). trace_every: record a decimated trace every this many control steps (0 = no trace).
+    cpg_r0: initial CPG radius (rad); coupling and gamma: CPG constants (Eqs. 1-2).
+    """
+
+    duration: float = 120.0
+    window_start: float = 0.0
+    window_end: float | None = None
+    trace_every: int = 0
+    cpg_r0: float = 0.1
+    coupling: float = 5.0
+    gamma: float = 4.0
+
+    def __post_init__(self):
+        def bad(key, msg):
+            raise ValueError(f"rollout.{key}: {msg}")
+
+        if not self.duration > 0:
+            bad("duration", f"must be > 0 s, got {self.duration}")
+        end = self.duration if self.window_end is None else self.window_end
+        if not 0.0 <= self.window_start < end:
+            bad("window_start", f"must lie in [0, window_end={end}), got {self.window_start}")
+        if end > self.duration + 1e-9:
+            bad("window_end", f"must be <= duration={self.duration}, got {end}")
+        if self.trace_every < 0:
+            bad("trace_every", f"must be >= 0, got {self.trace_every}")
+        if not self.cpg_r0 > 0:
+            bad("cpg_r0", f"must be > 0 (r = 0 is a fixed point of Eq. 1), got {self.cpg_r0}")
+        if self.coupling < 0:
+            bad("coupling", f"must be >= 0, got {self.coupling}")
+        if not self.gamma > 0:
+            bad("gamma", f"must be > 0, got {self.gamma}")
+
+
+class Params(NamedTuple):
+    """What an individual brings: the CPG and the PID gains (a batchable pytree)."""
+
+    cpg: cpg.CPGParams
+    pid: pid.PIDParams
+
+
+class Metrics(NamedTuple):
+    """Per-rollout results (scalars unless noted)."""
+
+    distance: jax.Array  # m, |xy displacement| of the torso over the window
+    forward: jax.Array  # m, x displacement of the torso over the window
+    rmse: jax.Array  # rad, tracking RMSE of all hips over the whole run (true angle vs reference)
+    rmse_legs: jax.Array  # shape=(4,), rad
+    mean_abs_torque: jax.Array  # N m, mean |torque| over hips and time
+    min_up: jax.Array  # lowest z-component of the torso's up axis (< 0: flipped)
+    fallen: jax.Array  # bool, the torso flipped at some point
+    invalid: jax.Array  # bool, non-finite or exploded state
+
+
+class Trace(NamedTuple):
+    """Decimated time series, leading axis = records."""
+
+    t: jax.Array  # s
+    theta_ref: jax.Array  # (N, 4) rad
+    q: jax.Array  # (N, 4) rad, true hip angle
+    torque: jax.Array  # (N, 4) N m
+    u_fb: jax.Array  # (N, 4) N m
+    com_z: jax.Array  # (N,) m, torso height
+    com_vz: jax.Array  # (N,) m/s, torso vertical speed
+    friction: jax.Array  # (N,) ground friction in force
+
+
+class _Acc(NamedTuple):
+    xy_start: jax.Array
+    xy_end: jax.Array
+    sq_err: jax.Array  # (4,)
+    abs_torque: jax.Array
+    min_up: jax.Array
+    invalid: jax.Array
+
+
+class _Carry(NamedTuple):
+    data: mjx.Data
+    cpg: cpg.CPGState
+    pid: pid.PIDState
+    acc: _Acc
+    k: jax.Array  # control steps done
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutSpec:
+    """Everything static a rollout needs: sizes, indices and the initial state, built once."""
+
+    robot_cfg: robot.RobotConfig
+    cfg: RolloutConfig
+    index: robot.RobotIndex
+    data0: mjx.Data
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.cfg.duration / self.robot_cfg.control_period))
+
+    @property
+    def window(self) -> tuple[int, int]:
+        dt = self.robot_cfg.control_period
+        end = self.cfg.duration if self.cfg.window_end is None else self.cfg.window_end
+        return int(round(self.cfg.window_start / dt)), int(round(end / dt))
+
+    @property
+    def block(self) -> int:
+        """Control steps between trace records (the whole run when no trace is kept)."""
+        return self.cfg.trace_every if self.cfg.trace_every else self.n_steps
+
+
+def make_spec(robot_cfg: robot.RobotConfig, cfg: RolloutConfig, m: mujoco.MjModel) -> RolloutSpec:
+    """Build the static rollout description for model `m` (compiled with `robot_cfg`)."""
+    spec_n = int(round(cfg.duration / robot_cfg.control_period))
+    if spec_n < 1:
+        raise ValueError(f"rollout.duration={cfg.duration} is shorter than one control period")
+    if cfg.trace_every and spec_n % cfg.trace_every:
+        raise ValueError(
+            f"rollout.trace_every={cfg.trace_every} must divide the number of control steps ({spec_n})"
+        )
+    index = robot.robot_index(m)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    mujoco.mj_forward(m, d)
+    return RolloutSpec(robot_cfg=robot_cfg, cfg=cfg, index=index, data0=mjx.put_data(m, d))
+
+
+def _up_z(qpos: jax.Array) -> jax.Array:
+    """z-component of the torso's up axis from the free joint's quaternion (w, x, y, z)."""
+    qx, qy = qpos[4], qpos[5]
+    return 1.0 - 2.0 * (qx * qx + qy * qy)
+
+
+def rollout(
+    spec: RolloutSpec,
+    model: mjx.Model,
+    variant: robot.Variant,
+    params: Params,
+    key: jax.Array,
+) -> tuple[Metrics, Trace]:
+    """Simulate one robot for `spec.cfg.duration` seconds. Pure; jit/vmap at the caller.
+
+    Args:
+      spec: static description (closed over or passed via functools.partial).
+      model: the mjx.Model of this robot (already carrying the variant's damping and first friction).
+      variant: this robot's variant (noise level and friction schedule are read here).
+      params: CPG and PID parameters of the individual.
+      key: PRNG key for the encoder noise of this rollout.
+    Returns:
+      (metrics, trace); the trace has one record per `trace_every` control steps, or a single record
+      of the final state when no trace was asked for.
+    """
+    idx = spec.index
+    dt = spec.robot_cfg.control_period
+    n_sub = spec.robot_cfg.substeps
+    k_start, k_end = spec.window
+    low = jnp.asarray(idx.joint_low, jnp.float32)
+    high = jnp.asarray(idx.joint_high, jnp.float32)
+    scheduled = variant.n_segments > 1
+
+    data0 = spec.data0
+    carry0 = _Carry(
+        data=data0,
+        cpg=cpg.init(params.cpg, spec.cfg.cpg_r0),
+        pid=pid.init(4, jnp.float32),
+        acc=_Acc(
+            xy_start=data0.qpos[:2],
+            xy_end=data0.qpos[:2],
+            sq_err=jnp.zeros(4),
+            abs_torque=jnp.zeros(()),
+            min_up=jnp.ones(()),
+            invalid=jnp.zeros((), bool),
+        ),
+        k=jnp.zeros((), jnp.int32),
+    )
+
+    def physics(m, d, _):
+        return mjx.step(m, d), None
+
+    def control_step(c: _Carry, _):
+        t = c.k.astype(jnp.float32) * dt
+        cpg_state, theta = cpg.step(params.cpg, c.cpg, dt)
+        theta_ref = jnp.clip(theta, low, high)
+        q = c.data.qpos[idx.hip_qpos]
+        eps = jax.random.normal(jax.random.fold_in(key, c.k), (4,))  # N(0, 1), fresh every step
+        q_meas = q + variant.noise_level * jnp.abs(q) * eps
+        pid_state, u_fb = pid.step(params.pid, c.pid, theta_ref - q_meas, dt)
+        torque = jnp.clip(u_fb, -robot.MOTOR_LIMIT, robot.MOTOR_LIMIT)
+
+        m = robot.apply_variant(model, idx, variant, robot.friction_at(variant, t)) if scheduled else model
+        d, _ = jax.lax.scan(lambda d, x: physics(m, d, x), c.data.replace(ctrl=torque), None, length=n_sub)
+
+        k1 = c.k + 1
+        xy = d.qpos[:2]
+        bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))) | (
+            jnp.max(jnp.abs(d.qvel)) > EXPLODED_QVEL
+        )
+        a = c.acc
+        acc = _Acc(
+            xy_start=jnp.where(k1 == k_start, xy, a.xy_start),
+            xy_end=jnp.where(k1 == k_end, xy, a.xy_end),
+            sq_err=a.sq_err + (theta_ref - q) ** 2,
+            abs_torque=a.abs_torque + jnp.mean(jnp.abs(torque)),
+            min_up=jnp.minimum(a.min_up, _up_z(d.qpos)),
+            invalid=a.invalid | bad,
+        )
+        friction = robot.friction_at(variant, t)
+        record = (t + dt, theta_ref, d.qpos[idx.hip_qpos], torque, u_fb, d.qpos[2], d.qvel[2], friction)
+        return _Carry(d, cpg_state, pid_state, acc, k1), record
+
+    def block(c, _):
+        c, records = jax.lax.scan(control_step, c, None, length=spec.block)
+        return c, jax.tree.map(lambda r: r[-1], records)
+
+    final, records = jax.lax.scan(block, carry0, None, length=spec.n_steps // spec.block)
+
+    a = final.acc
+    n = spec.n_steps
+    disp = a.xy_end - a.xy_start
+    rmse_legs = jnp.sqrt(a.sq_err / n)
+    invalid = a.invalid
+    metrics = Metrics(
+        distance=jnp.where(invalid, 0.0, jnp.linalg.norm(disp)),
+        forward=jnp.where(invalid, 0.0, disp[0]),
+        rmse=jnp.sqrt(jnp.mean(a.sq_err) / n),
+        rmse_legs=rmse_legs,
+        mean_abs_torque=a.abs_torque / n,
+        min_up=a.min_up,
+        fallen=a.min_up < 0.0,
+        invalid=invalid,
+    )
+    return metrics, Trace(*records)
+
+
+def make_evaluate(spec: RolloutSpec, in_axes: mjx.Model):
+    """The jitted evaluation of a whole batch: individuals x variants in one call.
+
+    Returns `evaluate(model, variants, params, key) -> (Metrics, Trace)` with a leading (P, V) shape,
+    where `model` is batched over V as described by `in_axes` (see robot.batch_model), `variants` has
+    leading axis V and `params` leading axis P. Every individual meets the same noise draws on a
+    given variant (common random numbers), so a ranking compares gaits rather than luck.
+    """
+
+    def evaluate(model, variants, params, key):
+        n_var = variants.hip_damping.shape[0]
+        keys = jax.random.split(key, n_var)
+        over_variants = jax.vmap(
+            lambda m, v, p, k: rollout(spec, m, v, p, k), in_axes=(in_axes, 0, None, 0)
+        )
+        over_pop = jax.vmap(over_variants, in_axes=(None, None, 0, None))
+        return over_pop(model, variants, params, keys)
+
+    return jax.jit(evaluate)
