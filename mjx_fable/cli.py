@@ -1,0 +1,177 @@
+"""Command line: `mjx-fable evolve | evaluate | bench`.
+
+Every command runs with no arguments on the embedded default config (the paper's adapt-after-evo
+protocol); `--config FILE` and `section.key=value` overrides change it. Errors in the input (config
+keys, bounds, files) are printed as one line naming the problem, with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mjx_fable import config as config_lib
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _load_cfg(args) -> config_lib.ExperimentConfig:
+    return config_lib.load(args.config, args.overrides)
+
+
+def cmd_evolve(args) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from mjx_fable import evolve
+
+    if args.resume:
+        if args.out is None:
+            raise config_lib.ConfigError("--resume needs --out DIR (the folder of the run to continue)")
+        saved = Path(args.out) / "config.yaml"
+        base = args.config if args.config is not None else (saved if saved.is_file() else None)
+        cfg = config_lib.load(base, args.overrides)
+    else:
+        cfg = _load_cfg(args)
+    out = Path(args.out) if args.out else Path("runs") / f"{cfg.name}_{time.strftime('%Y%m%d-%H%M%S')}"
+    console = _console()
+    e = cfg.evolve
+    console.print(
+        f"[bold]mjx-fable evolve[/] {cfg.name}: {e.generations} generations x {e.population} individuals"
+        f" x {len(cfg.variants.hip_damping) * len(cfg.variants.friction)} variants x {cfg.rollout.duration:g} s"
+        f" ({e.n_runs} run{'s' if e.n_runs > 1 else ''}, {e.strategy}) -> {out}"
+    )
+    with Progress(
+        TextColumn("[progress.description]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+    ) as bar:
+        task = bar.add_task("generations (first one compiles)", total=e.generations)
+
+        def progress(done, total, row):
+            bar.update(task, completed=done, description="generations")
+            bar.console.print(
+                f"gen {row['generation']:3d}  best {row['best_distance']:.3f} m  mean {row['mean_distance']:.3f} m"
+                f"  best-so-far {row['best_so_far']:.3f} m  rmse {row['best_rmse']:.3f} rad  std {row['std']:.3f}"
+                f"  invalid {row['invalid']}  {row['wall_s']:.1f} s"
+            )
+
+        result = evolve.run(cfg, out, resume=args.resume, progress=progress)
+    best = result.best_genome[int(np.argmax(result.best_distance))]
+    console.print(
+        f"done in {result.wall_s:.1f} s: best distance {best['distance_m']:.3f} m (run {best['run']});"
+        f" results in {out}/ (generations.jsonl, best_genome.json, config.yaml, checkpoint.npz)"
+    )
+    return 0
+
+
+def _parse_floats(text: str, name: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise config_lib.ConfigError(f"--{name}: expected comma-separated numbers, got {text!r}") from None
+
+
+def cmd_evaluate(args) -> int:
+    from rich.table import Table
+
+    from mjx_fable import experiments
+
+    genome_path = Path(args.genome)
+    if genome_path.is_dir():
+        genome_path = genome_path / "best_genome.json"
+    if not genome_path.is_file():
+        raise config_lib.ConfigError(f"genome file not found: {genome_path}")
+    saved = genome_path.parent / "config.yaml"
+    base = args.config if args.config is not None else (saved if saved.is_file() else None)
+    cfg = config_lib.load(base, args.overrides)
+    damping = _parse_floats(args.damping, "damping")
+    noise = _parse_floats(args.noise, "noise")
+    if len(noise) == 1 and len(damping) > 1:
+        noise = noise * len(damping)
+    friction = _parse_floats(args.friction, "friction")
+    res = experiments.evaluate_genome(
+        cfg, genome_path, damping, noise, friction, repeats=args.repeats, run=args.run, seed=args.seed
+    )
+    table = Table(title=f"{genome_path} ({cfg.rollout.duration:g} s, {args.repeats} repeats)")
+    for col in ("damping", "noise", "friction", "distance m", "rmse rad", "fallen", "invalid"):
+        table.add_column(col, justify="right")
+    for row in res["rows"]:
+        table.add_row(
+            f"{row['hip_damping']:.3f}",
+            f"{row['noise_level']:.3f}",
+            f"{row['friction']:.2f}",
+            f"{row['distance_mean']:.3f} ± {row['distance_std']:.3f}",
+            f"{row['rmse_mean']:.3f}",
+            str(row["fallen"]),
+            str(row["invalid"]),
+        )
+    from rich.console import Console
+
+    Console().print(table)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from mjx_fable import bench
+
+    return bench.main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mjx-fable", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp):
+        sp.add_argument("--config", type=Path, default=None, help="YAML config (default: the embedded paper config)")
+        sp.add_argument("overrides", nargs="*", help="section.key=value overrides, e.g. evolve.generations=4")
+
+    ev = sub.add_parser("evolve", help="evolve a gait with CMA-ES (default: the paper's adapt-after-evo run)")
+    common(ev)
+    ev.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>_<time>)")
+    ev.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    ev.set_defaults(fn=cmd_evolve)
+
+    ea = sub.add_parser("evaluate", help="evaluate a saved genome on a grid of robot variants")
+    ea.add_argument("genome", help="best_genome.json, or the run folder holding it")
+    common(ea)
+    ea.add_argument("--damping", default="0.15", help="hip damping per robot, comma-separated (N m s/rad)")
+    ea.add_argument("--noise", default="0.0", help="encoder noise per robot (fraction), one or one per robot")
+    ea.add_argument("--friction", default="1.0", help="ground frictions, comma-separated (every robot meets each)")
+    ea.add_argument("--repeats", type=int, default=1, help="repetitions with fresh noise draws")
+    ea.add_argument("--run", type=int, default=None, help="which run of a multi-run file (default: the best)")
+    ea.add_argument("--seed", type=int, default=0)
+    ea.add_argument("--json", default=None, help="also write the results to this JSON file")
+    ea.set_defaults(fn=cmd_evaluate)
+
+    be = sub.add_parser("bench", help="throughput benchmark: rollout vs bare mjx.step vs native MuJoCo")
+    be.add_argument("--batches", default="1,10,64,256", help="batch sizes, comma-separated")
+    be.add_argument("--steps", type=int, default=200, help="control steps per timed rollout")
+    be.add_argument("--out", default="bench.json", help="JSON output path")
+    be.set_defaults(fn=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (config_lib.ConfigError, FileNotFoundError, FileExistsError) as e:
+        print(f"mjx-fable {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,232 @@
+"""Experiment configuration: small frozen dataclasses composed here, validated once.
+
+A config file is YAML with one section per component (`robot`, `rollout`, `pid`, `variants`, `evolve`)
+plus `name`. The defaults of the dataclasses are the paper's adapt-after-evo protocol, so every command
+runs with no file at all; `configs/adapt_after_evo.yaml` writes the same values out. Overrides are
+`section.key=value` strings (values parsed as YAML). Unknown keys, wrong types and out-of-range
+values raise `ConfigError` naming the key. Traced code never sees these objects: the command layer
+turns them into params and static ints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mjx_fable.robot import RobotConfig
+from mjx_fable.rollout import RolloutConfig
+
+
+class ConfigError(ValueError):
+    """A configuration problem; the message names the key."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PIDConfig:
+    """The fixed PID gains (Table 2, adapt-in-evo's values; adapt-after-evo's starting point)."""
+
+    kp: float = 0.81
+    ki: float = 0.005
+    kd: float = 0.040
+
+    def __post_init__(self):
+        for name in ("kp", "ki", "kd"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"pid.{name}: must be >= 0, got {getattr(self, name)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class VariantsConfig:
+    """The robots each individual is evaluated on during evolution: robot i has hip_damping[i] and
+    noise_level[i]; every robot meets every ground friction in `friction`. Fitness = mean distance."""
+
+    hip_damping: tuple[float, ...] = (0.15,)
+    noise_level: tuple[float, ...] = (0.0,)
+    friction: tuple[float, ...] = (1.0,)
+
+    def __post_init__(self):
+        if len(self.hip_damping) != len(self.noise_level) or not self.hip_damping:
+            raise ConfigError(
+                "variants.hip_damping and variants.noise_level: need the same, non-zero length, got "
+                f"{len(self.hip_damping)} and {len(self.noise_level)}"
+            )
+        if not self.friction:
+            raise ConfigError("variants.friction: needs at least one value")
+        for key, values, lo, hi in (
+            ("hip_damping", self.hip_damping, 0.0, 10.0),
+            ("noise_level", self.noise_level, 0.0, 1.0),
+            ("friction", self.friction, 0.0, 5.0),
+        ):
+            for v in values:
+                if not lo <= v <= hi:
+                    raise ConfigError(f"variants.{key}: values must lie in [{lo}, {hi}], got {v}")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvolveConfig:
+    """The evolution loop. sigma_init is in the normalised search space, where [0, 1] spans each
+    parameter's bounds (0.3 of the range, Hansen 2006's advice for a box). n_runs independent
+    strategy states step in lockstep (S in DESIGN.md); the paper is n_runs = 1."""
+
+    strategy: str = "CMA_ES"
+    generations: int = 16
+    population: int = 10
+    sigma_init: float = 0.3
+    evolve_pid: bool = True
+    n_runs: int = 1
+    seed: int = 0
+
+    def __post_init__(self):
+        from mjx_fable.evolve import STRATEGIES  # registry lives with the loop
+
+        if self.strategy not in STRATEGIES:
+            raise ConfigError(f"evolve.strategy: must be one of {sorted(STRATEGIES)}, got {self.strategy!r}")
+        if self.generations < 1:
+            raise ConfigError(f"evolve.generations: must be >= 1, got {self.generations}")
+        if self.population < 2:
+            raise ConfigError(f"evolve.population: must be >= 2, got {self.population}")
+        if not 0.0 < self.sigma_init <= 2.0:
+            raise ConfigError(f"evolve.sigma_init: must lie in (0, 2], got {self.sigma_init}")
+        if self.n_runs < 1:
+            raise ConfigError(f"evolve.n_runs: must be >= 1, got {self.n_runs}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    name: str = "adapt_after_evo"
+    robot: RobotConfig = RobotConfig()
+    rollout: RolloutConfig = RolloutConfig()
+    pid: PIDConfig = PIDConfig()
+    variants: VariantsConfig = VariantsConfig()
+    evolve: EvolveConfig = EvolveConfig()
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(key: str, value: Any, tp) -> Any:
+    """Check `value` against the annotation `tp` (bool, int, float, str, tuple[float, ...], X | None)."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _coerce(key, value, inner)
+    if origin is tuple:
+        (inner, _) = typing.get_args(tp)
+        items = value if isinstance(value, (list, tuple)) else [value]
+        return tuple(_coerce(f"{key}[{i}]", v, inner) for i, v in enumerate(items))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported type {_type_name(tp)}")
+
+
+def _build(cls, data: dict, prefix: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(f"unknown config key {where}{unknown[0]} (known: {', '.join(sorted(fields))})")
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = _build(tp, value, key)
+        else:
+            kwargs[name] = _coerce(key, value, tp)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as e:  # component validators name their section themselves
+        raise ConfigError(str(e)) from None
+
+
+def _set_path(data: dict, dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    node = data
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {dotted}: {p} is not a section")
+    node[parts[-1]] = value
+
+
+def parse_overrides(overrides: list[str]) -> dict:
+    out: dict = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected section.key=value")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"override {key}: cannot parse value {raw!r}: {e}") from None
+        _set_path(out, key.strip(), value)
+    return out
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load(path: str | Path | None = None, overrides: list[str] = ()) -> ExperimentConfig:
+    """Defaults <- YAML file (if given) <- overrides; validated."""
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {path}: not valid YAML: {e}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {path}: expected a mapping at the top level")
+    data = _merge(data, parse_overrides(list(overrides)))
+    return _build(ExperimentConfig, data, "")
+
+
+def to_dict(cfg) -> dict:
+    """Plain-YAML-able dict of a config (tuples become lists)."""
+
+    def plain(v):
+        if dataclasses.is_dataclass(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(cfg)
+
+
+def dump(cfg: ExperimentConfig) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)

@@ -1,0 +1,94 @@
+"""Experiments on evolved genomes: evaluate a saved genome on a grid of robot variants.
+
+The grid is robots (hip damping, encoder noise) x ground frictions x repeats, evaluated in one jitted,
+vmapped call; repeats differ only in their encoder-noise draws.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from mjx_fable import config as config_lib
+from mjx_fable import genome, pid, robot, rollout
+
+
+def load_genome(path: str | Path, gspec: genome.GenomeSpec, run: int | None = None) -> tuple[np.ndarray, dict]:
+    """Read best_genome.json -> (physical vector in gspec order, the run's record)."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+        runs = doc["runs"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+        raise config_lib.ConfigError(f"genome file {path}: not a best_genome.json ({e})") from None
+    if run is None:
+        run = int(np.argmax([r.get("distance_m", 0.0) for r in runs]))
+    if not 0 <= run < len(runs):
+        raise config_lib.ConfigError(f"genome file {path}: run {run} not in [0, {len(runs)})")
+    try:
+        x = genome.from_dict(gspec, runs[run]["params"])
+    except ValueError as e:
+        raise config_lib.ConfigError(f"genome file {path}: {e}") from None
+    return x, runs[run]
+
+
+def evaluate_genome(
+    cfg: config_lib.ExperimentConfig,
+    genome_path: str | Path,
+    damping: list[float],
+    noise: list[float],
+    friction: list[float],
+    repeats: int = 1,
+    run: int | None = None,
+    seed: int = 0,
+) -> dict:
+    """Evaluate one saved genome on robots x frictions x repeats; returns a JSON-able summary."""
+    if repeats < 1:
+        raise config_lib.ConfigError(f"--repeats: must be >= 1, got {repeats}")
+    vcfg = config_lib.VariantsConfig(hip_damping=tuple(damping), noise_level=tuple(noise), friction=tuple(friction))
+    gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
+    x, record = load_genome(genome_path, gspec, run)
+    fixed = pid.PIDParams(kp=jnp.asarray(cfg.pid.kp), ki=jnp.asarray(cfg.pid.ki), kd=jnp.asarray(cfg.pid.kd))
+    c, p = genome.decode(gspec, jnp.asarray(x, jnp.float32), fixed_pid=fixed,
+                         coupling=cfg.rollout.coupling, gamma=cfg.rollout.gamma)
+    params = jax.tree.map(lambda a: a[None], rollout.Params(cpg=c, pid=p))
+
+    m = robot.load_model(cfg.robot)
+    spec = rollout.make_spec(cfg.robot, cfg.rollout, m)
+    base = robot.grid(vcfg.hip_damping, vcfg.noise_level, vcfg.friction)
+    n_base = base.hip_damping.shape[0]
+    variants = jax.tree.map(lambda a: jnp.concatenate([a] * repeats), base)  # repeat-major
+    model_b, in_axes = robot.batch_model(mjx.put_model(m), spec.index, variants)
+    metrics, _ = rollout.make_evaluate(spec, in_axes)(model_b, variants, params, jax.random.key(seed))
+    metrics = jax.tree.map(lambda a: np.asarray(a[0]).reshape((repeats, n_base) + a.shape[2:]), metrics)
+
+    rows = []
+    for i in range(n_base):
+        rows.append(
+            {
+                "hip_damping": float(base.hip_damping[i]),
+                "noise_level": float(base.noise_level[i]),
+                "friction": float(base.friction_values[i, 0]),
+                "distance_mean": float(np.mean(metrics.distance[:, i])),
+                "distance_std": float(np.std(metrics.distance[:, i])),
+                "forward_mean": float(np.mean(metrics.forward[:, i])),
+                "rmse_mean": float(np.mean(metrics.rmse[:, i])),
+                "fallen": int(np.sum(metrics.fallen[:, i])),
+                "invalid": int(np.sum(metrics.invalid[:, i])),
+                "distance": metrics.distance[:, i].tolist(),
+            }
+        )
+    return {
+        "genome": str(genome_path),
+        "run": record.get("run"),
+        "params": record["params"],
+        "config": config_lib.to_dict(cfg),
+        "repeats": repeats,
+        "rows": rows,
+    }
