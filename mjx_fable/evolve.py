@@ -125,7 +125,7 @@ def init_state(problem: Problem, strategy, key: jax.Array) -> EvoState:
     init_keys = jax.random.split(k_init, cfg.n_runs)
     states = jax.vmap(lambda k: strategy.init(k, mean, params))(init_keys)
     s = cfg.n_runs
-    return EvoState(
+    state = EvoState(
         strategy=states,
         key=key,
         best_fitness=jnp.full((s,), jnp.inf),
@@ -133,6 +133,9 @@ def init_state(problem: Problem, strategy, key: jax.Array) -> EvoState:
         best_distance=jnp.zeros((s,)),
         best_rmse=jnp.full((s,), jnp.nan),
     )
+    # Strong dtypes: a weakly typed leaf here would come back strong from the generation step and
+    # make the second generation recompile.
+    return jax.tree.map(lambda x: x if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else jnp.asarray(x, dtype=x.dtype), state)
 
 
 def make_generation(problem: Problem, strategy):

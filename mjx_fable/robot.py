@@ -48,7 +48,8 @@ class RobotConfig:
     timestep: physics step, s. control_period: controller period, s (an integer multiple of timestep).
     iterations / ls_iterations: constraint-solver and line-search iterations. fixed_joint_deg: the
     baked angle of joint 1 (90 = legs down). armature: reflected rotor inertia of a hip, kg m^2.
-    hip_damping (N m s/rad) and hip_frictionloss (N m) are the nominal robot's joint values.
+    hip_frictionloss: Coulomb friction of a hip, N m. Hip damping and ground friction are per-robot
+    quantities: they live in `Variant` (the MJCF's 0.15 N m s/rad and friction 1 are the nominal robot).
     """
 
     timestep: float = 0.002
@@ -59,9 +60,7 @@ class RobotConfig:
     ls_iterations: int = 8
     fixed_joint_deg: float = 90.0
     armature: float = 0.001
-    hip_damping: float = 0.15
     hip_frictionloss: float = 0.1
-    ground_friction: float = 1.0
 
     def __post_init__(self):
         _check(0.0 < self.timestep <= 0.01, "timestep", f"must lie in (0, 0.01] s, got {self.timestep}")
@@ -77,9 +76,7 @@ class RobotConfig:
         _check(1 <= self.ls_iterations <= 100, "ls_iterations", f"must lie in [1, 100], got {self.ls_iterations}")
         _check(0.0 < self.fixed_joint_deg <= 90.0, "fixed_joint_deg", f"must lie in (0, 90], got {self.fixed_joint_deg}")
         _check(self.armature >= 0.0, "armature", f"must be >= 0, got {self.armature}")
-        _check(self.hip_damping >= 0.0, "hip_damping", f"must be >= 0, got {self.hip_damping}")
         _check(self.hip_frictionloss >= 0.0, "hip_frictionloss", f"must be >= 0, got {self.hip_frictionloss}")
-        _check(0.0 <= self.ground_friction <= 5.0, "ground_friction", f"must lie in [0, 5], got {self.ground_friction}")
 
     @property
     def substeps(self) -> int:
@@ -115,10 +112,7 @@ def load_model(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) 
     for name in HIP_JOINTS:
         joint = spec.joint(name)
         joint.armature = cfg.armature
-        joint.damping = [cfg.hip_damping, 0.0, 0.0]  # linear term only (mujoco 4 takes a polynomial)
         joint.frictionloss = cfg.hip_frictionloss
-    for geom in spec.geoms:
-        geom.friction = [cfg.ground_friction, geom.friction[1], geom.friction[2]]
     # Standing height: the feet just touch the floor for the chosen joint-1 angle.
     height = LEG_LENGTH * math.sin(math.radians(cfg.fixed_joint_deg)) + FOOT_HALF
     key = spec.keys[0]

@@ -1,0 +1,113 @@
+"""Rollout and batched evaluation: vmap equals a loop, no recompilation, variants change what they
+should, metrics and traces are what they claim."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mjx_fable import genome, robot, rollout
+
+DURATION = 0.4  # s: 40 control steps, enough for the legs to move and the noise to matter
+# float32 MJX: the batched and the single rollout run the same ops in a different layout, so they
+# agree to rounding (contacts make it chaotic, but 40 steps leave it at the 1e-5 level).
+ATOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def setup():
+    rc = robot.RobotConfig()
+    m = robot.load_model(rc)
+    spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=10), m)
+    mx = mjx.put_model(m)
+    gspec = genome.genome_spec(evolve_pid=True)
+    z0 = jnp.asarray(genome.initial_search(gspec), jnp.float32)
+    z = jnp.stack([z0, jnp.clip(z0 + 0.15, 0, 1)])
+
+    def decode(zi):
+        c, p = genome.decode(gspec, genome.to_physical(gspec, zi), fixed_pid=genome.FIXED_PID,
+                             coupling=5.0, gamma=4.0)
+        return rollout.Params(cpg=c, pid=p)
+
+    params = jax.vmap(decode)(z)
+    variants = robot.stack_variants([
+        robot.make_variant(0.15, 0.0, 1.0),
+        robot.make_variant(0.25, 0.10, 0.3),
+    ])
+    model_b, in_axes = robot.batch_model(mx, spec.index, variants)
+    evaluate = rollout.make_evaluate(spec, in_axes)
+    key = jax.random.key(7)
+    metrics, trace = evaluate(model_b, variants, params, key)
+    return dict(spec=spec, mx=mx, params=params, variants=variants, model_b=model_b,
+                evaluate=evaluate, key=key, metrics=metrics, trace=trace)
+
+
+def test_vmap_equals_loop_of_single_rollouts(setup):
+    s = setup
+    single = jax.jit(lambda m, v, p, k: rollout.rollout(s["spec"], m, v, p, k))
+    keys = jax.random.split(s["key"], 2)  # the evaluator's per-variant keys
+    for i in range(2):
+        for j in range(2):
+            v = jax.tree.map(lambda a: a[j], s["variants"])
+            p = jax.tree.map(lambda a: a[i], s["params"])
+            m = robot.apply_variant(s["mx"], s["spec"].index, v)
+            met, tr = single(m, v, p, keys[j])
+            for name in ("distance", "rmse", "mean_abs_torque", "min_up"):
+                np.testing.assert_allclose(getattr(met, name), getattr(s["metrics"], name)[i, j], atol=ATOL,
+                                           err_msg=f"{name} individual {i} variant {j}")
+            np.testing.assert_allclose(tr.q, s["trace"].q[i, j], atol=ATOL)
+
+
+def test_second_call_does_not_recompile(setup):
+    s = setup
+    before = s["evaluate"]._cache_size()
+    params2 = jax.tree.map(lambda a: a * 1.01, s["params"])
+    jax.block_until_ready(s["evaluate"](s["model_b"], s["variants"], params2, jax.random.key(1)))
+    assert s["evaluate"]._cache_size() == before == 1
+
+
+def test_metrics_and_trace_shapes_and_sanity(setup):
+    met, tr = setup["metrics"], setup["trace"]
+    assert met.distance.shape == (2, 2) and met.rmse_legs.shape == (2, 2, 4)
+    n_records = int(round(DURATION / 0.01)) // 10
+    assert tr.q.shape == (2, 2, n_records, 4) and tr.com_z.shape == (2, 2, n_records)
+    np.testing.assert_allclose(tr.t[0, 0], 0.1 * np.arange(1, n_records + 1), atol=1e-5)
+    assert not bool(jnp.any(met.invalid))
+    assert bool(jnp.all(met.rmse > 0)) and bool(jnp.all(met.distance >= 0))
+    # Variant 1 runs on friction 0.3 and it is what the trace says was in force.
+    np.testing.assert_allclose(tr.friction[:, 1], 0.3)
+    # The reference is clipped to the joint range before the PID sees it.
+    assert float(jnp.max(jnp.abs(tr.theta_ref))) <= np.pi / 2 + 1e-6
+
+
+def test_variants_change_outcome_and_noise_is_common(setup):
+    s = setup
+    met = s["metrics"]
+    # Individuals differ, variants differ.
+    assert abs(float(met.rmse[0, 0] - met.rmse[1, 0])) > 1e-4
+    assert abs(float(met.rmse[0, 0] - met.rmse[0, 1])) > 1e-4
+    # Noise only on the noisy variant: a new key changes variant 1 but not the noise-free variant 0.
+    met2, _ = s["evaluate"](s["model_b"], s["variants"], s["params"], jax.random.key(8))
+    np.testing.assert_allclose(met2.rmse[:, 0], met.rmse[:, 0], atol=1e-6)
+    assert float(jnp.max(jnp.abs(met2.rmse[:, 1] - met.rmse[:, 1]))) > 1e-5
+
+
+def test_window_distance_uses_the_window():
+    rc = robot.RobotConfig()
+    m = robot.load_model(rc)
+    cfg = rollout.RolloutConfig(duration=0.3, window_start=0.1, window_end=0.2)
+    spec = rollout.make_spec(rc, cfg, m)
+    assert spec.window == (10, 20) and spec.n_steps == 30
+    with pytest.raises(ValueError, match="window_start"):
+        rollout.RolloutConfig(duration=1.0, window_start=2.0)
+    with pytest.raises(ValueError, match="trace_every"):
+        rollout.make_spec(rc, rollout.RolloutConfig(duration=0.3, trace_every=7), m)
+
+
+def test_friction_schedule_lookup():
+    v = robot.make_variant(friction=((0.0, 1.0), (50.0, 0.0), (100.0, 0.5)))
+    got = [float(robot.friction_at(v, jnp.float32(t))) for t in (0.0, 49.99, 50.0, 99.0, 100.0, 120.0)]
+    assert got == [1.0, 1.0, 0.0, 0.0, 0.5, 0.5]
+    with pytest.raises(ValueError, match="friction schedule"):
+        robot.make_variant(friction=((1.0, 1.0),))
