@@ -6,7 +6,6 @@ vmapped call; repeats differ only in their encoder-noise draws.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 

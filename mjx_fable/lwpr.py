@@ -578,28 +578,32 @@ class ReplayResult(NamedTuple):
     num_rfs: jax.Array  # shape=(T,), int32: field count after each update
     test_pred: jax.Array  # shape=(C, Q): predictions on X_test after the checkpoint updates
     test_conf: jax.Array  # shape=(C, Q): confidence bounds on X_test at the checkpoints
+    checkpoint_states: LWPRState  # every leaf with a leading axis C: the model at the checkpoints
     state: LWPRState  # the final model
 
 
 def _replay(config: LWPRConfig, n_ck: int, state, X, Y, X_test, ck_index, cutoff):
     dtype = state.rfs.c.dtype
-    n_test = 0 if X_test is None else X_test.shape[0]
-    buf = jnp.zeros((2, n_ck, n_test), dtype)
+    preds = jnp.zeros((2, n_ck, X_test.shape[0]), dtype)
+    states = jax.tree.map(lambda a: jnp.zeros((n_ck,) + a.shape, a.dtype), state)
 
-    def evaluate(state, buf, i):
+    def record(state, preds, states, i):
         y, conf = jax.vmap(lambda x: predict_conf(config, state, x, cutoff))(X_test)
-        return buf.at[0, i].set(y).at[1, i].set(conf)
+        states = jax.tree.map(lambda buf, a: buf.at[i].set(a), states, state)
+        return preds.at[0, i].set(y).at[1, i].set(conf), states
 
     def step(carry, inp):
-        state, buf = carry
+        state, preds, states = carry
         x, y, i = inp
         state, y_fit, w_max = update(config, state, x, y)
         if n_ck:
-            buf = jax.lax.cond(i >= 0, evaluate, lambda s, b, i: b, state, buf, i)
-        return (state, buf), (y_fit, w_max, state.n_rfs)
+            preds, states = jax.lax.cond(i >= 0, record, lambda s, p, b, i: (p, b),
+                                         state, preds, states, i)
+        return (state, preds, states), (y_fit, w_max, state.n_rfs)
 
-    (state, buf), (y_fit, w_max, num_rfs) = jax.lax.scan(step, (state, buf), (X, Y, ck_index))
-    return ReplayResult(y_fit, w_max, num_rfs, buf[0], buf[1], state)
+    (state, preds, states), (y_fit, w_max, num_rfs) = jax.lax.scan(
+        step, (state, preds, states), (X, Y, ck_index))
+    return ReplayResult(y_fit, w_max, num_rfs, preds[0], preds[1], states, state)
 
 
 _replay_jit = jax.jit(_replay, static_argnames=("config", "n_ck"))
@@ -611,12 +615,14 @@ def replay(config: LWPRConfig, X, Y, X_test=None, checkpoints: Sequence[int] = (
 
     Args:
       X: inputs, shape (T, N); Y: targets, shape (T,).
-      X_test: optional test inputs, shape (Q, N), predicted (with confidence) after each checkpoint.
-      checkpoints: distinct 1-based update counts in 1..T (as in the reference data), ascending.
+      X_test: optional test inputs, shape (Q, N), predicted (with confidence) at each checkpoint.
+      checkpoints: strictly ascending 1-based update counts in 1..T (as in the reference data) after
+        which the model is recorded and X_test predicted.
       dtype: float64 needs ``jax_enable_x64``; float32 is what runs inside MJX.
       state: start from this model instead of an empty one.
-    The compiled function is cached per (config, shapes, dtype); a change of checkpoint values with the
-    same count does not recompile.
+      cutoff: activation cutoff of the test predictions (the library's Python default, 0).
+    The compiled function is cached per (config, shapes, dtype): new data or checkpoint values with the
+    same number of checkpoints do not recompile.
     """
     dtype = _check_dtype(dtype)
     X = jnp.asarray(X, dtype)
@@ -624,17 +630,14 @@ def replay(config: LWPRConfig, X, Y, X_test=None, checkpoints: Sequence[int] = (
     if X.ndim != 2 or X.shape[1] != config.n_in or Y.shape != X.shape[:1]:
         raise ValueError(f"replay: X must be (T, {config.n_in}) and Y (T,), got {X.shape}, {Y.shape}")
     ck = np.asarray(checkpoints, dtype=np.int64).reshape(-1)
-    if ck.size and (X_test is None or np.any(np.diff(ck) <= 0) or ck[0] < 1 or ck[-1] > X.shape[0]):
-        raise ValueError("replay: checkpoints need X_test and must ascend strictly within 1..T, "
+    if ck.size and (np.any(np.diff(ck) <= 0) or ck[0] < 1 or ck[-1] > X.shape[0]):
+        raise ValueError(f"replay: checkpoints must ascend strictly within 1..{X.shape[0]}, "
                          f"got {ck.tolist()}")
     ck_index = np.full(X.shape[0], -1, np.int32)
     ck_index[ck - 1] = np.arange(ck.size, dtype=np.int32)
-    if X_test is not None:
-        X_test = jnp.asarray(X_test, dtype)
-        if X_test.ndim != 2 or X_test.shape[1] != config.n_in:
-            raise ValueError(f"replay: X_test must be (Q, {config.n_in}), got {X_test.shape}")
-        if not ck.size:
-            X_test = None
+    X_test = jnp.zeros((0, config.n_in), dtype) if X_test is None else jnp.asarray(X_test, dtype)
+    if X_test.ndim != 2 or X_test.shape[1] != config.n_in:
+        raise ValueError(f"replay: X_test must be (Q, {config.n_in}), got {X_test.shape}")
     if state is None:
         state = init(config, dtype)
     return _replay_jit(config, int(ck.size), state, X, Y, X_test, jnp.asarray(ck_index),
