@@ -241,7 +241,7 @@ def _check_dtype(dtype):
     dtype = jnp.dtype(dtype)
     if not jnp.issubdtype(dtype, jnp.floating):
         raise ValueError(f"dtype must be a floating type, got {dtype}")
-    if jnp.zeros((), dtype).dtype != dtype:
+    if jax.dtypes.canonicalize_dtype(dtype) != dtype:
         raise ValueError(f"dtype {dtype} is not available: enable jax_enable_x64 for float64")
     return dtype
 
@@ -610,7 +610,7 @@ _replay_jit = jax.jit(_replay, static_argnames=("config", "n_ck"))
 
 
 def replay(config: LWPRConfig, X, Y, X_test=None, checkpoints: Sequence[int] = (),
-           dtype=jnp.float64, state: LWPRState | None = None, cutoff=0.0) -> ReplayResult:
+           dtype=None, state: LWPRState | None = None, cutoff=0.0) -> ReplayResult:
     """Fit LWPR offline to a logged stream, in order, with one ``lax.scan`` (jitted here).
 
     Args:
@@ -618,13 +618,16 @@ def replay(config: LWPRConfig, X, Y, X_test=None, checkpoints: Sequence[int] = (
       X_test: optional test inputs, shape (Q, N), predicted (with confidence) at each checkpoint.
       checkpoints: strictly ascending 1-based update counts in 1..T (as in the reference data) after
         which the model is recorded and X_test predicted.
-      dtype: float64 needs ``jax_enable_x64``; float32 is what runs inside MJX.
+      dtype: None for JAX's default float (float64 under ``jax.enable_x64``, else float32, what
+        runs inside MJX); float64 needs x64 enabled. Ignored when ``state`` is given.
       state: start from this model instead of an empty one.
       cutoff: activation cutoff of the test predictions (the library's Python default, 0).
     The compiled function is cached per (config, shapes, dtype): new data or checkpoint values with the
     same number of checkpoints do not recompile.
     """
-    dtype = _check_dtype(dtype)
+    if state is not None:
+        dtype = state.rfs.c.dtype
+    dtype = _check_dtype(jnp.asarray(0.0).dtype if dtype is None else dtype)
     X = jnp.asarray(X, dtype)
     Y = jnp.asarray(Y, dtype)
     if X.ndim != 2 or X.shape[1] != config.n_in or Y.shape != X.shape[:1]:
