@@ -55,7 +55,7 @@ class RobotConfig:
     timestep: float = 0.002
     control_period: float = 0.01
     solver: str = "newton"
-    cone: str = "pyramidal"
+    cone: str = "elliptic"
     iterations: int = 4
     ls_iterations: int = 8
     fixed_joint_deg: float = 90.0
