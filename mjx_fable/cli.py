@@ -166,6 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--gen-population", type=int, default=10,
                     help="population of the timed evolve.make_generation call (0: skip it)")
     be.add_argument("--seed", type=int, default=0)
+    be.add_argument("--show", default=None, help="print the table of a saved bench JSON and run nothing")
+    be.add_argument("--markdown", action="store_true", help="print the table as markdown (for BENCHMARKS.md)")
     be.set_defaults(fn=cmd_bench)
     return p
 
