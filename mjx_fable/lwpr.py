@@ -441,6 +441,11 @@ def _where_slots(mask, a, b):
                         a, b)
 
 
+def _set_slot(rfs: ReceptiveFields, slot, do, value: ReceptiveFields) -> ReceptiveFields:
+    """rfs[slot] = value if do, touching only that slot (O(slot size), not O(K))."""
+    return jax.tree.map(lambda a, v: a.at[slot].set(jnp.where(do, v, a[slot])), rfs, value)
+
+
 def _normalise(config: LWPRConfig, x, dtype):
     return jnp.asarray(x, dtype) / jnp.asarray(config.norm_in, dtype)
 
@@ -494,8 +499,7 @@ def update(config: LWPRConfig, state: LWPRState, x, y):
                       jnp.where(template, best.alpha, init_alpha),
                       jnp.where(template, best.beta0, yn),
                       jnp.where(template, best.nreg, config.init_nreg))
-    fresh_b = jax.tree.map(lambda a: jnp.broadcast_to(a, (k,) + a.shape), fresh)
-    rfs = _where_slots(do_create & (slots == state.n_rfs), fresh_b, rfs)
+    rfs = _set_slot(rfs, jnp.minimum(state.n_rfs, k - 1), do_create, fresh)
 
     # §3.9 otherwise pruning (w_sec > w_prune): the RF with the smaller trace of D (the wider one,
     # the library's choice) goes, the last RF moves into its slot and the last slot is emptied.
@@ -503,10 +507,10 @@ def update(config: LWPRConfig, state: LWPRState, x, y):
     trace = jnp.trace(rfs.D, axis1=1, axis2=2)
     victim = jnp.where(trace[i_max] < trace[i_sec], i_max, i_sec)
     i_last = state.n_rfs - 1
-    moved = jax.tree.map(lambda a: jnp.broadcast_to(a[i_last], a.shape), rfs)
-    rfs = _where_slots(prune & (slots == victim), moved, rfs)
-    empty = init(config, dtype).rfs
-    rfs = _where_slots(prune & (slots == i_last), empty, rfs)
+    i_last = jnp.maximum(i_last, 0)
+    rfs = _set_slot(rfs, victim, prune, jax.tree.map(lambda a: a[i_last], rfs))
+    empty = jax.tree.map(lambda a: a[0], init(config, dtype).rfs)
+    rfs = _set_slot(rfs, i_last, prune, empty)
 
     state = LWPRState(
         rfs=rfs,

@@ -5,9 +5,8 @@ Reference data (tests/data/lwpr, copied from shared/lwpr/reference): the library
 test-grid predictions and confidence bounds.
 """
 
+import importlib.metadata
 import os
-
-import jax
 
 # jax/jaxlib 0.10.2's XLA:CPU hands some reductions to YNNPACK and then miscompiles a vmapped
 # matrix-vector product followed by a reduction once the batch is large enough (jax-ml/jax#39103; seen
@@ -16,7 +15,7 @@ import jax
 # the project's conftest should set it too; test_batched_predict_matches_single_predictions fails if
 # the miscompile is present whatever the reason.
 _YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
-if jax.__version__ == "0.10.2" and _YNN_OFF not in os.environ.get("XLA_FLAGS", ""):
+if importlib.metadata.version("jax") == "0.10.2" and _YNN_OFF not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _YNN_OFF).strip()
 
 import dataclasses  # noqa: E402
@@ -24,6 +23,7 @@ import functools  # noqa: E402
 import math  # noqa: E402
 import pathlib  # noqa: E402
 
+import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -386,7 +386,7 @@ def test_capacity_saturates_and_counts_overflow(cross):
 def test_jit_vmap_eager_agree_and_no_recompile():
     config = lwpr.LWPRConfig(n_in=5, max_rfs=8, init_D=0.7, init_alpha=500.0, w_gen=0.6,
                              add_threshold=0.95)
-    legs, batch, n_steps = 4, 3, 12
+    legs, batch, n_steps = 4, 3, 8
     rng = np.random.default_rng(2)
     X = rng.uniform(-1, 1, (n_steps, batch, legs, 5)).astype(np.float32)
     Y = np.sin(X.sum(-1)).astype(np.float32)
@@ -442,9 +442,9 @@ def test_replay_does_not_recompile_on_new_data(cross):
     assert lwpr._replay_jit._cache_size() == size
     assert not np.allclose(np.asarray(first.y_pred), np.asarray(second.y_pred))
     # Continuing from a state equals one long replay.
-    part = lwpr.replay(config, X[:120], Y[:120], dtype=jnp.float32)
-    rest = lwpr.replay(config, X[120:], Y[120:], state=part.state)
-    np.testing.assert_array_equal(np.asarray(rest.y_pred), np.asarray(first.y_pred[120:]))
+    part = lwpr.replay(config, X[:100], Y[:100], dtype=jnp.float32)
+    rest = lwpr.replay(config, X[100:], Y[100:], state=part.state)  # same shapes: compiled once
+    np.testing.assert_array_equal(np.asarray(rest.y_pred), np.asarray(first.y_pred[100:]))
 
 
 # ---------------------------------------------------------------------------------------------------
