@@ -143,8 +143,13 @@ class Setup:
         return self.steps * self.substeps
 
 
-def make_setup(steps: int) -> Setup:
-    base = config_lib.ExperimentConfig()
+def _base_config(overrides) -> config_lib.ExperimentConfig:
+    """The embedded paper config with `section.key=value` overrides (rollout.duration is set by --steps)."""
+    return config_lib.load(None, list(overrides or ()))
+
+
+def make_setup(steps: int, overrides=()) -> Setup:
+    base = _base_config(overrides)
     dur = steps * base.robot.control_period
     cfg = dataclasses.replace(base, rollout=dataclasses.replace(base.rollout, duration=dur))
     problem = evolve.build_problem(cfg)
@@ -292,11 +297,11 @@ def bench_native(s: Setup, batch: int, repeats: int, threads: int, seed: int) ->
     }
 
 
-def bench_generation(steps: int, population: int, repeats: int) -> dict:
+def bench_generation(steps: int, population: int, repeats: int, overrides=()) -> dict:
     """One real `evolve.make_generation` call (ask -> decode -> evaluate -> tell), S = 1, V = 1."""
     import jax
 
-    base = config_lib.ExperimentConfig()
+    base = _base_config(overrides)
     dur = steps * base.robot.control_period
     cfg = dataclasses.replace(
         base,
@@ -361,7 +366,8 @@ def render_table(doc: dict):
     meta, c = doc["meta"], doc["config"]
     title = (
         f"mjx-fable bench: {meta['jax_backend']} ({meta['device_kind']}), {c['steps']} control steps x "
-        f"{c['substeps']} substeps of {c['timestep'] * 1e3:g} ms, V = 1, native {meta['native_threads']} threads"
+        f"{c['substeps']} substeps of {c['timestep'] * 1e3:g} ms, {c.get('solver', '?')}/{c.get('cone', '?')} "
+        f"{c.get('iterations', '?')} it., V = 1, native {meta['native_threads']} threads"
     )
     t = Table(title=title)
     cols, rows = _rows(doc)
@@ -431,7 +437,8 @@ def _parse_batches(text: str) -> list[int]:
 def main(args) -> int:
     """`mjx-fable bench`: args.batches (comma string), args.steps, args.out, and the optional
     args.repeats, args.skip (comma string of rollout,mjx_step,native,generation), args.native_threads,
-    args.gen_population (0 = skip the generation timing), args.seed; args.show (a saved JSON: print its
+    args.gen_population (0 = skip the generation timing), args.seed, args.overrides (section.key=value
+    strings applied to the embedded config, e.g. robot.iterations=1); args.show (a saved JSON: print its
     table, run nothing) and args.markdown (print the table as markdown)."""
     from rich.console import Console
 
@@ -460,7 +467,8 @@ def main(args) -> int:
     out = Path(args.out)
     console = Console(stderr=True)
 
-    s = make_setup(steps)
+    overrides = list(getattr(args, "overrides", None) or ())
+    s = make_setup(steps, overrides)
     rc = s.cfg.robot
     doc = {
         "schema": SCHEMA,
@@ -474,8 +482,11 @@ def main(args) -> int:
             "timestep": rc.timestep,
             "control_period": rc.control_period,
             "solver": rc.solver,
+            "cone": rc.cone,
             "iterations": rc.iterations,
             "ls_iterations": rc.ls_iterations,
+            "robot": config_lib.to_dict(rc),
+            "overrides": overrides,
             "variants": 1,
             "sigma_init": s.cfg.evolve.sigma_init,
             "paper_horizon_s": config_lib.ExperimentConfig().rollout.duration,
@@ -533,7 +544,7 @@ def main(args) -> int:
             save()
     if gen_pop > 1 and "generation" not in skip:
         t0 = time.perf_counter()
-        doc["generation"] = bench_generation(steps, gen_pop, repeats)
+        doc["generation"] = bench_generation(steps, gen_pop, repeats, overrides)
         save()
         console.print(f"  generation (population {gen_pop}) took {time.perf_counter() - t0:.1f} s")
 

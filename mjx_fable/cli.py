@@ -168,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seed", type=int, default=0)
     be.add_argument("--show", default=None, help="print the table of a saved bench JSON and run nothing")
     be.add_argument("--markdown", action="store_true", help="print the table as markdown (for BENCHMARKS.md)")
+    be.add_argument("overrides", nargs="*", help="config overrides for the benchmarked robot, e.g. robot.cone=pyramidal")
     be.set_defaults(fn=cmd_bench)
     return p
 
