@@ -146,11 +146,13 @@ def test_float64_state_snapshots_match_library(reference_runs, setting):
 # ---------------------------------------------------------------------------------------------------
 # float32 (what runs inside MJX)
 
-# float32 vs float64 test nMSE on the cross grid (measured: final 0.5 %, 0.3 %, 1.7 % relative for
-# default, lib_example, fullD_meta; worst over checkpoints >= 100 updates 2.1 %). The first
-# checkpoints (25, 50 updates) are left out: there the library itself extrapolates wildly (float64
-# nMSE 157 at 25 updates for lib_example) and float32 exp underflow zeroes some far-field weights.
-F32_NMSE_REL = 0.05
+# float32 vs float64 test nMSE on the cross grid, measured (relative): after 10,000 updates -0.47 %,
+# -0.34 %, +1.68 % (default, lib_example, fullD_meta); worst over the checkpoints from 100 updates on
+# 0.47 %, 1.0 %, 4.8 %. The first checkpoints (25, 50 updates) are left out: there the library itself
+# extrapolates wildly (float64 nMSE 157 after 25 updates for lib_example) and float32 exp underflow
+# zeroes some far-field weights.
+F32_NMSE_REL = 0.10
+F32_FINAL_NMSE_REL = 0.03
 
 
 @pytest.mark.parametrize("setting", list(SETTINGS))
@@ -164,8 +166,9 @@ def test_float32_accuracy_close_to_float64(reference_runs, cross, setting):
     e32 = nmse(r32.test_pred[rows], cross["Y_test"])
     e64 = nmse(r64.test_pred[rows], cross["Y_test"])
     np.testing.assert_allclose(e32, e64, rtol=F32_NMSE_REL)
-    # Field counts may drift in float32 (ALGORITHM.md §5.3 item 4), but stay within a few.
-    assert abs(int(r32.num_rfs[-1]) - int(trace["num_rfs"][-1])) <= 3
+    np.testing.assert_allclose(e32[-1], e64[-1], rtol=F32_FINAL_NMSE_REL)
+    # Field counts may drift in float32 (ALGORITHM.md §5.3 item 4); measured: never by more than 1.
+    assert np.max(np.abs(r32.num_rfs - trace["num_rfs"])) <= 2
 
 
 def adversarial_streams(rng, n_steps, n_in):
