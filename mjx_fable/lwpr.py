@@ -506,10 +506,10 @@ def update(config: LWPRConfig, state: LWPRState, x, y):
     prune = ~create & (w_sec > config.w_prune)
     trace = jnp.trace(rfs.D, axis1=1, axis2=2)
     victim = jnp.where(trace[i_max] < trace[i_sec], i_max, i_sec)
-    i_last = state.n_rfs - 1
-    i_last = jnp.maximum(i_last, 0)
+    i_last = jnp.maximum(state.n_rfs - 1, 0)
     rfs = _set_slot(rfs, victim, prune, jax.tree.map(lambda a: a[i_last], rfs))
-    empty = jax.tree.map(lambda a: a[0], init(config, dtype).rfs)
+    empty = _fresh_rf(config, jnp.zeros_like(xn), jnp.zeros_like(yn), init_d, init_m, init_alpha,
+                      jnp.zeros_like(yn), config.init_nreg)  # what init() puts in every slot
     rfs = _set_slot(rfs, i_last, prune, empty)
 
     state = LWPRState(
