@@ -8,7 +8,22 @@ Library API (see README):
 """
 
 import contextlib
+import importlib.metadata
 import io
+import os
+
+# jaxlib 0.10.2's XLA:CPU hands some reductions to YNNPACK and miscompiles a vmapped matrix-vector
+# product followed by a reduction once the batch is large enough (jax-ml/jax#39103; seen here as wrong
+# float32 LWPR predictions from the 512th input of a vmapped batch on). The flag routes reductions back
+# to XLA's own emitter. It acts only if set before the first computation, hence here, before anything
+# of this package touches jax; other jaxlib versions do not know the flag and do not get it.
+_YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
+try:
+    _jaxlib = importlib.metadata.version("jaxlib")
+except importlib.metadata.PackageNotFoundError:
+    _jaxlib = None
+if _jaxlib == "0.10.2" and _YNN_OFF not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _YNN_OFF).strip()
 
 # mujoco-mjx prints "Failed to import warp" on import when its optional Warp backend is absent;
 # the JAX backend used here does not need it, so keep that line out of users' output.

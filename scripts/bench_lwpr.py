@@ -17,21 +17,16 @@ gives the aggregate-throughput ratio against both ends of that range.
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import json
 import os
 import platform
 import time
 
-# jax 0.10.2's XLA:CPU miscompiles some vmapped reductions it hands to YNNPACK (jax-ml/jax#39103);
-# route them back to XLA's own emitter, as the tests do. Must precede the first computation.
-_YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
-if importlib.metadata.version("jax") == "0.10.2" and _YNN_OFF not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _YNN_OFF).strip()
+import mjx_fable  # noqa: F401  (first: sets the jaxlib 0.10.2 XLA:CPU workaround before jax computes)
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
 from mjx_fable import lwpr  # noqa: E402
 

@@ -5,18 +5,7 @@ Reference data (tests/data/lwpr, copied from shared/lwpr/reference): the library
 test-grid predictions and confidence bounds.
 """
 
-import importlib.metadata
-import os
-
-# jax/jaxlib 0.10.2's XLA:CPU hands some reductions to YNNPACK and then miscompiles a vmapped
-# matrix-vector product followed by a reduction once the batch is large enough (jax-ml/jax#39103; seen
-# here as wrong predictions for inputs 512.. of a 1681-point vmapped predict in float32). The flag
-# routes reductions back to XLA's own emitter. It only acts if set before the CPU backend starts, so
-# the project's conftest should set it too; test_batched_predict_matches_single_predictions fails if
-# the miscompile is present whatever the reason.
-_YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
-if importlib.metadata.version("jax") == "0.10.2" and _YNN_OFF not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _YNN_OFF).strip()
+import mjx_fable  # noqa: F401  (first: sets the jaxlib 0.10.2 XLA:CPU workaround before jax computes)
 
 import dataclasses  # noqa: E402
 import functools  # noqa: E402
