@@ -56,7 +56,7 @@ class RobotConfig:
     control_period: float = 0.01
     solver: str = "newton"
     cone: str = "elliptic"
-    iterations: int = 4
+    iterations: int = 8
     ls_iterations: int = 8
     fixed_joint_deg: float = 90.0
     armature: float = 0.001

@@ -21,7 +21,7 @@
 -->
 <mujoco model="fable_quadruped">
   <compiler angle="degree" autolimits="true"/>
-  <option timestep="0.002" iterations="4" ls_iterations="8" integrator="Euler">
+  <option timestep="0.002" iterations="8" ls_iterations="8" integrator="Euler">
     <flag eulerdamp="enable"/>
   </option>
 
