@@ -302,7 +302,10 @@ def measure_setting(rcfg, rcfg_roll, variants, params, key) -> dict:
 
 
 def part_timestep(base: robot.RobotConfig, candidates, ref_dt: float, duration: float, n_seeds: int,
-                  n_random: int, gait_seed: int, native_ref: bool) -> dict:
+                  n_random: int, gait_seed: int, native_ref: bool, reference: str = "mjx") -> dict:
+    """reference="mjx": the reference setting runs in MJX (float32) like the candidates; "native": it runs
+    in native MuJoCo (float64, where the default tolerance is reachable) with the same controller and noise
+    draws, which costs ~100x less on a CPU and so allows more noise draws."""
     rcfg_roll = rollout.RolloutConfig(duration=duration)
     names, params = reference_gaits(n_random, gait_seed, rcfg_roll)
     # n_seeds copies of the nominal robot with encoder noise: make_evaluate splits the key over variants,
@@ -310,19 +313,29 @@ def part_timestep(base: robot.RobotConfig, candidates, ref_dt: float, duration: 
     variants = robot.stack_variants([robot.make_variant(noise_level=GAIT_NOISE)] * n_seeds)
     key = jax.random.key(0)
 
-    settings = [("reference", dataclasses.replace(base, timestep=ref_dt, **DEFAULT_SOLVER))]
+    settings = [("reference", dataclasses.replace(base, timestep=ref_dt, **DEFAULT_SOLVER))] if reference == "mjx" else []
+    ref = None
+    out = {}
+    if reference == "native" or native_ref:
+        out["native_reference"] = native_timestep_reference(base, ref_dt, rcfg_roll, names, params, n_seeds, key)
+        if reference == "native":
+            ref_draws = np.asarray(out["native_reference"]["distance"])  # (gaits, draws)
+            ref = ref_draws.mean(axis=1)
     settings += [(f"dt={dt:g} it={it} ls={ls}" + (f" {cone}" if cone else ""),
                   dataclasses.replace(base, timestep=dt, iterations=it, ls_iterations=ls, cone=cone or base.cone))
                  for dt, it, ls, cone in candidates]
     rows = []
-    ref = None
     for label, rcfg in settings:
         res = measure_setting(rcfg, rcfg_roll, variants, params, key)
         mean_per_gait = res["distance"].mean(axis=1)  # over noise draws
         if ref is None:
-            ref = mean_per_gait
+            ref_draws, ref = res["distance"], mean_per_gait
         rel = (mean_per_gait - ref) / ref
+        # Standard error of the relative change over the noise draws (paired: the same draws in both).
+        diff = res["distance"] - ref_draws
+        se = diff.std(axis=1, ddof=1) / np.sqrt(n_seeds) / ref if n_seeds > 1 else np.full_like(ref, np.nan)
         row = {
+            "rel_change_se_per_gait": se.tolist(),
             "setting": label, "timestep": rcfg.timestep, "iterations": rcfg.iterations,
             "ls_iterations": rcfg.ls_iterations, "substeps": rcfg.substeps,
             "mean_distance_per_gait_m": mean_per_gait.tolist(),
@@ -337,16 +350,14 @@ def part_timestep(base: robot.RobotConfig, candidates, ref_dt: float, duration: 
         rows.append(row)
         print(f"  {label:28s} mean/gait {np.round(mean_per_gait, 4).tolist()}  "
               f"max|rel| {row['max_abs_rel_change'] * 100:6.2f} %  {row['us_per_ctrl_step']:7.0f} us/step", flush=True)
-    out = {"gaits": names, "n_seeds": n_seeds, "noise_level": GAIT_NOISE, "duration_s": duration,
-           "control_period_s": base.control_period,
-           "reference": {"timestep": ref_dt, "cone": base.cone, **DEFAULT_SOLVER},
-           "rows": rows}
-    if native_ref:
-        out["native_reference"] = native_timestep_reference(base, ref_dt, rcfg_roll, names, params, n_seeds, key, ref)
+    out.update({"gaits": names, "n_seeds": n_seeds, "noise_level": GAIT_NOISE, "duration_s": duration,
+                "control_period_s": base.control_period,
+                "reference": {"engine": reference, "timestep": ref_dt, "cone": base.cone, **DEFAULT_SOLVER},
+                "rows": rows})
     return out
 
 
-def native_timestep_reference(base, ref_dt, rcfg_roll, names, params, n_seeds, key, mjx_ref) -> dict:
+def native_timestep_reference(base, ref_dt, rcfg_roll, names, params, n_seeds, key) -> dict:
     """Same gaits and noise draws in native MuJoCo float64 at the reference setting (cross-check)."""
     rcfg = dataclasses.replace(base, timestep=ref_dt, **DEFAULT_SOLVER)
     m = robot.load_model(rcfg)
@@ -358,10 +369,10 @@ def native_timestep_reference(base, ref_dt, rcfg_roll, names, params, n_seeds, k
         for s in range(n_seeds):
             dist[i, s], _ = native_closed_loop(m, rcfg, rcfg_roll, p_i, GAIT_NOISE, keys[s])
     mean = dist.mean(axis=1)
-    print(f"  {'native f64 reference':28s} mean/gait {np.round(mean, 4).tolist()}  "
-          f"vs MJX reference {np.round((mean - mjx_ref) / mjx_ref * 100, 2).tolist()} %", flush=True)
-    return {"mean_distance_per_gait_m": mean.tolist(), "rel_to_mjx_reference": ((mean - mjx_ref) / mjx_ref).tolist(),
-            "wall_s": time.perf_counter() - t0}
+    print(f"  {'native f64 reference':28s} mean/gait {np.round(mean, 4).tolist()} "
+          f"std {np.round(dist.std(axis=1), 4).tolist()}", flush=True)
+    return {"mean_distance_per_gait_m": mean.tolist(), "std_distance_per_gait_m": dist.std(axis=1).tolist(),
+            "distance": dist.tolist(), "wall_s": time.perf_counter() - t0}
 
 
 # ----------------------------------------------------------------------------------------- bounds
@@ -413,7 +424,8 @@ BOUND_VARIANTS = (
     ("nominal", dict(hip_damping=0.15, noise_level=0.0, friction=1.0)),
     ("damp0.08_noise10%_mu0.3", dict(hip_damping=0.08, noise_level=0.10, friction=0.3)),
     ("damp0.25_noise10%_mu0.95", dict(hip_damping=0.25, noise_level=0.10, friction=0.95)),
-    ("damp0.08_mu0", dict(hip_damping=0.08, noise_level=0.0, friction=0.0)),
+    # mu = 0 exactly gives NaN in MJX (part "friction"); 1e-3 stands for the paper's frictionless phase.
+    ("damp0.08_mu0.001", dict(hip_damping=0.08, noise_level=0.0, friction=1e-3)),
 )
 
 
@@ -512,6 +524,8 @@ def main(argv=None):
     ap.add_argument("--random-gaits", type=int, default=3)
     ap.add_argument("--gait-seed", type=int, default=0)
     ap.add_argument("--native-ref", action="store_true", help="also run the reference in native MuJoCo")
+    ap.add_argument("--reference", choices=("mjx", "native"), default="mjx",
+                    help="engine of the reference setting (native: float64, cheap, allows many noise draws)")
     ap.add_argument("--bounds-duration", type=float, default=10.0)
     ap.add_argument("--random-corners", type=int, default=8)
     ap.add_argument("--armature", type=float, default=None, help="override RobotConfig.armature (bounds part)")
@@ -543,7 +557,8 @@ def main(argv=None):
     if args.part in ("timestep", "all"):
         print("\n== timestep / solver: mean distance vs 4x smaller timestep with default solver ==")
         out["timestep"] = part_timestep(base, parse_candidates(args.candidates), args.ref_dt, args.duration,
-                                        args.seeds, args.random_gaits, args.gait_seed, args.native_ref)
+                                        args.seeds, args.random_gaits, args.gait_seed, args.native_ref,
+                                        args.reference)
         _print_timestep(out["timestep"])
 
     if args.part in ("bounds", "all"):
