@@ -17,7 +17,7 @@ Three parts, each printed as a table and written to JSON with --out:
 
 Usage:
     python scripts/validate_physics.py --part all --out results/physics.json
-    python scripts/validate_physics.py --part timestep --duration 15 --seeds 3
+    python scripts/validate_physics.py --part timestep --reference mjx --seeds 3   # MJX reference (slow)
 """
 
 from __future__ import annotations
@@ -516,15 +516,15 @@ def main(argv=None):
     ap.add_argument("--closed-loop", action="store_true",
                     help="also compare the PID rollout against the same controller driving native MuJoCo")
     ap.add_argument("--closed-loop-duration", type=float, default=5.0)
-    ap.add_argument("--candidates", default="0.002:1:8,0.002:2:8,0.002:4:8,0.001:2:8,0.001:4:8,0.0025:4:8,0.005:4:8",
+    ap.add_argument("--candidates", default="0.002:4:8,0.002:8:8,0.0025:4:8,0.005:4:8",
                     help="dt:iterations:ls_iterations, comma separated")
     ap.add_argument("--ref-dt", type=float, default=0.0005, help="reference timestep (4x smaller than 0.002)")
-    ap.add_argument("--duration", type=float, default=15.0, help="s, rollout length of the timestep study")
-    ap.add_argument("--seeds", type=int, default=3, help="encoder-noise draws per gait")
-    ap.add_argument("--random-gaits", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=10.0, help="s, rollout length of the timestep study")
+    ap.add_argument("--seeds", type=int, default=12, help="encoder-noise draws per gait")
+    ap.add_argument("--random-gaits", type=int, default=2)
     ap.add_argument("--gait-seed", type=int, default=0)
     ap.add_argument("--native-ref", action="store_true", help="also run the reference in native MuJoCo")
-    ap.add_argument("--reference", choices=("mjx", "native"), default="mjx",
+    ap.add_argument("--reference", choices=("mjx", "native"), default="native",
                     help="engine of the reference setting (native: float64, cheap, allows many noise draws)")
     ap.add_argument("--bounds-duration", type=float, default=10.0)
     ap.add_argument("--random-corners", type=int, default=8)
