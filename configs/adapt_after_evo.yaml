@@ -6,8 +6,8 @@ robot:
   timestep: 0.002
   control_period: 0.01
   solver: newton
-  cone: pyramidal
-  iterations: 4
+  cone: elliptic
+  iterations: 8
   ls_iterations: 8
   fixed_joint_deg: 90.0
   armature: 0.001

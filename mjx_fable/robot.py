@@ -31,6 +31,7 @@ MODULES = tuple(f"{leg}_module" for leg in LEGS)
 LEG_LENGTH = 0.0457 + 0.060  # joint 1 -> foot centre, m
 FOOT_HALF = 0.005  # half side of the 1 cm foot box, m
 MOTOR_LIMIT = 1.56  # N m, effort limit of a Fable module
+MIN_FRICTION = 1e-4  # floor on the friction written into MJX (0 itself gives NaN there)
 
 _SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
 _CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
@@ -237,6 +238,9 @@ def grid(hip_damping, noise_level, frictions) -> Variant:
 def apply_variant(mx: mjx.Model, index: RobotIndex, variant: Variant, friction: jax.Array | None = None) -> mjx.Model:
     """Write one variant's hip damping and (current) ground friction into a model (pure)."""
     mu = variant.friction_values[0] if friction is None else friction
+    # MJX divides by the friction coefficient (a friction of exactly 0 gives NaN); 1e-4 behaves like
+    # frictionless ice and matches native MuJoCo at 0 (docs/physics.md).
+    mu = jnp.maximum(mu, MIN_FRICTION)
     damping = mx.dof_damping.at[index.hip_dof].set(variant.hip_damping)
     geom_friction = mx.geom_friction.at[index.friction_geoms, 0].set(mu)
     return mx.tree_replace({"dof_damping": damping, "geom_friction": geom_friction})

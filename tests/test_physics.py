@@ -154,9 +154,8 @@ def test_no_invalid_rollout_at_the_table_bounds(batch):
     _check_valid(batch, POSITIVE_FRICTION)
 
 
-@pytest.mark.xfail(strict=True, reason="MJX divides by the friction coefficient: mu = 0 gives NaN in both "
-                   "cones; robot.apply_variant needs a floor on mu (docs/physics.md). Remove this mark then.")
 def test_zero_friction_rollouts_are_valid(batch):
+    # MJX divides by the friction coefficient; robot.apply_variant floors it at MIN_FRICTION.
     _check_valid(batch, ZERO_FRICTION)
 
 
