@@ -157,7 +157,13 @@ def make_spec(robot_cfg: robot.RobotConfig, cfg: RolloutConfig, m: mujoco.MjMode
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, 0)
     mujoco.mj_forward(m, d)
-    return RolloutSpec(robot_cfg=robot_cfg, cfg=cfg, index=index, data0=mjx.put_data(m, d))
+    data0 = mjx.put_data(m, d)
+    if jax.config.jax_enable_x64:
+        # Under x64 (parity tests) mjx.step returns int64 contact indices where put_data made int32;
+        # give the scan carry the step's own dtypes from the start.
+        out = jax.eval_shape(mjx.step, mjx.put_model(m), data0)
+        data0 = jax.tree.map(lambda a, o: jnp.asarray(a, o.dtype), data0, out)
+    return RolloutSpec(robot_cfg=robot_cfg, cfg=cfg, index=index, data0=data0)
 
 
 def _up_z(qpos: jax.Array) -> jax.Array:
@@ -189,21 +195,22 @@ def rollout(
     dt = spec.robot_cfg.control_period
     n_sub = spec.robot_cfg.substeps
     k_start, k_end = spec.window
-    low = jnp.asarray(idx.joint_low, jnp.float32)
-    high = jnp.asarray(idx.joint_high, jnp.float32)
+    dtype = spec.data0.qpos.dtype  # float32 by default; float64 when the model was put under x64
+    low = jnp.asarray(idx.joint_low, dtype)
+    high = jnp.asarray(idx.joint_high, dtype)
     scheduled = variant.n_segments > 1
 
     data0 = spec.data0
     carry0 = _Carry(
         data=data0,
         cpg=cpg.init(params.cpg, spec.cfg.cpg_r0),
-        pid=pid.init(4, jnp.float32),
+        pid=pid.init(4, dtype),
         acc=_Acc(
             xy_start=data0.qpos[:2],
             xy_end=data0.qpos[:2],
-            sq_err=jnp.zeros(4),
-            abs_torque=jnp.zeros(()),
-            min_up=jnp.ones(()),
+            sq_err=jnp.zeros(4, dtype),
+            abs_torque=jnp.zeros((), dtype),
+            min_up=jnp.ones((), dtype),
             invalid=jnp.zeros((), bool),
         ),
         k=jnp.zeros((), jnp.int32),
@@ -213,7 +220,7 @@ def rollout(
         return mjx.step(m, d), None
 
     def control_step(c: _Carry, _):
-        t = c.k.astype(jnp.float32) * dt
+        t = c.k.astype(dtype) * dt
         cpg_state, theta = cpg.step(params.cpg, c.cpg, dt)
         theta_ref = jnp.clip(theta, low, high)
         q = c.data.qpos[idx.hip_qpos]

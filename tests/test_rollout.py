@@ -10,19 +10,19 @@ from mujoco import mjx
 from mjx_fable import genome, robot, rollout
 
 DURATION = 0.4  # s: 40 control steps, enough for the legs to move and the noise to matter
-# float32 MJX: the batched and the single rollout run the same ops in a different layout, so they
-# agree to rounding (contacts make it chaotic, but 40 steps leave it at the 1e-5 level).
-ATOL = 1e-4
+# The vmap-vs-loop comparison runs in float64: batched and single rollouts run the same operations in
+# another layout, so they differ by rounding only, which the contact solver amplifies (in float32 it
+# reaches 2e-4 rad within 40 steps); in float64 that leaves them equal to ~1e-9.
+ATOL_X64 = 1e-8
 
 
-@pytest.fixture(scope="module")
-def setup():
+def _setup(x64: bool):
     rc = robot.RobotConfig()
     m = robot.load_model(rc)
     spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=10), m)
     mx = mjx.put_model(m)
     gspec = genome.genome_spec(evolve_pid=True)
-    z0 = jnp.asarray(genome.initial_search(gspec), jnp.float32)
+    z0 = jnp.asarray(genome.initial_search(gspec), jnp.float64 if x64 else jnp.float32)
     z = jnp.stack([z0, jnp.clip(z0 + 0.15, 0, 1)])
 
     def decode(zi):
@@ -43,8 +43,19 @@ def setup():
                 evaluate=evaluate, key=key, metrics=metrics, trace=trace)
 
 
-def test_vmap_equals_loop_of_single_rollouts(setup):
-    s = setup
+@pytest.fixture(scope="module")
+def setup():
+    return _setup(x64=False)
+
+
+def test_vmap_equals_loop_of_single_rollouts():
+    with jax.enable_x64(True):
+        s = _setup(x64=True)
+        assert s["metrics"].rmse.dtype == jnp.float64
+        _compare_with_single_rollouts(s)
+
+
+def _compare_with_single_rollouts(s):
     single = jax.jit(lambda m, v, p, k: rollout.rollout(s["spec"], m, v, p, k))
     keys = jax.random.split(s["key"], 2)  # the evaluator's per-variant keys
     for i in range(2):
@@ -54,9 +65,9 @@ def test_vmap_equals_loop_of_single_rollouts(setup):
             m = robot.apply_variant(s["mx"], s["spec"].index, v)
             met, tr = single(m, v, p, keys[j])
             for name in ("distance", "rmse", "mean_abs_torque", "min_up"):
-                np.testing.assert_allclose(getattr(met, name), getattr(s["metrics"], name)[i, j], atol=ATOL,
+                np.testing.assert_allclose(getattr(met, name), getattr(s["metrics"], name)[i, j], atol=ATOL_X64,
                                            err_msg=f"{name} individual {i} variant {j}")
-            np.testing.assert_allclose(tr.q, s["trace"].q[i, j], atol=ATOL)
+            np.testing.assert_allclose(tr.q, s["trace"].q[i, j], atol=ATOL_X64)
 
 
 def test_second_call_does_not_recompile(setup):
