@@ -30,6 +30,8 @@ import platform
 import time
 from pathlib import Path
 
+import mjx_fable  # noqa: F401  (first: quiet mjx import, jaxlib 0.10.2 XLA:CPU workaround)
+
 import jax
 import jax.numpy as jnp
 import mujoco
