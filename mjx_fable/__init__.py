@@ -2,8 +2,9 @@
 
 Library API (see README):
 
-    cfg = mjx_fable.config.load("configs/quick.yaml")
-    problem = mjx_fable.evolve.build_problem(cfg)          # robot, variants, jitted evaluator
+    from mjx_fable import config, evolve
+    cfg = config.load("configs/quick.yaml")
+    problem = evolve.build_problem(cfg)                    # robot, variants, jitted evaluator
     metrics, trace = problem.evaluate(problem.model, problem.variants, params, key)
 """
 

@@ -11,6 +11,7 @@ turns them into params and static ints.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from pathlib import Path
@@ -26,9 +27,14 @@ class ConfigError(ValueError):
     """A configuration problem; the message names the key."""
 
 
+# evosax strategies usable by name in `evolve.strategy`: the distribution-based ones that take
+# (population_size, solution), an initial mean and `std_init`.
+STRATEGIES = {"CMA_ES": "CMA_ES", "Sep_CMA_ES": "Sep_CMA_ES", "SNES": "SNES", "xNES": "xNES"}
+
+
 @dataclasses.dataclass(frozen=True)
 class PIDConfig:
-    """The fixed PID gains (Table 2, adapt-in-evo's values; adapt-after-evo's starting point)."""
+    """The PID gains: fixed when `evolve.evolve_pid` is false, else CMA-ES's starting point (Table 2)."""
 
     kp: float = 0.81
     ki: float = 0.005
@@ -82,8 +88,6 @@ class EvolveConfig:
     seed: int = 0
 
     def __post_init__(self):
-        from mjx_fable.evolve import STRATEGIES  # registry lives with the loop
-
         if self.strategy not in STRATEGIES:
             raise ConfigError(f"evolve.strategy: must be one of {sorted(STRATEGIES)}, got {self.strategy!r}")
         if self.generations < 1:
@@ -94,6 +98,8 @@ class EvolveConfig:
             raise ConfigError(f"evolve.sigma_init: must lie in (0, 2], got {self.sigma_init}")
         if self.n_runs < 1:
             raise ConfigError(f"evolve.n_runs: must be >= 1, got {self.n_runs}")
+        if not 0 <= self.seed < 2**32:
+            raise ConfigError(f"evolve.seed: must lie in [0, 2**32), got {self.seed}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +110,23 @@ class ExperimentConfig:
     pid: PIDConfig = PIDConfig()
     variants: VariantsConfig = VariantsConfig()
     evolve: EvolveConfig = EvolveConfig()
+
+    def __post_init__(self):
+        """Checks that span sections: times are whole control steps, the CPG's Euler step is stable."""
+        dt = self.robot.control_period
+        r = self.rollout
+        for key, value in (("duration", r.duration), ("window_start", r.window_start), ("window_end", r.window_end)):
+            if value is not None and abs(value / dt - round(value / dt)) > 1e-6:
+                raise ConfigError(f"rollout.{key}: must be a whole number of control periods ({dt} s), got {value}")
+        n = round(r.duration / dt)
+        if r.trace_every and n % r.trace_every:
+            raise ConfigError(f"rollout.trace_every: must divide the number of control steps ({n}), got {r.trace_every}")
+        # Explicit Euler of Eqs. 1-2 at dt (cpg.step): stable while gamma * mu * dt < 1 (mu <= 1.56 by
+        # Table 1) and 2 * w * dt < 1.
+        if not r.gamma * 1.56 * dt < 1.0:
+            raise ConfigError(f"rollout.gamma: gamma * 1.56 * control_period must be < 1 (Euler stability), got {r.gamma}")
+        if not 2.0 * r.coupling * dt < 1.0:
+            raise ConfigError(f"rollout.coupling: 2 * coupling * control_period must be < 1 (Euler stability), got {r.coupling}")
 
 
 def _type_name(tp) -> str:
@@ -132,8 +155,15 @@ def _coerce(key: str, value: Any, tp) -> Any:
             raise ConfigError(f"{key}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads "1e-3" (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: must be finite, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):

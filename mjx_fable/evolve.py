@@ -9,8 +9,8 @@ that produced a non-finite or exploded state gets `INVALID_FITNESS`, worse than 
 counted in the log; it is never dropped.
 
 Outputs (in the run folder): `config.yaml` (resolved config), `generations.jsonl` (one line per
-generation), `best_genome.json` (readable physical parameters), `checkpoint.npz` + `checkpoint.json`
-(strategy states, key and counters after every generation; `resume=True` continues from them).
+generation), `best_genome.json` (readable physical parameters), `checkpoint.npz` (strategy states,
+key and generation count, replaced atomically after every generation; `resume=True` continues from it).
 """
 
 from __future__ import annotations
@@ -31,14 +31,7 @@ from mujoco import mjx
 from mjx_fable import config as config_lib
 from mjx_fable import genome, pid, robot, rollout
 
-# Strategies usable by name in `evolve.strategy`: the evosax distribution-based ones that take
-# (population_size, solution) and an initial mean.
-STRATEGIES = {
-    "CMA_ES": "CMA_ES",
-    "Sep_CMA_ES": "Sep_CMA_ES",
-    "SNES": "SNES",
-    "xNES": "xNES",
-}
+STRATEGIES = config_lib.STRATEGIES  # evosax class names usable in `evolve.strategy`
 INVALID_FITNESS = 1e6  # m of "negative distance"; worse than any walk
 
 
@@ -54,8 +47,12 @@ class Problem(NamedTuple):
 
 
 def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
+    """Robot, variants and the jitted evaluator of an evolution (traces are never kept here)."""
     m = robot.load_model(cfg.robot)
-    spec = rollout.make_spec(cfg.robot, cfg.rollout, m)
+    try:
+        spec = rollout.make_spec(cfg.robot, dataclasses.replace(cfg.rollout, trace_every=0), m)
+    except ValueError as e:
+        raise config_lib.ConfigError(str(e)) from None
     mx = mjx.put_model(m)
     v = cfg.variants
     variants = robot.grid(v.hip_damping, v.noise_level, v.friction)
@@ -70,20 +67,28 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
     )
 
 
+def physical_to_params(cfg: config_lib.ExperimentConfig, gspec: genome.GenomeSpec, x: jax.Array) -> rollout.Params:
+    """One physical genome (n,) -> rollout params; the PID comes from `cfg.pid` unless evolved."""
+    fixed = pid.PIDParams(kp=jnp.asarray(cfg.pid.kp), ki=jnp.asarray(cfg.pid.ki), kd=jnp.asarray(cfg.pid.kd))
+    c, p = genome.decode(gspec, x, fixed_pid=fixed, coupling=cfg.rollout.coupling, gamma=cfg.rollout.gamma)
+    return rollout.Params(cpg=c, pid=p)
+
+
 def decode_population(problem: Problem, z: jax.Array) -> rollout.Params:
     """Search vectors (P, n) -> rollout params with leading axis P."""
-    fixed = pid.PIDParams(
-        kp=jnp.asarray(problem.cfg.pid.kp), ki=jnp.asarray(problem.cfg.pid.ki), kd=jnp.asarray(problem.cfg.pid.kd)
-    )
+    return jax.vmap(lambda zi: physical_to_params(problem.cfg, problem.gspec, genome.to_physical(problem.gspec, zi)))(z)
 
-    def one(zi):
-        x = genome.to_physical(problem.gspec, zi)
-        c, p = genome.decode(
-            problem.gspec, x, fixed_pid=fixed, coupling=problem.cfg.rollout.coupling, gamma=problem.cfg.rollout.gamma
-        )
-        return rollout.Params(cpg=c, pid=p)
 
-    return jax.vmap(one)(z)
+def initial_mean(cfg: config_lib.ExperimentConfig, gspec: genome.GenomeSpec) -> np.ndarray:
+    """The search-space start: Table 1's initial CPG values and, when the PID is evolved, `cfg.pid`."""
+    x = np.array(gspec.initial, np.float64)
+    for name in genome.PID_NAMES:
+        if name in gspec.names:
+            x[gspec.names.index(name)] = getattr(cfg.pid, name)
+    try:
+        return np.asarray(genome.to_search(gspec, x), np.float32)
+    except ValueError as e:
+        raise config_lib.ConfigError(f"pid: the starting gains must lie in Table 2's bounds when evolved: {e}") from None
 
 
 def _fitness(metrics: rollout.Metrics) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -120,7 +125,7 @@ def init_state(problem: Problem, strategy, key: jax.Array) -> EvoState:
     cfg = problem.cfg.evolve
     n = problem.gspec.size
     params = strategy.default_params.replace(std_init=cfg.sigma_init)
-    mean = jnp.asarray(genome.initial_search(problem.gspec), jnp.float32)
+    mean = jnp.asarray(initial_mean(problem.cfg, problem.gspec))
     k_init, key = jax.random.split(key)
     init_keys = jax.random.split(k_init, cfg.n_runs)
     states = jax.vmap(lambda k: strategy.init(k, mean, params))(init_keys)
@@ -147,14 +152,15 @@ def make_generation(problem: Problem, strategy):
     def generation(state: EvoState):
         key, k_ask, k_eval, k_tell = jax.random.split(state.key, 4)
         z, strat = jax.vmap(lambda k, st: strategy.ask(k, st, params))(jax.random.split(k_ask, s), state.strategy)
-        flat = z.reshape(s * p, -1)
-        metrics, _ = problem.evaluate(problem.model, problem.variants, decode_population(problem, flat), k_eval)
+        params_sp = jax.vmap(lambda zz: decode_population(problem, zz))(z)  # leading (S, P)
+        # One evaluation key per run: individuals of a run share noise draws (common random numbers),
+        # independent runs do not.
+        metrics, _ = jax.vmap(problem.evaluate, in_axes=(None, None, 0, 0))(
+            problem.model, problem.variants, params_sp, jax.random.split(k_eval, s)
+        )
         fitness, distance, invalid = _fitness(metrics)
         rmse = jnp.mean(metrics.rmse, axis=-1)
         fallen = jnp.any(metrics.fallen, axis=-1)
-        fitness, distance, invalid, rmse, fallen = (
-            a.reshape(s, p) for a in (fitness, distance, invalid, rmse, fallen)
-        )
         strat, _ = jax.vmap(lambda k, zz, f, st: strategy.tell(k, zz, f, st, params))(
             jax.random.split(k_tell, s), z, fitness, strat
         )
@@ -204,22 +210,33 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     os.replace(tmp, path)
 
 
+_GENERATION = "generations_done"
+
+
 def save_checkpoint(out: Path, state: EvoState, generation: int) -> None:
+    """One atomic file: the state's arrays by tree path and the number of generations done."""
     arrays = _flatten(state._replace(key=jax.random.key_data(state.key)))
-    _atomic_write(out / "checkpoint.npz", lambda p: np.savez(open(p, "wb"), **arrays))
-    _atomic_write(out / "checkpoint.json", lambda p: p.write_text(json.dumps({"generation": generation})))
+    arrays[_GENERATION] = np.asarray(generation)
+
+    def write(path):
+        with open(path, "wb") as f:
+            np.savez(f, **arrays)
+
+    _atomic_write(out / "checkpoint.npz", write)
 
 
 def load_checkpoint(out: Path, template: EvoState) -> tuple[EvoState, int]:
-    npz, meta = out / "checkpoint.npz", out / "checkpoint.json"
-    if not npz.is_file() or not meta.is_file():
-        raise FileNotFoundError(f"--resume: no checkpoint in {out} (expected checkpoint.npz and checkpoint.json)")
+    npz = out / "checkpoint.npz"
+    if not npz.is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint in {out} (expected checkpoint.npz)")
     with np.load(npz) as f:
         arrays = dict(f)
+    if _GENERATION not in arrays:
+        raise config_lib.ConfigError(f"checkpoint {npz}: no {_GENERATION} entry; not written by mjx-fable evolve")
     tmpl = template._replace(key=jax.random.key_data(template.key))
     state = _unflatten(tmpl, arrays, npz)
     state = state._replace(key=jax.random.wrap_key_data(state.key))
-    return state, int(json.loads(meta.read_text())["generation"])
+    return state, int(arrays[_GENERATION])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -234,6 +251,12 @@ class Result:
     wall_s: float
 
 
+def _num(x) -> float | None:
+    """A JSON number, or null for NaN/inf (strict JSON has no NaN)."""
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
 def _best_genome_doc(problem: Problem, state: EvoState, generation: int) -> dict:
     runs = []
     for r in range(problem.cfg.evolve.n_runs):
@@ -241,8 +264,8 @@ def _best_genome_doc(problem: Problem, state: EvoState, generation: int) -> dict
         runs.append(
             {
                 "run": r,
-                "distance_m": float(state.best_distance[r]),
-                "rmse_rad": float(state.best_rmse[r]),
+                "distance_m": _num(state.best_distance[r]),
+                "rmse_rad": _num(state.best_rmse[r]),
                 "params": genome.as_dict(problem.gspec, x),
             }
         )
@@ -250,7 +273,7 @@ def _best_genome_doc(problem: Problem, state: EvoState, generation: int) -> dict
         "experiment": problem.cfg.name,
         "generation": generation,
         "evolve_pid": problem.cfg.evolve.evolve_pid,
-        "fixed_pid": config_lib.to_dict(problem.cfg.pid),
+        "pid": config_lib.to_dict(problem.cfg.pid) if not problem.cfg.evolve.evolve_pid else "evolved",
         "runs": runs,
     }
 
@@ -273,19 +296,20 @@ def run(
                 f"--resume: the config differs from the one saved in {config_path}; "
                 "resume with the same config (or without --config/overrides, which loads the saved one)"
             )
-    else:
-        if (out / "checkpoint.npz").exists():
-            raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-        out.mkdir(parents=True, exist_ok=True)
-        config_path.write_text(config_lib.dump(cfg))
+    elif (out / "checkpoint.npz").exists():
+        raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
 
     t0 = time.perf_counter()
-    problem = build_problem(cfg)
+    problem = build_problem(cfg)  # every config problem surfaces here, before anything is written
     strategy = make_strategy(cfg.evolve, problem.gspec.size)
     state = init_state(problem, strategy, jax.random.key(cfg.evolve.seed))
     start = 0
     log_path = out / "generations.jsonl"
-    if resume:
+    if not resume:
+        out.mkdir(parents=True, exist_ok=True)
+        config_path.write_text(config_lib.dump(cfg))
+        log_path.write_text("")  # a fresh run owns its log (drops lines of a run that died before a checkpoint)
+    else:
         state, start = load_checkpoint(out, state)
         # Drop log lines written after the checkpoint (a crash between log and checkpoint).
         if log_path.exists():
@@ -304,7 +328,7 @@ def run(
             "best_distance": float(np.max(log.distance)),
             "mean_distance": float(np.mean(log.distance)),
             "best_so_far": float(np.max(np.asarray(state.best_distance))),
-            "best_rmse": float(np.asarray(log.rmse).reshape(-1)[np.argmax(log.distance)]),
+            "best_rmse": _num(np.asarray(log.rmse).reshape(-1)[np.argmax(log.distance)]),
             "std": float(np.mean(log.std)),
             "invalid": int(np.sum(log.invalid)),
             "fallen": int(np.sum(log.fallen)),

@@ -15,7 +15,7 @@ import numpy as np
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
-from mjx_fable import genome, pid, robot, rollout
+from mjx_fable import evolve, genome, robot, rollout
 
 
 def load_genome(path: str | Path, gspec: genome.GenomeSpec, run: int | None = None) -> tuple[np.ndarray, dict]:
@@ -26,8 +26,10 @@ def load_genome(path: str | Path, gspec: genome.GenomeSpec, run: int | None = No
         runs = doc["runs"]
     except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
         raise config_lib.ConfigError(f"genome file {path}: not a best_genome.json ({e})") from None
+    if not isinstance(runs, list) or not runs:
+        raise config_lib.ConfigError(f"genome file {path}: holds no runs")
     if run is None:
-        run = int(np.argmax([r.get("distance_m", 0.0) for r in runs]))
+        run = int(np.argmax([r.get("distance_m") or 0.0 for r in runs]))
     if not 0 <= run < len(runs):
         raise config_lib.ConfigError(f"genome file {path}: run {run} not in [0, {len(runs)})")
     try:
@@ -53,10 +55,7 @@ def evaluate_genome(
     vcfg = config_lib.VariantsConfig(hip_damping=tuple(damping), noise_level=tuple(noise), friction=tuple(friction))
     gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
     x, record = load_genome(genome_path, gspec, run)
-    fixed = pid.PIDParams(kp=jnp.asarray(cfg.pid.kp), ki=jnp.asarray(cfg.pid.ki), kd=jnp.asarray(cfg.pid.kd))
-    c, p = genome.decode(gspec, jnp.asarray(x, jnp.float32), fixed_pid=fixed,
-                         coupling=cfg.rollout.coupling, gamma=cfg.rollout.gamma)
-    params = jax.tree.map(lambda a: a[None], rollout.Params(cpg=c, pid=p))
+    params = jax.tree.map(lambda a: a[None], evolve.physical_to_params(cfg, gspec, jnp.asarray(x, jnp.float32)))
 
     m = robot.load_model(cfg.robot)
     spec = rollout.make_spec(cfg.robot, cfg.rollout, m)

@@ -237,13 +237,20 @@ def grid(hip_damping, noise_level, frictions) -> Variant:
 
 def apply_variant(mx: mjx.Model, index: RobotIndex, variant: Variant, friction: jax.Array | None = None) -> mjx.Model:
     """Write one variant's hip damping and (current) ground friction into a model (pure)."""
-    mu = variant.friction_values[0] if friction is None else friction
-    # MJX divides by the friction coefficient (a friction of exactly 0 gives NaN); 1e-4 behaves like
-    # frictionless ice and matches native MuJoCo at 0 (docs/physics.md).
-    mu = jnp.maximum(mu, MIN_FRICTION)
+    mu = floor_friction(variant.friction_values[0] if friction is None else friction)
     damping = mx.dof_damping.at[index.hip_dof].set(variant.hip_damping)
-    geom_friction = mx.geom_friction.at[index.friction_geoms, 0].set(mu)
-    return mx.tree_replace({"dof_damping": damping, "geom_friction": geom_friction})
+    return set_friction(mx, index, mu).tree_replace({"dof_damping": damping})
+
+
+def floor_friction(mu: jax.Array) -> jax.Array:
+    """MJX divides by the friction coefficient (exactly 0 gives NaN); MIN_FRICTION = 1e-4 behaves like
+    frictionless ice and matches native MuJoCo at 0 (docs/physics.md)."""
+    return jnp.maximum(mu, MIN_FRICTION)
+
+
+def set_friction(mx: mjx.Model, index: RobotIndex, mu: jax.Array) -> mjx.Model:
+    """Write a ground friction coefficient into the floor and every colliding robot geom (pure)."""
+    return mx.tree_replace({"geom_friction": mx.geom_friction.at[index.friction_geoms, 0].set(mu)})
 
 
 def batch_model(mx: mjx.Model, index: RobotIndex, variants: Variant) -> tuple[mjx.Model, mjx.Model]:

@@ -26,7 +26,8 @@ from mujoco import mjx
 
 from mjx_fable import cpg, pid, robot
 
-# A hip speed above this (rad/s) or a non-finite state marks a rollout as exploded.
+# Any velocity component (m/s or rad/s, free joint included) above this, or a non-finite state,
+# marks a rollout as exploded.
 EXPLODED_QVEL = 1e3
 
 
@@ -99,7 +100,8 @@ class Trace(NamedTuple):
     u_fb: jax.Array  # (N, 4) N m
     com_z: jax.Array  # (N,) m, torso height
     com_vz: jax.Array  # (N,) m/s, torso vertical speed
-    friction: jax.Array  # (N,) ground friction in force
+    friction: jax.Array  # (N,) ground friction in force (as written into MJX, i.e. floored)
+    xy: jax.Array  # (N, 2) m, torso position in the plane
 
 
 class _Acc(NamedTuple):
@@ -188,8 +190,9 @@ def rollout(
       params: CPG and PID parameters of the individual.
       key: PRNG key for the encoder noise of this rollout.
     Returns:
-      (metrics, trace); the trace has one record per `trace_every` control steps, or a single record
-      of the final state when no trace was asked for.
+      (metrics, trace); the trace has one record per `trace_every` control steps (the state after the
+      last step of each block), or is None when no trace was asked for (trace_every = 0), in which case
+      nothing per step is stored at all.
     """
     idx = spec.index
     dt = spec.robot_cfg.control_period
@@ -229,11 +232,15 @@ def rollout(
         pid_state, u_fb = pid.step(params.pid, c.pid, theta_ref - q_meas, dt)
         torque = jnp.clip(u_fb, -robot.MOTOR_LIMIT, robot.MOTOR_LIMIT)
 
-        m = robot.apply_variant(model, idx, variant, robot.friction_at(variant, t)) if scheduled else model
+        # The segment in force during this step: looked up at the step's midpoint, so a switch time
+        # that is a multiple of dt applies from that step on despite float rounding of k * dt.
+        friction = robot.floor_friction(robot.friction_at(variant, t + 0.5 * dt))
+        m = robot.set_friction(model, idx, friction) if scheduled else model
         d, _ = jax.lax.scan(lambda d, x: physics(m, d, x), c.data.replace(ctrl=torque), None, length=n_sub)
 
         k1 = c.k + 1
         xy = d.qpos[:2]
+        q_after = d.qpos[idx.hip_qpos]
         bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))) | (
             jnp.max(jnp.abs(d.qvel)) > EXPLODED_QVEL
         )
@@ -241,20 +248,24 @@ def rollout(
         acc = _Acc(
             xy_start=jnp.where(k1 == k_start, xy, a.xy_start),
             xy_end=jnp.where(k1 == k_end, xy, a.xy_end),
-            sq_err=a.sq_err + (theta_ref - q) ** 2,
+            sq_err=a.sq_err + (theta_ref - q_after) ** 2,  # reference and angle at the same time t + dt
             abs_torque=a.abs_torque + jnp.mean(jnp.abs(torque)),
             min_up=jnp.minimum(a.min_up, _up_z(d.qpos)),
             invalid=a.invalid | bad,
         )
-        friction = robot.friction_at(variant, t)
-        record = (t + dt, theta_ref, d.qpos[idx.hip_qpos], torque, u_fb, d.qpos[2], d.qvel[2], friction)
+        record = Trace(t + dt, theta_ref, q_after, torque, u_fb, d.qpos[2], d.qvel[2], friction, xy)
         return _Carry(d, cpg_state, pid_state, acc, k1), record
 
-    def block(c, _):
-        c, records = jax.lax.scan(control_step, c, None, length=spec.block)
-        return c, jax.tree.map(lambda r: r[-1], records)
+    if spec.cfg.trace_every:
+        def block(c, _):
+            # Only the block's last record leaves the inner scan (XLA drops the others' work).
+            c, _ = jax.lax.scan(lambda cc, x: (control_step(cc, x)[0], None), c, None, length=spec.block - 1)
+            return control_step(c, None)
 
-    final, records = jax.lax.scan(block, carry0, None, length=spec.n_steps // spec.block)
+        final, trace = jax.lax.scan(block, carry0, None, length=spec.n_steps // spec.block)
+    else:
+        final, _ = jax.lax.scan(lambda c, x: (control_step(c, x)[0], None), carry0, None, length=spec.n_steps)
+        trace = None
 
     a = final.acc
     n = spec.n_steps
@@ -271,13 +282,13 @@ def rollout(
         fallen=a.min_up < 0.0,
         invalid=invalid,
     )
-    return metrics, Trace(*records)
+    return metrics, trace
 
 
 def make_evaluate(spec: RolloutSpec, in_axes: mjx.Model):
     """The jitted evaluation of a whole batch: individuals x variants in one call.
 
-    Returns `evaluate(model, variants, params, key) -> (Metrics, Trace)` with a leading (P, V) shape,
+    Returns `evaluate(model, variants, params, key) -> (Metrics, Trace | None)` with a leading (P, V) shape,
     where `model` is batched over V as described by `in_axes` (see robot.batch_model), `variants` has
     leading axis V and `params` leading axis P. Every individual meets the same noise draws on a
     given variant (common random numbers), so a ranking compares gaits rather than luck.

@@ -31,13 +31,17 @@ def runs(tmp_path_factory):
     with pytest.raises(Interrupt):
         evolve.run(cfg, cut, progress=stop_after_first)
     interrupted_lines = (cut / "generations.jsonl").read_text().splitlines()
+    # A crash between writing the log line and the checkpoint leaves a line the checkpoint does not
+    # cover; resume must drop it, not keep a duplicate.
+    with open(cut / "generations.jsonl", "a") as f:
+        f.write(json.dumps({"generation": 1, "best_distance": -1.0}) + "\n")
     assert cli.main(["evolve", "--out", str(cut), "--resume"]) == 0
     return full, cut, interrupted_lines
 
 
 def test_run_writes_all_outputs(runs):
     full, _, _ = runs
-    for name in ("config.yaml", "generations.jsonl", "best_genome.json", "checkpoint.npz", "checkpoint.json"):
+    for name in ("config.yaml", "generations.jsonl", "best_genome.json", "checkpoint.npz"):
         assert (full / name).is_file(), name
     rows = [json.loads(x) for x in (full / "generations.jsonl").read_text().splitlines()]
     assert [r["generation"] for r in rows] == [0, 1]
@@ -55,13 +59,13 @@ def test_resume_continues_without_loss(runs):
     a = [json.loads(x) for x in (full / "generations.jsonl").read_text().splitlines()]
     b = [json.loads(x) for x in (cut / "generations.jsonl").read_text().splitlines()]
     assert [r["generation"] for r in b] == [0, 1]
-    for ra, rb in zip(a, b):
+    for ra, rb in zip(a, b):  # the same computation on the same machine: bit-identical
         for key in ("best_distance", "mean_distance", "std", "best_so_far"):
-            assert ra[key] == pytest.approx(rb[key], rel=1e-6), key
+            assert ra[key] == rb[key], key
     with np.load(full / "checkpoint.npz") as fa, np.load(cut / "checkpoint.npz") as fb:
         assert set(fa) == set(fb)
         for k in fa:
-            np.testing.assert_allclose(fa[k], fb[k], rtol=1e-6, err_msg=k)
+            np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
 
 
 def test_fresh_run_refuses_existing_folder_and_resume_refuses_other_config(runs, capsys):
@@ -114,6 +118,12 @@ def test_invalid_rollouts_rank_worst():
         (["evolve.strategy=PSO"], "evolve.strategy"),
         (["evolve.evolve_pid=1"], "evolve.evolve_pid: expected true/false"),
         (["evolve.generations"], "expected section.key=value"),
+        (["rollout.trace_every=7"], "rollout.trace_every: must divide"),
+        (["rollout.duration=0.001"], "rollout.duration: must be a whole number of control periods"),
+        (["pid.kp=.nan"], "pid.kp: must be finite"),
+        (["rollout.gamma=1000"], "rollout.gamma"),
+        (["evolve.seed=100000000000000000000000"], "evolve.seed"),
+        (["pid.kp=2.0"], "pid: the starting gains must lie in Table 2's bounds"),
     ],
 )
 def test_bad_config_fails_with_message_naming_the_key(overrides, message, capsys):

@@ -14,16 +14,18 @@ DURATION = 0.4  # s: 40 control steps, enough for the legs to move and the noise
 # another layout, so they differ by rounding only, which the contact solver amplifies (in float32 it
 # reaches 2e-4 rad within 40 steps); in float64 that leaves them equal to ~1e-9.
 ATOL_X64 = 1e-8
+TRACE_EVERY = 2
+SWITCH = 0.27  # s; k * dt rounds below 0.27 in float32 at k = 27, the step it must apply from
 
 
 def _setup(x64: bool):
     rc = robot.RobotConfig()
     m = robot.load_model(rc)
-    spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=10), m)
+    spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=TRACE_EVERY), m)
     mx = mjx.put_model(m)
     gspec = genome.genome_spec(evolve_pid=True)
     z0 = jnp.asarray(genome.initial_search(gspec), jnp.float64 if x64 else jnp.float32)
-    z = jnp.stack([z0, jnp.clip(z0 + 0.15, 0, 1)])
+    z = jnp.stack([z0, jnp.clip(z0 + 0.15, 0, 1), z0])  # individual 2 repeats individual 0
 
     def decode(zi):
         c, p = genome.decode(gspec, genome.to_physical(gspec, zi), fixed_pid=genome.FIXED_PID,
@@ -32,8 +34,8 @@ def _setup(x64: bool):
 
     params = jax.vmap(decode)(z)
     variants = robot.stack_variants([
-        robot.make_variant(0.15, 0.0, 1.0),
-        robot.make_variant(0.25, 0.10, 0.3),
+        robot.make_variant(0.15, 0.0, ((0.0, 1.0), (SWITCH, 1.0))),
+        robot.make_variant(0.25, 0.10, ((0.0, 0.3), (SWITCH, 0.0))),
     ])
     model_b, in_axes = robot.batch_model(mx, spec.index, variants)
     evaluate = rollout.make_evaluate(spec, in_axes)
@@ -58,7 +60,7 @@ def test_vmap_equals_loop_of_single_rollouts():
 def _compare_with_single_rollouts(s):
     single = jax.jit(lambda m, v, p, k: rollout.rollout(s["spec"], m, v, p, k))
     keys = jax.random.split(s["key"], 2)  # the evaluator's per-variant keys
-    for i in range(2):
+    for i in range(3):
         for j in range(2):
             v = jax.tree.map(lambda a: a[j], s["variants"])
             p = jax.tree.map(lambda a: a[i], s["params"])
@@ -80,21 +82,36 @@ def test_second_call_does_not_recompile(setup):
 
 def test_metrics_and_trace_shapes_and_sanity(setup):
     met, tr = setup["metrics"], setup["trace"]
-    assert met.distance.shape == (2, 2) and met.rmse_legs.shape == (2, 2, 4)
-    n_records = int(round(DURATION / 0.01)) // 10
-    assert tr.q.shape == (2, 2, n_records, 4) and tr.com_z.shape == (2, 2, n_records)
-    np.testing.assert_allclose(tr.t[0, 0], 0.1 * np.arange(1, n_records + 1), atol=1e-5)
+    assert met.distance.shape == (3, 2) and met.rmse_legs.shape == (3, 2, 4)
+    n_records = int(round(DURATION / 0.01)) // TRACE_EVERY
+    assert tr.q.shape == (3, 2, n_records, 4) and tr.com_z.shape == (3, 2, n_records)
+    np.testing.assert_allclose(tr.t[0, 0], 0.01 * TRACE_EVERY * np.arange(1, n_records + 1), atol=1e-5)
     assert not bool(jnp.any(met.invalid))
     assert bool(jnp.all(met.rmse > 0)) and bool(jnp.all(met.distance >= 0))
-    # Variant 1 runs on friction 0.3 and it is what the trace says was in force.
-    np.testing.assert_allclose(tr.friction[:, 1], 0.3)
+    # The whole-run distance is the torso's xy displacement from the keyframe to the last state.
+    xy0 = np.asarray(setup["spec"].data0.qpos[:2])
+    np.testing.assert_allclose(met.distance, np.linalg.norm(np.asarray(tr.xy[:, :, -1]) - xy0, axis=-1), atol=1e-6)
     # The reference is clipped to the joint range before the PID sees it.
     assert float(jnp.max(jnp.abs(tr.theta_ref))) <= np.pi / 2 + 1e-6
+
+
+def test_friction_schedule_switches_at_its_step(setup):
+    fr = np.asarray(setup["trace"].friction[0])  # (V, records); a record is the last step of its block
+    k_switch = int(round(SWITCH / 0.01))
+    record_steps = TRACE_EVERY * np.arange(1, fr.shape[-1] + 1) - 1  # 0-based step of each record
+    before, after = record_steps < k_switch, record_steps >= k_switch
+    assert record_steps[after][0] == k_switch  # the switch step itself is recorded
+    np.testing.assert_allclose(fr[1, before], 0.3)
+    np.testing.assert_allclose(fr[1, after], robot.MIN_FRICTION, rtol=1e-6)  # 0, floored for MJX
+    np.testing.assert_allclose(fr[0], 1.0)
 
 
 def test_variants_change_outcome_and_noise_is_common(setup):
     s = setup
     met = s["metrics"]
+    # Common random numbers: a repeated individual meets the same noise draws on the noisy variant.
+    np.testing.assert_array_equal(met.rmse[2], met.rmse[0])
+    np.testing.assert_array_equal(met.distance[2], met.distance[0])
     # Individuals differ, variants differ.
     assert abs(float(met.rmse[0, 0] - met.rmse[1, 0])) > 1e-4
     assert abs(float(met.rmse[0, 0] - met.rmse[0, 1])) > 1e-4
@@ -104,12 +121,22 @@ def test_variants_change_outcome_and_noise_is_common(setup):
     assert float(jnp.max(jnp.abs(met2.rmse[:, 1] - met.rmse[:, 1]))) > 1e-5
 
 
-def test_window_distance_uses_the_window():
+def test_window_distance_uses_the_window(setup):
+    s = setup
     rc = robot.RobotConfig()
-    m = robot.load_model(rc)
-    cfg = rollout.RolloutConfig(duration=0.3, window_start=0.1, window_end=0.2)
-    spec = rollout.make_spec(rc, cfg, m)
-    assert spec.window == (10, 20) and spec.n_steps == 30
+    cfg = rollout.RolloutConfig(duration=DURATION, window_start=0.1, window_end=0.3)
+    spec = rollout.make_spec(rc, cfg, robot.load_model(rc))
+    assert spec.window == (10, 30) and spec.n_steps == 40
+    v = jax.tree.map(lambda a: a[1], s["variants"])
+    p = jax.tree.map(lambda a: a[0], s["params"])
+    m = robot.apply_variant(s["mx"], spec.index, v)
+    met, trace = jax.jit(lambda k: rollout.rollout(spec, m, v, p, k))(jax.random.split(s["key"], 2)[1])
+    assert trace is None  # no trace asked for: nothing per step is kept
+    # The window's displacement is the torso's xy after step 30 minus after step 10 (same noise draws
+    # as the traced evaluation of this individual and variant, so its trace is the reference).
+    xy = np.asarray(s["trace"].xy[0, 1])  # records after steps 2, 4, ..., 40
+    expected = np.linalg.norm(xy[30 // TRACE_EVERY - 1] - xy[10 // TRACE_EVERY - 1])
+    np.testing.assert_allclose(met.distance, expected, atol=1e-5)
     with pytest.raises(ValueError, match="window_start"):
         rollout.RolloutConfig(duration=1.0, window_start=2.0)
     with pytest.raises(ValueError, match="trace_every"):
