@@ -19,6 +19,7 @@ from typing import Any
 
 import yaml
 
+from mjx_fable.genome import TABLE2_INITIAL
 from mjx_fable.robot import RobotConfig
 from mjx_fable.rollout import RolloutConfig
 
@@ -36,9 +37,9 @@ STRATEGIES = {"CMA_ES": "CMA_ES", "Sep_CMA_ES": "Sep_CMA_ES", "SNES": "SNES", "x
 class PIDConfig:
     """The PID gains: fixed when `evolve.evolve_pid` is false, else CMA-ES's starting point (Table 2)."""
 
-    kp: float = 0.81
-    ki: float = 0.005
-    kd: float = 0.040
+    kp: float = TABLE2_INITIAL["kp"]
+    ki: float = TABLE2_INITIAL["ki"]
+    kd: float = TABLE2_INITIAL["kd"]
 
     def __post_init__(self):
         for name in ("kp", "ki", "kd"):

@@ -182,9 +182,9 @@ def test_dict_round_trip_and_errors_name_the_key(spec):
     assert list(d) == list(spec.names) and all(type(v) is float for v in d.values())
     assert d["offset_lf_deg"] == -20.8
     np.testing.assert_array_equal(genome.from_dict(spec, d), spec.initial)
-    with pytest.raises(ValueError, match="omega"):
+    with pytest.raises(ValueError, match=r"missing key\(s\) \['omega'\]"):
         genome.from_dict(spec, {k: v for k, v in d.items() if k != "omega"})
-    with pytest.raises(ValueError, match="offset_lf"):  # a typo of a name: unknown and missing
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['offset_lf'\]"):  # a typo of a name
         genome.from_dict(spec, {**d, "offset_lf": 1.0})
     with pytest.raises(ValueError, match="phase_23"):
         genome.from_dict(spec, {**d, "phase_23": 6.5})
