@@ -142,3 +142,16 @@ def test_bad_files_fail_clearly(tmp_path, capsys):
     assert "nothing to resume" in capsys.readouterr().err
     assert cli.main(["evaluate", str(tmp_path / "nope.json")]) == 2
     assert "genome file not found" in capsys.readouterr().err
+
+
+def test_several_runs_step_in_lockstep(tmp_path):
+    """S = 2 strategy states in one jitted generation: both are logged, saved and evolve separately."""
+    out = tmp_path / "s2"
+    assert cli.main(["evolve", "--out", str(out), *TINY, "evolve.n_runs=2", "variants.noise_level=[0.05]"]) == 0
+    rows = [json.loads(x) for x in (out / "generations.jsonl").read_text().splitlines()]
+    assert all(len(r["best_distance_per_run"]) == 2 for r in rows)
+    runs = json.loads((out / "best_genome.json").read_text())["runs"]
+    assert [r["run"] for r in runs] == [0, 1] and runs[0]["params"] != runs[1]["params"]
+    with np.load(out / "checkpoint.npz") as f:
+        means = f[".strategy.mean"]
+    assert means.shape[0] == 2 and not np.allclose(means[0], means[1])
