@@ -52,6 +52,18 @@ def _median(xs: list[float]) -> float:
     return float(statistics.median(xs))
 
 
+def _wall_stats(first: float, walls: list[float], batch: int, physics_steps: int) -> dict:
+    """The timing fields every part reports: first call, median wall, physics throughput."""
+    wall = _median(walls)
+    return {
+        "first_call_s": first,
+        "wall_s": wall,
+        "wall_samples_s": walls,
+        "physics_steps_per_s": batch * physics_steps / wall,
+        "us_per_physics_step": 1e6 * wall / physics_steps,
+    }
+
+
 def _timed(fn, repeats: int) -> list[float]:
     """Wall seconds of `repeats` calls of fn(), each blocked until its result is ready."""
     import jax
@@ -226,15 +238,10 @@ def bench_mjx_step(s: Setup, batch: int, repeats: int, seed: int) -> dict:
     qpos = jax.block_until_ready(compiled(phase))
     first = time.perf_counter() - t0
     walls = _timed(lambda: compiled(phase), repeats)
-    wall = _median(walls)
     return {
         "trace_lower_s": t_lower,
         "compile_s": t_compile,
-        "first_call_s": first,
-        "wall_s": wall,
-        "wall_samples_s": walls,
-        "physics_steps_per_s": batch * n / wall,
-        "us_per_physics_step": 1e6 * wall / n,
+        **_wall_stats(first, walls, batch, n),
         "finite": bool(np.all(np.isfinite(np.asarray(qpos)))),
     }
 
@@ -284,15 +291,10 @@ def bench_native(s: Setup, batch: int, repeats: int, threads: int, seed: int) ->
             walls.append(time.perf_counter() - t0)
     finally:
         pool.close()
-    wall = _median(walls)
     return {
         "threads": threads,
         "chunk_steps": chunk,
-        "first_call_s": first,
-        "wall_s": wall,
-        "wall_samples_s": walls,
-        "physics_steps_per_s": batch * n / wall,
-        "us_per_physics_step": 1e6 * wall / n,
+        **_wall_stats(first, walls, batch, n),
         "finite": bool(np.all(np.isfinite(x))),
     }
 

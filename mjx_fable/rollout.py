@@ -219,9 +219,6 @@ def rollout(
         k=jnp.zeros((), jnp.int32),
     )
 
-    def physics(m, d, _):
-        return mjx.step(m, d), None
-
     def control_step(c: _Carry, _):
         t = c.k.astype(dtype) * dt
         cpg_state, theta = cpg.step(params.cpg, c.cpg, dt)
@@ -236,7 +233,7 @@ def rollout(
         # that is a multiple of dt applies from that step on despite float rounding of k * dt.
         friction = robot.floor_friction(robot.friction_at(variant, t + 0.5 * dt))
         m = robot.set_friction(model, idx, friction) if scheduled else model
-        d, _ = jax.lax.scan(lambda d, x: physics(m, d, x), c.data.replace(ctrl=torque), None, length=n_sub)
+        d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), c.data.replace(ctrl=torque), None, length=n_sub)
 
         k1 = c.k + 1
         xy = d.qpos[:2]
