@@ -12,6 +12,7 @@ robot:
   fixed_joint_deg: 90.0
   armature: 0.001
   hip_frictionloss: 0.1
+  hip_convention: nrp
 rollout:
   duration: 120.0
   window_start: 0.0

@@ -33,6 +33,8 @@ FOOT_HALF = 0.005  # half side of the 1 cm foot box, m
 MOTOR_LIMIT = 1.56  # N m, effort limit of a Fable module
 MIN_FRICTION = 1e-4  # floor on the friction written into MJX (0 itself gives NaN there)
 
+HIP_CONVENTIONS = ("nrp", "uniform")
+
 _SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
 _CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
 
@@ -49,8 +51,10 @@ class RobotConfig:
     timestep: physics step, s. control_period: controller period, s (an integer multiple of timestep).
     iterations / ls_iterations: constraint-solver and line-search iterations. fixed_joint_deg: the
     baked angle of joint 1 (90 = legs down). armature: reflected rotor inertia of a hip, kg m^2.
-    hip_frictionloss: Coulomb friction of a hip, N m. Hip damping and ground friction are per-robot
-    quantities: they live in `Variant` (the MJCF's 0.15 N m s/rad and friction 1 are the nominal robot).
+    hip_frictionloss: Coulomb friction of a hip, N m. hip_convention: what a positive hip angle means —
+    "nrp" (the NRP model the paper used: left feet swing forward, right feet backward) or "uniform"
+    (every foot forward); see `hip_axis`. Hip damping and ground friction are per-robot quantities:
+    they live in `Variant` (the MJCF's 0.15 N m s/rad and friction 1 are the nominal robot).
     """
 
     timestep: float = 0.002
@@ -62,6 +66,7 @@ class RobotConfig:
     fixed_joint_deg: float = 90.0
     armature: float = 0.001
     hip_frictionloss: float = 0.1
+    hip_convention: str = "nrp"
 
     def __post_init__(self):
         _check(0.0 < self.timestep <= 0.01, "timestep", f"must lie in (0, 0.01] s, got {self.timestep}")
@@ -78,6 +83,11 @@ class RobotConfig:
         _check(0.0 < self.fixed_joint_deg <= 90.0, "fixed_joint_deg", f"must lie in (0, 90], got {self.fixed_joint_deg}")
         _check(self.armature >= 0.0, "armature", f"must be >= 0, got {self.armature}")
         _check(self.hip_frictionloss >= 0.0, "hip_frictionloss", f"must be >= 0, got {self.hip_frictionloss}")
+        _check(
+            self.hip_convention in HIP_CONVENTIONS,
+            "hip_convention",
+            f"must be one of {list(HIP_CONVENTIONS)}, got {self.hip_convention!r}",
+        )
 
     @property
     def substeps(self) -> int:
@@ -97,6 +107,22 @@ def _module_quat(leg: str, fixed_joint_deg: float) -> np.ndarray:
     return np.array([math.cos(half), math.sin(half), 0.0, 0.0])
 
 
+def hip_axis(leg: str, convention: str) -> np.ndarray:
+    """Joint-2 axis of a leg in its module frame: the one place the hip sign convention lives.
+
+    With joint 1 at +90 deg the NRP model's (`4_legs_model.sdf`) joint-2 axes end up mirrored between the
+    sides: a positive angle swings a left foot forward (+x) and a right foot backward, and the CPG's angle
+    went to the joint as it was (DESIGN.md, "Hip sign"). Axis (0, -1, 0) swings a foot forward for a
+    positive angle; "nrp" gives the right legs (0, +1, 0), "uniform" gives every leg (0, -1, 0). Because
+    the sign is in the model, q, the reference, its clipping, the PID, the torque, the RMSE and the traces
+    are all in the paper's joint coordinates.
+    """
+    forward = np.array([0.0, -1.0, 0.0])
+    if convention == "nrp" and leg[0] == "r":
+        return -forward
+    return forward
+
+
 def load_model(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -> mujoco.MjModel:
     """Compile the Fable MJCF with the physics options of `cfg` (native MuJoCo, float64)."""
     path = Path(path)
@@ -110,8 +136,9 @@ def load_model(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) 
     spec.option.cone = _CONES[cfg.cone]
     for leg, module in zip(LEGS, MODULES):
         spec.body(module).quat = _module_quat(leg, cfg.fixed_joint_deg)
-    for name in HIP_JOINTS:
+    for leg, name in zip(LEGS, HIP_JOINTS):
         joint = spec.joint(name)
+        joint.axis = hip_axis(leg, cfg.hip_convention)
         joint.armature = cfg.armature
         joint.frictionloss = cfg.hip_frictionloss
     # Standing height: the feet just touch the floor for the chosen joint-1 angle.

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+import yaml
 
 from mjx_fable import config
 
@@ -11,6 +12,9 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 def test_paper_config_is_the_embedded_default():
     assert config.load(CONFIGS / "adapt_after_evo.yaml") == config.ExperimentConfig()
+    # Every key written out, so the file documents the whole default (a key missing from the file would
+    # still load to the default and hide a stale file).
+    assert yaml.safe_load((CONFIGS / "adapt_after_evo.yaml").read_text()) == config.to_dict(config.ExperimentConfig())
 
 
 def test_paper_protocol_numbers():

@@ -37,16 +37,53 @@ def test_hips_are_torque_motors_with_paper_limits(model):
     np.testing.assert_allclose(idx.joint_high, np.pi / 2)  # radians, not degrees
 
 
-def test_positive_hip_angle_swings_every_foot_forward(model):
+def _foot_dx(m, hip_angles):
+    """x displacement of each foot (world frame) when the hips are set to `hip_angles` from standing."""
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    idx = robot.robot_index(m)
+    feet = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f) for f in robot.FEET]
+    mujoco.mj_kinematics(m, d)
+    x0 = d.geom_xpos[feet, 0].copy()
+    d.qpos[idx.hip_qpos] = hip_angles
+    mujoco.mj_kinematics(m, d)
+    return d.geom_xpos[feet, 0] - x0
+
+
+def test_nrp_convention_positive_hip_swings_left_feet_forward_right_feet_back(model):
+    # DESIGN.md "Hip sign": the NRP model's mirrored joint-2 axes (legs lf, rf, lh, rh).
+    assert robot.RobotConfig().hip_convention == "nrp"
+    dx = _foot_dx(model, 0.3)
+    assert np.all(dx[[0, 2]] > 0.01) and np.all(dx[[1, 3]] < -0.01), dx
+
+
+def test_nrp_convention_positive_torque_accelerates_as_the_angle_says(model):
+    # Actuator and encoder share the joint's sign: +torque on every hip makes its q grow, so the left feet
+    # go forward and the right feet back (no sign is hidden between command and measurement).
     d = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, d, 0)
     idx = robot.robot_index(model)
-    feet = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f) for f in robot.FEET]
-    mujoco.mj_kinematics(model, d)
-    x0 = d.geom_xpos[feet, 0].copy()
-    d.qpos[idx.hip_qpos] = 0.3
-    mujoco.mj_kinematics(model, d)
-    assert np.all(d.geom_xpos[feet, 0] - x0 > 0.01)
+    d.ctrl[:] = 0.5
+    mujoco.mj_forward(model, d)
+    assert np.all(d.qacc[idx.hip_dof] > 0)
+
+
+def test_table1_initial_offsets_stand_with_every_foot_swung_back(model):
+    # Table 1's initial offsets LF -20.8, RF +18.53, LH -17.96, RH +52.72 deg: one posture (all feet behind
+    # the hips, +x forward) in the NRP convention, a scissor stance in the uniform one.
+    offsets = np.radians([-20.8, 18.53, -17.96, 52.72])
+    dx = _foot_dx(model, offsets)
+    assert np.all(dx < -0.015), dx  # 0.06 m * sin(18 deg) = 0.0185 m at the smallest
+    uniform = robot.load_model(robot.RobotConfig(hip_convention="uniform"))
+    dx_u = _foot_dx(uniform, offsets)
+    assert np.all(dx_u[[0, 2]] < -0.015) and np.all(dx_u[[1, 3]] > 0.015), dx_u
+
+
+def test_uniform_convention_swings_every_foot_forward():
+    m = robot.load_model(robot.RobotConfig(hip_convention="uniform"))
+    assert np.all(_foot_dx(m, 0.3) > 0.01)
+    with pytest.raises(ValueError, match="robot.hip_convention"):
+        robot.RobotConfig(hip_convention="mirrored")
 
 
 def test_fixed_joint_angle_option_turns_the_legs_out():

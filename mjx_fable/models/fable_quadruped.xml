@@ -7,12 +7,14 @@
   joint 2 0.0457 m further out, foot contact (1 cm box) 0.060 m beyond joint 2.
   Neck link 0.01 kg, top (leg) link 0.1 kg; total 1.31 kg.
 
-  Decisions (docs/robot.md gives the reasons):
+  Decisions (docs/decisions.md gives the reasons):
   * Joint 1 is fixed at the legs-down angle (+90 deg) and baked into the geometry: each *_module
     body is the joint-1 frame *after* the rotation. mjx_fable.robot.load_model(fixed_joint_deg=...)
     re-orients these four bodies for other angles.
-  * Joint 2 is the actuated hip. Its axis is (0, -1, 0) on all four legs, so a positive angle swings
-    every foot forward (+x): the mirrored modules of the real robot are folded into this sign.
+  * Joint 2 is the actuated hip. Its axis is written (0, -1, 0) on all four legs here (a positive angle
+    swings the foot forward, +x); mjx_fable.robot.load_model sets each hip's axis from
+    RobotConfig.hip_convention: "nrp" (default, the NRP model's mirrored right hips: positive swings the
+    right feet backward) or "uniform". Compiling this file by hand gives the uniform convention.
   * Torque motors, ctrl range +-1.56 N m; hip damping 0.15 N m s/rad, Coulomb friction 0.1 N m
     (frictionloss), limits +-90 deg, reflected rotor inertia (armature) 1e-3 kg m^2.
   * Only the feet and the torso collide, and only with the floor (contype 1 / conaffinity 2 on the
