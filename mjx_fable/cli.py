@@ -60,11 +60,7 @@ def cmd_evolve(args) -> int:
 
         def progress(done, total, row):
             bar.update(task, completed=done, description="generations")
-            bar.console.print(
-                f"gen {row['generation']:3d}  best {row['best_distance']:.3f} m  mean {row['mean_distance']:.3f} m"
-                f"  best-so-far {row['best_so_far']:.3f} m  rmse {row['best_rmse']:.3f} rad  std {row['std']:.3f}"
-                f"  invalid {row['invalid']}  {row['wall_s']:.1f} s"
-            )
+            bar.console.print(format_generation(row))
 
         result = evolve.run(cfg, out, resume=args.resume, progress=progress)
     best = result.best_genome[int(np.argmax(result.best_distance))]
@@ -73,6 +69,24 @@ def cmd_evolve(args) -> int:
         f" results in {out}/ (generations.jsonl, best_genome.json, config.yaml, checkpoint.npz)"
     )
     return 0
+
+
+def _fmt(value, spec: str) -> str:
+    """A logged number for the terminal; the log's null (NaN/inf, strict JSON) prints as nan."""
+    return "nan" if value is None else format(value, spec)
+
+
+def format_generation(row: dict) -> str:
+    """One line of `mjx-fable evolve`'s progress for a generations.jsonl row."""
+    line = (
+        f"gen {row['generation']:3d}  best {_fmt(row['best_distance'], '.3f')} m"
+        f"  mean {_fmt(row['mean_distance'], '.3f')} m  best-so-far {_fmt(row['best_so_far'], '.3f')} m"
+        f"  rmse {_fmt(row['best_rmse'], '.3f')} rad  std {_fmt(row['std'], '.3f')}"
+        f"  invalid {row['invalid']}  {row['wall_s']:.1f} s"
+    )
+    if row.get("not_told"):
+        line += f"  (no valid rollout in {row['not_told']} run(s): strategy not told)"
+    return line
 
 
 def _parse_floats(text: str, name: str) -> list[float]:
@@ -101,9 +115,10 @@ def cmd_evaluate(args) -> int:
         noise = noise * len(damping)
     friction = _parse_floats(args.friction, "friction")
     res = experiments.evaluate_genome(
-        cfg, genome_path, damping, noise, friction, repeats=args.repeats, run=args.run, seed=args.seed
+        cfg, genome_path, damping, noise, friction, repeats=args.repeats, run=args.run, seed=args.seed, x64=args.x64
     )
-    table = Table(title=f"{genome_path} ({cfg.rollout.duration:g} s, {args.repeats} repeats)")
+    table = Table(title=f"{genome_path} ({cfg.rollout.duration:g} s, {args.repeats} repeats, {res['dtype']};"
+                        " mean ± std over repeats)")
     for col in ("damping", "noise", "friction", "distance m", "rmse rad", "fallen", "invalid"):
         table.add_column(col, justify="right")
     for row in res["rows"]:
@@ -112,7 +127,7 @@ def cmd_evaluate(args) -> int:
             f"{row['noise_level']:.3f}",
             f"{row['friction']:.2f}",
             f"{row['distance_mean']:.3f} ± {row['distance_std']:.3f}",
-            f"{row['rmse_mean']:.3f}",
+            f"{row['rmse_mean']:.3f} ± {row['rmse_std']:.3f}",
             str(row["fallen"]),
             str(row["invalid"]),
         )
@@ -154,6 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     ea.add_argument("--run", type=int, default=None, help="which run of a multi-run file (default: the best)")
     ea.add_argument("--seed", type=int, default=0)
     ea.add_argument("--json", default=None, help="also write the results to this JSON file")
+    ea.add_argument("--x64", action="store_true",
+                    help="evaluate in float64: results do not depend on the batch (float32 ones do, chaotically)")
     ea.set_defaults(fn=cmd_evaluate)
 
     be = sub.add_parser("bench", help="throughput benchmark: rollout vs bare mjx.step vs native MuJoCo")

@@ -20,7 +20,7 @@ from typing import Any
 import yaml
 
 from mjx_fable.genome import TABLE2_INITIAL
-from mjx_fable.robot import RobotConfig
+from mjx_fable.robot import RobotConfig, check_cone_friction
 from mjx_fable.rollout import RolloutConfig
 
 
@@ -30,7 +30,10 @@ class ConfigError(ValueError):
 
 # evosax strategies usable by name in `evolve.strategy`: the distribution-based ones that take
 # (population_size, solution), an initial mean and `std_init`.
-STRATEGIES = {"CMA_ES": "CMA_ES", "Sep_CMA_ES": "Sep_CMA_ES", "SNES": "SNES", "xNES": "xNES"}
+# xNES is left out: evosax 0.3.2's xNES starts with both std = std_init and B = std_init * I (an
+# effective initial step of std_init**2) and updates B by an elementwise exponential, which keeps B
+# diagonal forever, so it is neither xNES nor correctly scaled (docs/decisions.md).
+STRATEGIES = {"CMA_ES": "CMA_ES", "Sep_CMA_ES": "Sep_CMA_ES", "SNES": "SNES"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,6 +122,10 @@ class ExperimentConfig:
         for key, value in (("duration", r.duration), ("window_start", r.window_start), ("window_end", r.window_end)):
             if value is not None and abs(value / dt - round(value / dt)) > 1e-6:
                 raise ConfigError(f"rollout.{key}: must be a whole number of control periods ({dt} s), got {value}")
+        try:
+            check_cone_friction(self.robot.cone, self.variants.friction, "variants.friction")
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         n = round(r.duration / dt)
         if r.trace_every and n % r.trace_every:
             raise ConfigError(f"rollout.trace_every: must divide the number of control steps ({n}), got {r.trace_every}")

@@ -6,7 +6,13 @@ ask, one evaluation call over all S x population x variants rollouts, one vmappe
 
 Sign convention, in one place: evosax minimises, so `fitness = -mean distance` (`_fitness`). A rollout
 that produced a non-finite or exploded state gets `INVALID_FITNESS`, worse than any distance, and is
-counted in the log; it is never dropped.
+counted in the log; it is never dropped. A run whose whole generation is invalid is not told (its
+strategy state stays as it was, and the log counts it): with every fitness tied, CMA-ES would give all
+samples the same positive weight and move its mean toward the invalid samples.
+
+The best genome is saved exactly as it was scored: the generation returns the physical vectors it
+decoded inside the jitted call, and those float32 values are written (an eager re-decode can differ by
+an ulp, which this chaotic system amplifies into a different walk).
 
 Outputs (in the run folder): `config.yaml` (resolved config), `generations.jsonl` (one line per
 generation), `best_genome.json` (readable physical parameters), `checkpoint.npz` (strategy states,
@@ -76,7 +82,12 @@ def physical_to_params(cfg: config_lib.ExperimentConfig, gspec: genome.GenomeSpe
 
 def decode_population(problem: Problem, z: jax.Array) -> rollout.Params:
     """Search vectors (P, n) -> rollout params with leading axis P."""
-    return jax.vmap(lambda zi: physical_to_params(problem.cfg, problem.gspec, genome.to_physical(problem.gspec, zi)))(z)
+    return physical_population_to_params(problem, jax.vmap(lambda zi: genome.to_physical(problem.gspec, zi))(z))
+
+
+def physical_population_to_params(problem: Problem, x: jax.Array) -> rollout.Params:
+    """Physical genomes (P, n) -> rollout params with leading axis P."""
+    return jax.vmap(lambda xi: physical_to_params(problem.cfg, problem.gspec, xi))(x)
 
 
 def initial_mean(cfg: config_lib.ExperimentConfig, gspec: genome.GenomeSpec) -> np.ndarray:
@@ -108,7 +119,8 @@ class EvoState(NamedTuple):
     strategy: object  # evosax state, leading axis S
     key: jax.Array
     best_fitness: jax.Array  # (S,)
-    best_z: jax.Array  # (S, n)
+    best_z: jax.Array  # (S, n) search vector of the best so far
+    best_x: jax.Array  # (S, n) its physical genome, exactly as decoded and scored in the generation
     best_distance: jax.Array  # (S,)
     best_rmse: jax.Array  # (S,)
 
@@ -119,6 +131,8 @@ class GenLog(NamedTuple):
     invalid: jax.Array  # (S, P)
     fallen: jax.Array  # (S, P) any variant fallen
     std: jax.Array  # (S,) strategy step size (mean over dims if vector)
+    told: jax.Array  # (S,) bool: the strategy was told (False: no valid rollout, state kept)
+    x: jax.Array  # (S, P, n) the physical genomes evaluated, as scored
 
 
 def init_state(problem: Problem, strategy, key: jax.Array) -> EvoState:
@@ -135,6 +149,7 @@ def init_state(problem: Problem, strategy, key: jax.Array) -> EvoState:
         key=key,
         best_fitness=jnp.full((s,), jnp.inf),
         best_z=jnp.tile(mean, (s, 1)),
+        best_x=jnp.tile(genome.to_physical(problem.gspec, mean), (s, 1)),
         best_distance=jnp.zeros((s,)),
         best_rmse=jnp.full((s,), jnp.nan),
     )
@@ -152,7 +167,8 @@ def make_generation(problem: Problem, strategy):
     def generation(state: EvoState):
         key, k_ask, k_eval, k_tell = jax.random.split(state.key, 4)
         z, strat = jax.vmap(lambda k, st: strategy.ask(k, st, params))(jax.random.split(k_ask, s), state.strategy)
-        params_sp = jax.vmap(lambda zz: decode_population(problem, zz))(z)  # leading (S, P)
+        x = jax.vmap(jax.vmap(lambda zi: genome.to_physical(problem.gspec, zi)))(z)  # (S, P, n), as scored
+        params_sp = jax.vmap(lambda xx: physical_population_to_params(problem, xx))(x)  # leading (S, P)
         # One evaluation key per run: individuals of a run share noise draws (common random numbers),
         # independent runs do not.
         metrics, _ = jax.vmap(problem.evaluate, in_axes=(None, None, 0, 0))(
@@ -161,22 +177,28 @@ def make_generation(problem: Problem, strategy):
         fitness, distance, invalid = _fitness(metrics)
         rmse = jnp.mean(metrics.rmse, axis=-1)
         fallen = jnp.any(metrics.fallen, axis=-1)
-        strat, _ = jax.vmap(lambda k, zz, f, st: strategy.tell(k, zz, f, st, params))(
+        told, _ = jax.vmap(lambda k, zz, f, st: strategy.tell(k, zz, f, st, params))(
             jax.random.split(k_tell, s), z, fitness, strat
+        )
+        # A run with no valid rollout keeps its state (see the module docstring).
+        any_valid = jnp.any(~invalid, axis=1)  # (S,)
+        strat = jax.tree.map(
+            lambda t, old: jnp.where(jnp.reshape(any_valid, (s,) + (1,) * (t.ndim - 1)), t, old), told, state.strategy
         )
         i = jnp.argmin(fitness, axis=1)
         gen_best = fitness[jnp.arange(s), i]
-        better = gen_best < state.best_fitness
+        better = (gen_best < state.best_fitness) & any_valid
         new = EvoState(
             strategy=strat,
             key=key,
             best_fitness=jnp.where(better, gen_best, state.best_fitness),
             best_z=jnp.where(better[:, None], z[jnp.arange(s), i], state.best_z),
+            best_x=jnp.where(better[:, None], x[jnp.arange(s), i], state.best_x),
             best_distance=jnp.where(better, distance[jnp.arange(s), i], state.best_distance),
             best_rmse=jnp.where(better, rmse[jnp.arange(s), i], state.best_rmse),
         )
         std = jnp.mean(jnp.reshape(strat.std, (s, -1)), axis=1)
-        return new, GenLog(distance=distance, rmse=rmse, invalid=invalid, fallen=fallen, std=std)
+        return new, GenLog(distance=distance, rmse=rmse, invalid=invalid, fallen=fallen, std=std, told=any_valid, x=x)
 
     return jax.jit(generation)
 
@@ -260,7 +282,7 @@ def _num(x) -> float | None:
 def _best_genome_doc(problem: Problem, state: EvoState, generation: int) -> dict:
     runs = []
     for r in range(problem.cfg.evolve.n_runs):
-        x = np.asarray(genome.to_physical(problem.gspec, state.best_z[r]), np.float64)
+        x = np.asarray(state.best_x[r], np.float64)  # the scored float32 values, exactly representable
         runs.append(
             {
                 "run": r,
@@ -331,6 +353,7 @@ def run(
             "best_rmse": _num(np.asarray(log.rmse).reshape(-1)[np.argmax(log.distance)]),
             "std": float(np.mean(log.std)),
             "invalid": int(np.sum(log.invalid)),
+            "not_told": int(np.sum(~np.asarray(log.told))),  # runs whose generation had no valid rollout
             "fallen": int(np.sum(log.fallen)),
             "wall_s": round(wall, 3),
         }

@@ -297,3 +297,22 @@ def friction_at(variant: Variant, t: jax.Array) -> jax.Array:
     """Piecewise-constant ground friction of a schedule at time t (s)."""
     seg = jnp.sum(t >= variant.friction_times) - 1
     return variant.friction_values[jnp.clip(seg, 0, variant.n_segments - 1)]
+
+
+# docs/physics.md: with the pyramidal cone the robot bounces and blows up at mu <= 0.05, natively too.
+PYRAMIDAL_MIN_FRICTION = 0.05
+
+
+def check_cone_friction(cone: str, frictions, key: str) -> None:
+    """Reject ground frictions the chosen friction cone cannot simulate (ValueError naming `key`).
+
+    Args:
+      cone: RobotConfig.cone. frictions: every coefficient a run will meet (schedule values included).
+      key: the config key or option the frictions came from, for the message.
+    """
+    low = [float(mu) for mu in np.ravel(np.asarray(frictions, np.float64)) if mu <= PYRAMIDAL_MIN_FRICTION]
+    if cone == "pyramidal" and low:
+        raise ValueError(
+            f"{key}: friction {low[0]} <= {PYRAMIDAL_MIN_FRICTION} with robot.cone=pyramidal, which blows up "
+            "there (docs/physics.md); use robot.cone=elliptic for low-friction grounds"
+        )

@@ -14,7 +14,8 @@ DURATION = 0.4  # s: 40 control steps, enough for the legs to move and the noise
 # another layout, so they differ by rounding only, which the contact solver amplifies (in float32 it
 # reaches 2e-4 rad within 40 steps); in float64 that leaves them equal to ~1e-9.
 ATOL_X64 = 1e-8
-TRACE_EVERY = 2
+TRACE_EVERY = 1  # every control step: the RMSE test recomputes the metric from the trace
+SATURATING_KP = 50.0  # N m/rad: 0.1 rad of error already asks for 5 N m, over 3x the 1.56 N m limit
 SWITCH = 0.27  # s; k * dt rounds below 0.27 in float32 at k = 27, the step it must apply from
 
 
@@ -25,7 +26,7 @@ def _setup(x64: bool):
     mx = mjx.put_model(m)
     gspec = genome.genome_spec(evolve_pid=True)
     z0 = jnp.asarray(genome.initial_search(gspec), jnp.float64 if x64 else jnp.float32)
-    z = jnp.stack([z0, jnp.clip(z0 + 0.15, 0, 1), z0])  # individual 2 repeats individual 0
+    z = jnp.stack([z0, jnp.clip(z0 + 0.15, 0, 1), z0, z0])  # individual 2 repeats individual 0
 
     def decode(zi):
         c, p = genome.decode(gspec, genome.to_physical(gspec, zi), fixed_pid=genome.FIXED_PID,
@@ -33,6 +34,8 @@ def _setup(x64: bool):
         return rollout.Params(cpg=c, pid=p)
 
     params = jax.vmap(decode)(z)
+    # Individual 3: individual 0's gait with saturating gains (u_fb far beyond the motor limit).
+    params = params._replace(pid=params.pid._replace(kp=params.pid.kp.at[3].set(SATURATING_KP)))
     variants = robot.stack_variants([
         robot.make_variant(0.15, 0.0, ((0.0, 1.0), (SWITCH, 1.0))),
         robot.make_variant(0.25, 0.10, ((0.0, 0.3), (SWITCH, 0.0))),
@@ -82,9 +85,9 @@ def test_second_call_does_not_recompile(setup):
 
 def test_metrics_and_trace_shapes_and_sanity(setup):
     met, tr = setup["metrics"], setup["trace"]
-    assert met.distance.shape == (3, 2) and met.rmse_legs.shape == (3, 2, 4)
+    assert met.distance.shape == (4, 2) and met.rmse_legs.shape == (4, 2, 4)
     n_records = int(round(DURATION / 0.01)) // TRACE_EVERY
-    assert tr.q.shape == (3, 2, n_records, 4) and tr.com_z.shape == (3, 2, n_records)
+    assert tr.q.shape == (4, 2, n_records, 4) and tr.com_z.shape == (4, 2, n_records)
     np.testing.assert_allclose(tr.t[0, 0], 0.01 * TRACE_EVERY * np.arange(1, n_records + 1), atol=1e-5)
     assert not bool(jnp.any(met.invalid))
     assert bool(jnp.all(met.rmse > 0)) and bool(jnp.all(met.distance >= 0))
@@ -149,3 +152,55 @@ def test_friction_schedule_lookup():
     assert got == [1.0, 1.0, 0.0, 0.0, 0.5, 0.5]
     with pytest.raises(ValueError, match="friction schedule"):
         robot.make_variant(friction=((1.0, 1.0),))
+
+
+def test_rmse_is_that_of_the_traced_reference_and_angle_after_each_step(setup):
+    # Independent definition: the trace (every control step) holds theta_ref for the end of step k and the
+    # true angle read after step k's physics; the metric must be exactly their RMSE over the whole run.
+    tr, met = setup["trace"], setup["metrics"]
+    err = np.asarray(tr.theta_ref, np.float64) - np.asarray(tr.q, np.float64)  # (P, V, N, 4)
+    np.testing.assert_allclose(met.rmse_legs, np.sqrt(np.mean(err**2, axis=2)), rtol=1e-5)
+    np.testing.assert_allclose(met.rmse, np.sqrt(np.mean(err**2, axis=(2, 3))), rtol=1e-5)
+
+
+def test_torque_is_clipped_to_the_motor_limit(setup):
+    tr, met = setup["trace"], setup["metrics"]
+    assert float(jnp.max(jnp.abs(tr.u_fb[3]))) > 3 * robot.MOTOR_LIMIT  # the PID asks for far more
+    assert float(jnp.max(jnp.abs(tr.torque))) <= robot.MOTOR_LIMIT
+    np.testing.assert_allclose(np.abs(np.asarray(tr.torque[3])).max(), robot.MOTOR_LIMIT, rtol=1e-6)
+    assert float(jnp.max(met.mean_abs_torque)) <= robot.MOTOR_LIMIT
+    # mean_abs_torque is the mean over hips and steps of the applied (clipped) torque
+    np.testing.assert_allclose(met.mean_abs_torque, np.mean(np.abs(np.asarray(tr.torque)), axis=(2, 3)), rtol=1e-5)
+
+
+def test_exploded_rollout_is_flagged_alone_and_scores_zero(setup):
+    s = setup
+    # An absurd variant: a hip damping of -1e3 N m s/rad pumps energy into the legs until the state explodes.
+    bad = s["variants"]._replace(hip_damping=s["variants"].hip_damping.at[1].set(-1e3))
+    model_bad, _ = robot.batch_model(s["mx"], s["spec"].index, bad)
+    met, _ = s["evaluate"](model_bad, bad, s["params"], s["key"])
+    assert bool(jnp.all(met.invalid[:, 1])) and not bool(jnp.any(met.invalid[:, 0]))
+    np.testing.assert_array_equal(met.distance[:, 1], 0.0)
+    np.testing.assert_array_equal(met.forward[:, 1], 0.0)
+    # The other variant of the same batch is untouched, bit for bit (same shapes, same keys).
+    for name in ("distance", "rmse", "mean_abs_torque", "min_up"):
+        np.testing.assert_array_equal(getattr(met, name)[:, 0], getattr(s["metrics"], name)[:, 0], err_msg=name)
+
+
+def test_encoder_noise_never_reaches_the_true_state(setup):
+    # Zero gains: the command is 0 whatever the encoder reads, so the true trajectory must not depend on
+    # the noise level. Noise written into the state (instead of into q_meas only) would break this.
+    s = setup
+    zero = jnp.zeros_like(s["params"].pid.kp)
+    params = s["params"]._replace(pid=rollout.pid.PIDParams(kp=zero, ki=zero, kd=zero))
+    schedule = ((0.0, 1.0), (SWITCH, 1.0))
+    variants = robot.stack_variants([robot.make_variant(0.15, 0.0, schedule), robot.make_variant(0.15, 0.5, schedule)])
+    model_b, _ = robot.batch_model(s["mx"], s["spec"].index, variants)
+    met, tr = s["evaluate"](model_b, variants, params, s["key"])
+    assert float(jnp.max(jnp.abs(tr.u_fb))) == 0.0
+    np.testing.assert_array_equal(tr.q[:, 0], tr.q[:, 1])
+    np.testing.assert_array_equal(tr.xy[:, 0], tr.xy[:, 1])
+    np.testing.assert_array_equal(tr.com_z[:, 0], tr.com_z[:, 1])
+    # Unpowered, the hips only settle (~2e-5 rad in 0.4 s), but the noise (0.5 |q| eps) would still move them by
+    # ~1e-5 rad, far above the bit-equality asserted: the check is not vacuous as long as q is not exactly 0.
+    assert float(jnp.max(jnp.abs(tr.q))) > 1e-6
