@@ -3,11 +3,13 @@ result as an uninterrupted one, invalid rollouts rank worst, bad input fails wit
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.experimental import io_callback
 
-from mjx_fable import cli, config, evolve, rollout
+from mjx_fable import cli, config, evolve, experiments, genome, rollout
 
 TINY = ["name=tiny", "rollout.duration=0.2", "evolve.generations=2", "evolve.population=4"]
 
@@ -124,6 +126,9 @@ def test_invalid_rollouts_rank_worst():
         (["rollout.gamma=1000"], "rollout.gamma"),
         (["evolve.seed=100000000000000000000000"], "evolve.seed"),
         (["pid.kp=2.0"], "pid: the starting gains must lie in Table 2's bounds"),
+        (["rollout.coupling=60"], "rollout.coupling"),
+        (["evolve.strategy=xNES"], "evolve.strategy"),
+        (["robot.cone=pyramidal", "variants.friction=[0.05]"], "variants.friction: friction 0.05 <= 0.05 with robot.cone=pyramidal"),
     ],
 )
 def test_bad_config_fails_with_message_naming_the_key(overrides, message, capsys):
@@ -155,3 +160,131 @@ def test_several_runs_step_in_lockstep(tmp_path):
     with np.load(out / "checkpoint.npz") as f:
         means = f[".strategy.mean"]
     assert means.shape[0] == 2 and not np.allclose(means[0], means[1])
+
+
+def _state_before_each_generation(problem, n_gen):
+    """Replays a run's generations in-process: [(state before g, log of g)] for g < n_gen."""
+    strategy = evolve.make_strategy(problem.cfg.evolve, problem.gspec.size)
+    state = evolve.init_state(problem, strategy, jax.random.key(problem.cfg.evolve.seed))
+    generation = evolve.make_generation(problem, strategy)
+    out = []
+    for _ in range(n_gen):
+        new, log = generation(state)
+        out.append((state, jax.device_get(log), new))
+        state = new
+    return out
+
+
+def test_saved_best_genome_is_the_scored_vector_and_reevaluates_exactly(runs):
+    full, _, _ = runs
+    cfg = config.load(full / "config.yaml")
+    problem = evolve.build_problem(cfg)
+    history = _state_before_each_generation(problem, cfg.evolve.generations)
+    rows = [json.loads(x) for x in (full / "generations.jsonl").read_text().splitlines()]
+    assert [h[1].distance.max() for h in history] == [r["best_distance"] for r in rows]  # same run replayed
+    g = int(np.argmax([r["best_distance"] for r in rows]))
+    before, log, _ = history[g]
+    i = int(np.argmax(log.distance[0]))
+    saved = json.loads((full / "best_genome.json").read_text())["runs"][0]
+    x_saved = genome.from_dict(problem.gspec, saved["params"])
+    # Bit for bit: the JSON holds the float32 vector the generation decoded and scored.
+    np.testing.assert_array_equal(np.asarray(x_saved, np.float32), log.x[0, i])
+    np.testing.assert_array_equal(np.asarray(history[-1][2].best_x[0]), log.x[0, i])
+    # Re-evaluated with the evolution's key, dtype and batch shape, it walks the logged distance exactly.
+    k_eval = jax.random.split(before.key, 4)[2]
+    x_all = jnp.asarray(log.x).at[0, i].set(jnp.asarray(x_saved, jnp.float32))
+    params = jax.vmap(lambda xx: evolve.physical_population_to_params(problem, xx))(x_all)
+    metrics, _ = jax.jit(jax.vmap(problem.evaluate, in_axes=(None, None, 0, 0)))(
+        problem.model, problem.variants, params, jax.random.split(k_eval, cfg.evolve.n_runs))
+    assert float(jnp.mean(metrics.distance[0, i])) == saved["distance_m"] == rows[g]["best_distance"]
+
+
+def _stub_problem(problem, distance_fn):
+    """The problem with its evaluator replaced by `distance_fn(params, P, V) -> (distance, invalid)`."""
+
+    def evaluate(model, variants, params, key):
+        p, v = params.cpg.mu.shape[0], variants.hip_damping.shape[0]
+        distance, invalid = distance_fn(params, p, v)
+        zeros = jnp.zeros((p, v))
+        return rollout.Metrics(distance=distance, forward=distance, rmse=jnp.full((p, v), jnp.nan),
+                               rmse_legs=jnp.zeros((p, v, 4)), mean_abs_torque=zeros, min_up=zeros + 1,
+                               fallen=zeros > 1, invalid=invalid), None
+
+    return problem._replace(evaluate=evaluate)
+
+
+def test_all_invalid_generation_keeps_the_strategy_and_the_cli_prints_nan(monkeypatch, tmp_path, capsys):
+    cfg = config.load(None, TINY)
+    all_bad = _stub_problem(evolve.build_problem(cfg),
+                            lambda params, p, v: (jnp.zeros((p, v)), jnp.ones((p, v), bool)))
+    strategy = evolve.make_strategy(cfg.evolve, all_bad.gspec.size)
+    state = evolve.init_state(all_bad, strategy, jax.random.key(0))
+    new, log = evolve.make_generation(all_bad, strategy)(state)
+    assert not bool(log.told[0])
+    for a, b in zip(jax.tree.leaves(state.strategy), jax.tree.leaves(new.strategy)):
+        np.testing.assert_array_equal(a, b)  # not told: mean, sigma, paths, covariance, counter unchanged
+    assert float(new.best_fitness[0]) == np.inf and float(new.best_distance[0]) == 0.0
+    # End to end through the CLI: no crash on the undefined RMSE, the log says what happened.
+    monkeypatch.setattr(evolve, "build_problem", lambda c: all_bad)
+    out = tmp_path / "bad"
+    assert cli.main(["evolve", "--out", str(out), *TINY]) == 0
+    err = capsys.readouterr().err
+    assert "rmse nan" in err and "strategy not told" in err
+    rows = [json.loads(x) for x in (out / "generations.jsonl").read_text().splitlines()]
+    assert [r["not_told"] for r in rows] == [1, 1] and all(r["best_rmse"] is None for r in rows)
+    assert all(r["invalid"] == cfg.evolve.population for r in rows)
+
+
+def test_best_so_far_is_the_running_maximum(monkeypatch, tmp_path):
+    # A stub whose every generation walks one metre farther than the last (a host counter), so a
+    # best-so-far frozen at an early generation, or the last generation's best, would be caught.
+    calls = []
+
+    def count(_):
+        calls.append(len(calls))
+        return np.float32(len(calls))
+
+    def distance(params, p, v):
+        gen = io_callback(count, jax.ShapeDtypeStruct((), jnp.float32), params.cpg.omega[0, 0])
+        return gen + 0.01 * params.cpg.omega[:, :1] * jnp.ones((p, v)), jnp.zeros((p, v), bool)
+
+    cfg = config.load(None, [*TINY, "evolve.generations=4"])
+    real = evolve.build_problem
+    monkeypatch.setattr(evolve, "build_problem", lambda c: _stub_problem(real(c), distance))
+    out = tmp_path / "climb"
+    evolve.run(cfg, out)
+    rows = [json.loads(x) for x in (out / "generations.jsonl").read_text().splitlines()]
+    best = [r["best_distance"] for r in rows]
+    assert best[-1] > best[0] + 2.5  # later generations are certainly better
+    assert [r["best_so_far"] for r in rows] == pytest.approx(list(np.maximum.accumulate(best)), rel=1e-6)
+
+
+@pytest.mark.parametrize("strategy", sorted(config.STRATEGIES))
+def test_first_generation_spread_equals_sigma_init(strategy):
+    # Each registered strategy samples N(mean, sigma_init^2 I) first: the spread of a large first
+    # population around the initial mean is sigma_init (3 % is ~8 standard errors at 2000 x 17 samples).
+    sigma = 0.3
+    cfg = config.load(None, [f"evolve.strategy={strategy}", "evolve.population=2000", f"evolve.sigma_init={sigma}"])
+    problem = evolve.build_problem(cfg)
+    strat = evolve.make_strategy(cfg.evolve, problem.gspec.size)
+    state = evolve.init_state(problem, strat, jax.random.key(1))
+    params = strat.default_params.replace(std_init=cfg.evolve.sigma_init)
+    st0 = jax.tree.map(lambda a: a[0], state.strategy)
+    z, _ = strat.ask(jax.random.key(2), st0, params)
+    spread = float(jnp.std(z - evolve.initial_mean(cfg, problem.gspec)))
+    assert spread == pytest.approx(sigma, rel=0.03), (strategy, spread)
+
+
+def test_float64_evaluation_does_not_depend_on_the_batch(runs):
+    full, _, _ = runs
+    # Noise-free robots: a variant's noise key follows its index in the batch, so only without noise is the
+    # same rollout at index 0 alone and at index 3 of a batch of 6 the same computation.
+    cfg = config.load(full / "config.yaml")
+    alone = experiments.evaluate_genome(cfg, full / "best_genome.json", [0.15], [0.0], [1.0], x64=True)
+    batch = experiments.evaluate_genome(cfg, full / "best_genome.json", [0.1, 0.15, 0.2], [0.0] * 3, [0.3, 1.0], x64=True)
+    assert alone["dtype"] == "float64"
+    row = next(r for r in batch["rows"] if r["hip_damping"] == pytest.approx(0.15) and r["friction"] == 1.0)
+    # Float64 rounding differences between the layouts stay ~1e-12, amplified by the contacts to ~1e-9
+    # within 0.2 s (the float32 analogue moved a 6 s walk by 7 %).
+    assert row["distance_mean"] == pytest.approx(alone["rows"][0]["distance_mean"], abs=1e-8)
+    assert row["rmse_mean"] == pytest.approx(alone["rows"][0]["rmse_mean"], abs=1e-8)
