@@ -28,27 +28,40 @@ def _load_cfg(args) -> config_lib.ExperimentConfig:
     return config_lib.load(args.config, args.overrides)
 
 
+def _describe(cfg: config_lib.ExperimentConfig) -> str:
+    e = cfg.evolve
+    return (
+        f"{e.population} individuals x {len(cfg.variants.hip_damping) * len(cfg.variants.friction)} variants"
+        f" x {cfg.rollout.duration:g} s ({e.n_runs} run{'s' if e.n_runs > 1 else ''}, {e.strategy})"
+    )
+
+
 def cmd_evolve(args) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mjx_fable import evolve
 
+    base = args.config
     if args.resume:
         if args.out is None:
             raise config_lib.ConfigError("--resume needs --out DIR (the folder of the run to continue)")
-        saved = Path(args.out) / "config.yaml"
-        base = args.config if args.config is not None else (saved if saved.is_file() else None)
-        cfg = config_lib.load(base, args.overrides)
-    else:
-        cfg = _load_cfg(args)
-    out = Path(args.out) if args.out else Path("runs") / f"{cfg.name}_{time.strftime('%Y%m%d-%H%M%S')}"
+        if base is None:
+            for saved in (Path(args.out) / evolve.SWEEP_FILE, Path(args.out) / "config.yaml"):
+                if saved.is_file():
+                    base = saved
+                    break
+    sweep = config_lib.load_sweep(base, args.overrides) if config_lib.is_sweep(base) else None
+    cfg = sweep.arms[0][1] if sweep else config_lib.load(base, args.overrides)
+    name = sweep.name if sweep else cfg.name
+    out = Path(args.out) if args.out else Path("runs") / f"{name}_{time.strftime('%Y%m%d-%H%M%S')}"
     console = _console()
-    e = cfg.evolve
-    console.print(
-        f"[bold]mjx-fable evolve[/] {cfg.name}: {e.generations} generations x {e.population} individuals"
-        f" x {len(cfg.variants.hip_damping) * len(cfg.variants.friction)} variants x {cfg.rollout.duration:g} s"
-        f" ({e.n_runs} run{'s' if e.n_runs > 1 else ''}, {e.strategy}) -> {out}"
-    )
+    generations = cfg.evolve.generations
+    if sweep:
+        console.print(f"[bold]mjx-fable evolve[/] sweep {name}: {generations} generations, {len(sweep.arms)} arms -> {out}")
+        for arm, c in sweep.arms:
+            console.print(f"  {arm}: {_describe(c)}")
+    else:
+        console.print(f"[bold]mjx-fable evolve[/] {name}: {generations} generations x {_describe(cfg)} -> {out}")
     with Progress(
         TextColumn("[progress.description]{task.description}"),
         BarColumn(),
@@ -56,18 +69,23 @@ def cmd_evolve(args) -> int:
         TimeElapsedColumn(),
         console=console,
     ) as bar:
-        task = bar.add_task("generations (first one compiles)", total=e.generations)
+        task = bar.add_task("generations (first one compiles)", total=generations)
 
-        def progress(done, total, row):
+        def progress(done, total, rows):
             bar.update(task, completed=done, description="generations")
-            bar.console.print(format_generation(row))
+            for arm, row in (rows.items() if sweep else [("", rows)]):
+                bar.console.print((f"{arm:>16s}  " if arm else "") + format_generation(row))
 
-        result = evolve.run(cfg, out, resume=args.resume, progress=progress)
-    best = result.best_genome[int(np.argmax(result.best_distance))]
-    console.print(
-        f"done in {result.wall_s:.1f} s: best distance {best['distance_m']:.3f} m (run {best['run']});"
-        f" results in {out}/ (generations.jsonl, best_genome.json, config.yaml, checkpoint.npz)"
-    )
+        if sweep:
+            results = evolve.run_sweep(sweep, out, resume=args.resume, progress=progress)
+        else:
+            results = {"": evolve.run(cfg, out, resume=args.resume, progress=progress)}
+    for arm, result in results.items():
+        best = result.best_genome[int(np.argmax(result.best_distance))]
+        console.print(
+            (f"{arm}: " if arm else "") + f"done in {result.wall_s:.1f} s: best distance {_fmt(best['distance_m'], '.3f')} m"
+            f" (run {best['run']}); results in {result.out}/ (generations.jsonl, best_genome.json, config.yaml)"
+        )
     return 0
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from pathlib import Path
@@ -241,16 +242,95 @@ def load(path: str | Path | None = None, overrides: list[str] = ()) -> Experimen
     data: dict = {}
     if path is not None:
         path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file not found: {path}")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"config file {path}: not valid YAML: {e}") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"config file {path}: expected a mapping at the top level")
+        data = _read_yaml(path)
+        if ARMS_KEY in data:
+            raise ConfigError(f"config file {path}: is a sweep (has {ARMS_KEY}); load it with load_sweep")
     data = _merge(data, parse_overrides(list(overrides)))
     return _build(ExperimentConfig, data, "")
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """A sweep: named arms, each a whole experiment config, evolved in lockstep (DESIGN.md, "Arms of a
+    sweep"). A sweep file is an experiment file plus `arms: {name: {section: {key: value}}}`; each arm is
+    the file's sections with its own overrides on top. Arms may differ in anything (genome, controller,
+    population, runs, seed) except `evolve.generations`, which lockstep shares."""
+
+    name: str
+    arms: tuple[tuple[str, ExperimentConfig], ...]
+
+    def arm(self, name: str) -> ExperimentConfig:
+        return dict(self.arms)[name]
+
+
+_ARM_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+ARMS_KEY = "arms"
+
+
+def _read_yaml(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {path}: not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: expected a mapping at the top level")
+    return data
+
+
+def is_sweep(path: str | Path | None) -> bool:
+    """Whether a config file describes a sweep (has an `arms` section)."""
+    return path is not None and ARMS_KEY in _read_yaml(Path(path))
+
+
+def load_sweep(path: str | Path, overrides: list[str] = ()) -> SweepConfig:
+    """A sweep file <- overrides. `section.key=value` applies to every arm, `arms.NAME.section.key=value`
+    to one arm. Each arm is validated as a whole config; errors name `arms.NAME.section.key`."""
+    path = Path(path)
+    data = _read_yaml(path)
+    arms_data = data.pop(ARMS_KEY, None)
+    if not isinstance(arms_data, dict) or not arms_data:
+        raise ConfigError(f"config file {path}: {ARMS_KEY} must map arm names to their overrides, got {arms_data!r}")
+    extra = parse_overrides(list(overrides))
+    arm_extra = extra.pop(ARMS_KEY, {})
+    unknown = sorted(set(arm_extra) - set(arms_data))
+    if unknown:
+        raise ConfigError(f"override {ARMS_KEY}.{unknown[0]}: no such arm (arms: {', '.join(arms_data)})")
+    name = data.get("name", path.stem)
+    arms = []
+    for arm_name, arm_data in arms_data.items():
+        arm_name = str(arm_name)
+        if not _ARM_NAME.match(arm_name):
+            raise ConfigError(f"{ARMS_KEY}.{arm_name}: an arm name must be letters, digits, '_', '-' or '.'")
+        if arm_data is None:
+            arm_data = {}
+        if not isinstance(arm_data, dict):
+            raise ConfigError(f"{ARMS_KEY}.{arm_name}: expected a mapping of sections, got {arm_data!r}")
+        merged = _merge(_merge(_merge(data, arm_data), extra), arm_extra.get(arm_name, {}))
+        merged["name"] = arm_name
+        try:
+            cfg = _build(ExperimentConfig, merged, "")
+        except ConfigError as e:
+            raise ConfigError(f"{ARMS_KEY}.{arm_name}: {e}") from None
+        arms.append((arm_name, cfg))
+    generations = {cfg.evolve.generations for _, cfg in arms}
+    if len(generations) != 1:
+        raise ConfigError(
+            f"{ARMS_KEY}: every arm needs the same evolve.generations (they step in lockstep), got "
+            + ", ".join(f"{n}={c.evolve.generations}" for n, c in arms)
+        )
+    return SweepConfig(name=str(name), arms=tuple(arms))
+
+
+def dump_sweep(sweep: SweepConfig) -> str:
+    """The resolved sweep: every arm written out in full (loads back to an equal SweepConfig)."""
+    arms = {}
+    for name, cfg in sweep.arms:
+        d = to_dict(cfg)
+        d.pop("name")
+        arms[name] = d
+    return yaml.safe_dump({"name": sweep.name, ARMS_KEY: arms}, sort_keys=False)
 
 
 def to_dict(cfg) -> dict:

@@ -158,8 +158,11 @@ def init_state(problem: Problem, strategy, key: jax.Array) -> EvoState:
     return jax.tree.map(lambda x: x if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else jnp.asarray(x, dtype=x.dtype), state)
 
 
-def make_generation(problem: Problem, strategy):
-    """One generation of all S runs, jitted once: (EvoState) -> (EvoState, GenLog)."""
+def generation_fn(problem: Problem, strategy):
+    """One generation of all S runs, not jitted: (EvoState) -> (EvoState, GenLog).
+
+    `make_generation` jits it alone; a sweep (`run_sweep`) jits the generations of all its arms together.
+    """
     cfg = problem.cfg.evolve
     s, p = cfg.n_runs, cfg.population
     params = strategy.default_params.replace(std_init=cfg.sigma_init)
@@ -200,7 +203,12 @@ def make_generation(problem: Problem, strategy):
         std = jnp.mean(jnp.reshape(strat.std, (s, -1)), axis=1)
         return new, GenLog(distance=distance, rmse=rmse, invalid=invalid, fallen=fallen, std=std, told=any_valid, x=x)
 
-    return jax.jit(generation)
+    return generation
+
+
+def make_generation(problem: Problem, strategy):
+    """One generation of all S runs, jitted once: (EvoState) -> (EvoState, GenLog)."""
+    return jax.jit(generation_fn(problem, strategy))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -235,9 +243,19 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
 _GENERATION = "generations_done"
 
 
-def save_checkpoint(out: Path, state: EvoState, generation: int) -> None:
-    """One atomic file: the state's arrays by tree path and the number of generations done."""
-    arrays = _flatten(state._replace(key=jax.random.key_data(state.key)))
+def _state_arrays(state: EvoState, prefix: str = "") -> dict[str, np.ndarray]:
+    return {prefix + k: v for k, v in _flatten(state._replace(key=jax.random.key_data(state.key))).items()}
+
+
+def save_checkpoint(out: Path, state: EvoState | dict[str, EvoState], generation: int) -> None:
+    """One atomic file: the state's arrays by tree path and the number of generations done.
+
+    `state` is one run's EvoState, or {arm name: EvoState} for a sweep (arrays prefixed "<arm>/").
+    """
+    states = state if isinstance(state, dict) else {"": state}
+    arrays = {}
+    for name, st in states.items():
+        arrays.update(_state_arrays(st, f"{name}/" if name else ""))
     arrays[_GENERATION] = np.asarray(generation)
 
     def write(path):
@@ -247,7 +265,8 @@ def save_checkpoint(out: Path, state: EvoState, generation: int) -> None:
     _atomic_write(out / "checkpoint.npz", write)
 
 
-def load_checkpoint(out: Path, template: EvoState) -> tuple[EvoState, int]:
+def load_checkpoint(out: Path, template: EvoState | dict[str, EvoState]) -> tuple[EvoState | dict[str, EvoState], int]:
+    """Read `save_checkpoint`'s file into the structure of `template` (one EvoState or {arm: EvoState})."""
     npz = out / "checkpoint.npz"
     if not npz.is_file():
         raise FileNotFoundError(f"--resume: no checkpoint in {out} (expected checkpoint.npz)")
@@ -255,10 +274,16 @@ def load_checkpoint(out: Path, template: EvoState) -> tuple[EvoState, int]:
         arrays = dict(f)
     if _GENERATION not in arrays:
         raise config_lib.ConfigError(f"checkpoint {npz}: no {_GENERATION} entry; not written by mjx-fable evolve")
-    tmpl = template._replace(key=jax.random.key_data(template.key))
-    state = _unflatten(tmpl, arrays, npz)
-    state = state._replace(key=jax.random.wrap_key_data(state.key))
-    return state, int(arrays[_GENERATION])
+    templates = template if isinstance(template, dict) else {"": template}
+    states = {}
+    for name, tpl in templates.items():
+        prefix = f"{name}/" if name else ""
+        tmpl = tpl._replace(key=jax.random.key_data(tpl.key))
+        mine = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)} if prefix else arrays
+        state = _unflatten(tmpl, mine, npz)
+        states[name] = state._replace(key=jax.random.wrap_key_data(state.key))
+    done = int(arrays[_GENERATION])
+    return (states if isinstance(template, dict) else states[""]), done
 
 
 # ---------------------------------------------------------------------------------------------
@@ -300,79 +325,141 @@ def _best_genome_doc(problem: Problem, state: EvoState, generation: int) -> dict
     }
 
 
+class _Arm(NamedTuple):
+    """One evolution of a run folder: a single run (name "", files at the top) or one arm of a sweep."""
+
+    name: str
+    cfg: config_lib.ExperimentConfig
+    folder: Path
+
+
+def _check_resume(out: Path, saved_file: Path, resume: bool, same: Callable[[], bool]) -> None:
+    if resume:
+        if not saved_file.is_file():
+            raise FileNotFoundError(f"--resume: {saved_file} not found; nothing to resume in {out}")
+        if not same():
+            raise config_lib.ConfigError(
+                f"--resume: the config differs from the one saved in {saved_file}; "
+                "resume with the same config (or without --config/overrides, which loads the saved one)"
+            )
+    elif (out / "checkpoint.npz").exists():
+        raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+
+
+def _log_row(g: int, cfg: config_lib.ExperimentConfig, state: EvoState, log: GenLog, wall: float) -> dict:
+    row = {
+        "generation": g,
+        "best_distance": float(np.max(log.distance)),
+        "mean_distance": float(np.mean(log.distance)),
+        "best_so_far": float(np.max(np.asarray(state.best_distance))),
+        "best_rmse": _num(np.asarray(log.rmse).reshape(-1)[np.argmax(log.distance)]),
+        "std": float(np.mean(log.std)),
+        "invalid": int(np.sum(log.invalid)),
+        "not_told": int(np.sum(~np.asarray(log.told))),  # runs whose generation had no valid rollout
+        "fallen": int(np.sum(log.fallen)),
+        "wall_s": round(wall, 3),
+    }
+    if cfg.evolve.n_runs > 1:
+        row["best_distance_per_run"] = np.max(log.distance, axis=1).round(5).tolist()
+    return row
+
+
+def _run_arms(
+    arms: list[_Arm],
+    out: Path,
+    resume: bool,
+    write_config: Callable[[], None],
+    progress: Callable[[int, int, dict], None] | None,
+) -> dict[str, Result]:
+    """Evolve every arm in lockstep: one jitted call per generation advances all of them.
+
+    Arms may differ in genome, controller, population and runs; they share the generation count.
+    Files: each arm's generations.jsonl / best_genome.json / config.yaml in its folder, one checkpoint
+    for all of them in `out` (so a sweep resumes as one run).
+    """
+    t0 = time.perf_counter()
+    # Every config problem surfaces here, before anything is written.
+    problems = {a.name: build_problem(a.cfg) for a in arms}
+    strategies = {a.name: make_strategy(a.cfg.evolve, problems[a.name].gspec.size) for a in arms}
+    states = {a.name: init_state(problems[a.name], strategies[a.name], jax.random.key(a.cfg.evolve.seed)) for a in arms}
+    generations = arms[0].cfg.evolve.generations
+    start = 0
+    if not resume:
+        for a in arms:
+            a.folder.mkdir(parents=True, exist_ok=True)
+            (a.folder / "config.yaml").write_text(config_lib.dump(a.cfg))
+            (a.folder / "generations.jsonl").write_text("")  # a fresh run owns its log
+        write_config()
+    else:
+        states, start = load_checkpoint(out, states)
+        for a in arms:  # drop log lines written after the checkpoint (a crash between log and checkpoint)
+            log_path = a.folder / "generations.jsonl"
+            if log_path.exists():
+                lines = [ln for ln in log_path.read_text().splitlines() if ln.strip()]
+                kept = [ln for ln in lines if json.loads(ln)["generation"] < start]
+                log_path.write_text("".join(ln + "\n" for ln in kept))
+    fns = {a.name: generation_fn(problems[a.name], strategies[a.name]) for a in arms}
+    generation = jax.jit(lambda sts: {name: fns[name](st) for name, st in sts.items()})
+
+    for g in range(start, generations):
+        tg = time.perf_counter()
+        outs = generation(states)
+        states = {name: st for name, (st, _) in outs.items()}
+        logs = jax.device_get({name: lg for name, (_, lg) in outs.items()})
+        wall = time.perf_counter() - tg
+        rows = {}
+        for a in arms:
+            state, log = states[a.name], logs[a.name]
+            rows[a.name] = row = _log_row(g, a.cfg, state, log, wall)
+            with open(a.folder / "generations.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
+            doc = _best_genome_doc(problems[a.name], state, g)
+            _atomic_write(a.folder / "best_genome.json", lambda p: p.write_text(json.dumps(doc, indent=2)))
+        save_checkpoint(out, states if arms[0].name else states[""], g + 1)
+        if progress is not None:
+            progress(g + 1, generations, rows)
+
+    wall = time.perf_counter() - t0
+    return {
+        a.name: Result(
+            out=a.folder,
+            generations=generations,
+            best_distance=np.asarray(states[a.name].best_distance),
+            best_genome=_best_genome_doc(problems[a.name], states[a.name], generations - 1)["runs"],
+            wall_s=wall,
+        )
+        for a in arms
+    }
+
+
 def run(
     cfg: config_lib.ExperimentConfig,
     out: str | Path,
     resume: bool = False,
     progress: Callable[[int, int, dict], None] | None = None,
 ) -> Result:
-    """Run (or resume) an evolution into folder `out`."""
+    """Run (or resume) an evolution into folder `out`. progress(done, total, row) after each generation."""
     out = Path(out)
     config_path = out / "config.yaml"
-    if resume:
-        if not config_path.is_file():
-            raise FileNotFoundError(f"--resume: {config_path} not found; nothing to resume in {out}")
-        saved = config_lib.load(config_path)
-        if saved != cfg:
-            raise config_lib.ConfigError(
-                f"--resume: the config differs from the one saved in {config_path}; "
-                "resume with the same config (or without --config/overrides, which loads the saved one)"
-            )
-    elif (out / "checkpoint.npz").exists():
-        raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    _check_resume(out, config_path, resume, lambda: config_lib.load(config_path) == cfg)
+    report = None if progress is None else (lambda done, total, rows: progress(done, total, rows[""]))
+    return _run_arms([_Arm("", cfg, out)], out, resume, lambda: None, report)[""]
 
-    t0 = time.perf_counter()
-    problem = build_problem(cfg)  # every config problem surfaces here, before anything is written
-    strategy = make_strategy(cfg.evolve, problem.gspec.size)
-    state = init_state(problem, strategy, jax.random.key(cfg.evolve.seed))
-    start = 0
-    log_path = out / "generations.jsonl"
-    if not resume:
-        out.mkdir(parents=True, exist_ok=True)
-        config_path.write_text(config_lib.dump(cfg))
-        log_path.write_text("")  # a fresh run owns its log (drops lines of a run that died before a checkpoint)
-    else:
-        state, start = load_checkpoint(out, state)
-        # Drop log lines written after the checkpoint (a crash between log and checkpoint).
-        if log_path.exists():
-            lines = [ln for ln in log_path.read_text().splitlines() if ln.strip()]
-            kept = [ln for ln in lines if json.loads(ln)["generation"] < start]
-            log_path.write_text("".join(ln + "\n" for ln in kept))
-    generation = make_generation(problem, strategy)
 
-    for g in range(start, cfg.evolve.generations):
-        tg = time.perf_counter()
-        state, log = generation(state)
-        log = jax.device_get(log)
-        wall = time.perf_counter() - tg
-        row = {
-            "generation": g,
-            "best_distance": float(np.max(log.distance)),
-            "mean_distance": float(np.mean(log.distance)),
-            "best_so_far": float(np.max(np.asarray(state.best_distance))),
-            "best_rmse": _num(np.asarray(log.rmse).reshape(-1)[np.argmax(log.distance)]),
-            "std": float(np.mean(log.std)),
-            "invalid": int(np.sum(log.invalid)),
-            "not_told": int(np.sum(~np.asarray(log.told))),  # runs whose generation had no valid rollout
-            "fallen": int(np.sum(log.fallen)),
-            "wall_s": round(wall, 3),
-        }
-        if cfg.evolve.n_runs > 1:
-            row["best_distance_per_run"] = np.max(log.distance, axis=1).round(5).tolist()
-        with open(log_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        _atomic_write(
-            out / "best_genome.json",
-            lambda p: p.write_text(json.dumps(_best_genome_doc(problem, state, g), indent=2)),
-        )
-        save_checkpoint(out, state, g + 1)
-        if progress is not None:
-            progress(g + 1, cfg.evolve.generations, row)
+SWEEP_FILE = "sweep.yaml"
 
-    return Result(
-        out=out,
-        generations=cfg.evolve.generations,
-        best_distance=np.asarray(state.best_distance),
-        best_genome=_best_genome_doc(problem, state, cfg.evolve.generations - 1)["runs"],
-        wall_s=time.perf_counter() - t0,
-    )
+
+def run_sweep(
+    sweep: config_lib.SweepConfig,
+    out: str | Path,
+    resume: bool = False,
+    progress: Callable[[int, int, dict], None] | None = None,
+) -> dict[str, Result]:
+    """Run (or resume) a sweep of named arms into `out`: `out/sweep.yaml`, `out/checkpoint.npz` and one
+    folder per arm (`out/<arm>/`: config.yaml, generations.jsonl, best_genome.json, readable on its own,
+    e.g. by `mjx-fable evaluate out/<arm>`). progress(done, total, {arm: row}) after each generation."""
+    out = Path(out)
+    sweep_path = out / SWEEP_FILE
+    _check_resume(out, sweep_path, resume, lambda: config_lib.load_sweep(sweep_path) == sweep)
+    arms = [_Arm(name, cfg, out / name) for name, cfg in sweep.arms]
+    return _run_arms(arms, out, resume, lambda: sweep_path.write_text(config_lib.dump_sweep(sweep)), progress)

@@ -288,3 +288,63 @@ def test_float64_evaluation_does_not_depend_on_the_batch(runs):
     # within 0.2 s (the float32 analogue moved a 6 s walk by 7 %).
     assert row["distance_mean"] == pytest.approx(alone["rows"][0]["distance_mean"], abs=1e-8)
     assert row["rmse_mean"] == pytest.approx(alone["rows"][0]["rmse_mean"], abs=1e-8)
+
+
+SWEEP = """\
+name: tiny_sweep
+rollout: {duration: 0.2}
+evolve: {generations: 2, population: 4, n_runs: 2}
+arms:
+  after_evo: {evolve: {evolve_pid: true}}
+  in_evo: {evolve: {evolve_pid: false, population: 3}}
+"""
+
+
+def test_sweep_of_two_arms_writes_every_arm_and_resumes_bit_for_bit(tmp_path):
+    path = tmp_path / "sweep.yaml"
+    path.write_text(SWEEP)
+    sweep = config.load_sweep(path)
+    assert [n for n, _ in sweep.arms] == ["after_evo", "in_evo"]
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert cli.main(["evolve", "--config", str(path), "--out", str(full)]) == 0
+
+    def stop_after_first(done, total, rows):
+        assert set(rows) == {"after_evo", "in_evo"}
+        if done == 1:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        evolve.run_sweep(sweep, cut, progress=stop_after_first)
+    assert cli.main(["evolve", "--out", str(cut), "--resume"]) == 0  # finds out/sweep.yaml by itself
+
+    sizes = {"after_evo": 17, "in_evo": 14}  # each arm keeps its own genome: no padding
+    for arm in sizes:
+        for name in ("config.yaml", "generations.jsonl", "best_genome.json"):
+            assert (full / arm / name).is_file(), (arm, name)
+        assert config.load(full / arm / "config.yaml") == sweep.arm(arm)  # each arm readable on its own
+        runs = json.loads((full / arm / "best_genome.json").read_text())["runs"]
+        assert len(runs) == 2 and all(len(r["params"]) == sizes[arm] for r in runs)
+        a = (full / arm / "generations.jsonl").read_text().splitlines()
+        b = (cut / arm / "generations.jsonl").read_text().splitlines()
+        assert len(a) == 2 and [json.loads(x)["best_distance_per_run"] for x in a] == \
+               [json.loads(x)["best_distance_per_run"] for x in b]
+    with np.load(full / "checkpoint.npz") as fa, np.load(cut / "checkpoint.npz") as fb:
+        assert set(fa) == set(fb) and fa["in_evo/.strategy.mean"].shape == (2, 14)
+        for k in fa:
+            np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
+
+
+def test_sweep_config_errors_name_the_arm(tmp_path, capsys):
+    path = tmp_path / "sweep.yaml"
+    path.write_text(SWEEP)
+    with pytest.raises(config.ConfigError, match="arms.in_evo: evolve.population: must be >= 2"):
+        config.load_sweep(path, ["arms.in_evo.evolve.population=1"])
+    with pytest.raises(config.ConfigError, match="arms.nope: no such arm"):
+        config.load_sweep(path, ["arms.nope.evolve.seed=1"])
+    with pytest.raises(config.ConfigError, match="same evolve.generations"):
+        config.load_sweep(path, ["arms.in_evo.evolve.generations=3"])
+    assert config.load_sweep(path, ["evolve.seed=4"]).arm("in_evo").evolve.seed == 4
+    with pytest.raises(config.ConfigError, match="is a sweep"):
+        config.load(path)
+    assert cli.main(["evolve", "--config", str(path), "--out", str(tmp_path / "o"), "arms.after_evo.bogus.x=1"]) == 2
+    assert "arms.after_evo: unknown config key bogus" in capsys.readouterr().err
