@@ -165,6 +165,10 @@ def cmd_bench(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mjx-fable", description=__doc__.splitlines()[0])
+    p.add_argument("--no-cache", action="store_true",
+                   help="do not use the persistent compilation cache (warm starts; see mjx_fable.cache)")
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help="compilation cache folder (default: $MJX_FABLE_CACHE_DIR or ~/.cache/mjx_fable/jax)")
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(sp):
@@ -210,6 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if not args.no_cache:
+        from mjx_fable import cache
+
+        cache.enable(args.cache_dir)
     try:
         return args.fn(args)
     except (config_lib.ConfigError, FileNotFoundError, FileExistsError) as e:
