@@ -14,6 +14,7 @@ Pure functions over a typed state, in the style of an optax ``init``/``update`` 
 
     state = lwpr.init(config, jnp.float32)
     state, y_fit, w_max = lwpr.update(config, state, x, y)      # one training sample
+    state, y_fit, w_max, origin = lwpr.update_with_origin(config, state, x, y)  # + where fields went
     y, activations = lwpr.predict(config, state, x)              # Eq. 7 and the p_k of Eq. 5
     y, conf = lwpr.predict_conf(config, state, x)
 
@@ -453,6 +454,20 @@ def _normalise(config: LWPRConfig, x, dtype):
 def update(config: LWPRConfig, state: LWPRState, x, y):
     """Train on one sample (``lwpr_update``, §3): returns ``(state, y_fit, w_max)``.
 
+    See ``update_with_origin`` for the arguments; this drops its slot map.
+    """
+    state, y_fit, w_max, _ = update_with_origin(config, state, x, y)
+    return state, y_fit, w_max
+
+
+def update_with_origin(config: LWPRConfig, state: LWPRState, x, y):
+    """``update`` that also says where every field went: ``(state, y_fit, w_max, origin)``.
+
+    Creation fills slot ``n_rfs``; pruning moves the last field into the victim's slot. Per-slot
+    quantities kept outside the model (a Purkinje weight per field) follow their field with
+    ``origin``: slot j now holds the field that was in slot ``origin[j]`` before the update, or a new
+    or empty one where ``origin[j] = -1``. Shape (K,), int32.
+
     Args:
       x: input, shape (N,). y: target, shape ().
     Returns:
@@ -460,6 +475,7 @@ def update(config: LWPRConfig, state: LWPRState, x, y):
       y_fit: the library's return value: activation-weighted mean of the *post-update* local
         models of the trustworthy RFs that were updated (0 if none), times norm_out (§3.8).
       w_max: the largest activation before the update (§3.1).
+      origin: the slot map above.
     """
     rfs = state.rfs
     dtype = rfs.c.dtype
@@ -500,6 +516,7 @@ def update(config: LWPRConfig, state: LWPRState, x, y):
                       jnp.where(template, best.beta0, yn),
                       jnp.where(template, best.nreg, config.init_nreg))
     rfs = _set_slot(rfs, jnp.minimum(state.n_rfs, k - 1), do_create, fresh)
+    origin = jnp.where(slots < state.n_rfs, slots, -1)  # a created field's slot was empty before
 
     # §3.9 otherwise pruning (w_sec > w_prune): the RF with the smaller trace of D (the wider one,
     # the library's choice) goes, the last RF moves into its slot and the last slot is emptied.
@@ -511,6 +528,9 @@ def update(config: LWPRConfig, state: LWPRState, x, y):
     empty = _fresh_rf(config, jnp.zeros_like(xn), jnp.zeros_like(yn), init_d, init_m, init_alpha,
                       jnp.zeros_like(yn), config.init_nreg)  # what init() puts in every slot
     rfs = _set_slot(rfs, i_last, prune, empty)
+    # Same two writes on the slot map, in the same order (victim == i_last ends empty, as above).
+    origin = origin.at[victim].set(jnp.where(prune, i_last, origin[victim]))
+    origin = origin.at[i_last].set(jnp.where(prune, -1, origin[i_last]))
 
     state = LWPRState(
         rfs=rfs,
@@ -518,7 +538,7 @@ def update(config: LWPRConfig, state: LWPRState, x, y):
         n_overflow=state.n_overflow + (create & full).astype(jnp.int32),
         n_pruned=state.n_pruned + prune.astype(jnp.int32),
         n_updates=state.n_updates + 1)
-    return state, y_fit * config.norm_out, w_max
+    return state, y_fit * config.norm_out, w_max, origin
 
 
 def _predict_parts(config: LWPRConfig, state: LWPRState, x, cutoff):
