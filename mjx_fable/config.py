@@ -1,6 +1,7 @@
 """Experiment configuration: small frozen dataclasses composed here, validated once.
 
-A config file is YAML with one section per component (`robot`, `rollout`, `pid`, `variants`, `evolve`)
+A config file is YAML with one section per component (`robot`, `rollout`, `pid`, `cerebellum`,
+`variants`, `evolve`)
 plus `name`. The defaults of the dataclasses are the paper's adapt-after-evo protocol, so every command
 runs with no file at all; `configs/adapt_after_evo.yaml` writes the same values out. Overrides are
 `section.key=value` strings (values parsed as YAML). Unknown keys, wrong types and out-of-range
@@ -19,6 +20,7 @@ from typing import Any
 
 import yaml
 
+from mjx_fable.cerebellum import CerebellumConfig
 from mjx_fable.genome import TABLE2_INITIAL
 from mjx_fable.robot import RobotConfig
 from mjx_fable.rollout import RolloutConfig
@@ -109,6 +111,7 @@ class ExperimentConfig:
     robot: RobotConfig = RobotConfig()
     rollout: RolloutConfig = RolloutConfig()
     pid: PIDConfig = PIDConfig()
+    cerebellum: CerebellumConfig = CerebellumConfig()
     variants: VariantsConfig = VariantsConfig()
     evolve: EvolveConfig = EvolveConfig()
 
@@ -116,7 +119,8 @@ class ExperimentConfig:
         """Checks that span sections: times are whole control steps, the CPG's Euler step is stable."""
         dt = self.robot.control_period
         r = self.rollout
-        for key, value in (("duration", r.duration), ("window_start", r.window_start), ("window_end", r.window_end)):
+        for key, value in (("duration", r.duration), ("window_start", r.window_start), ("window_end", r.window_end),
+                           ("rmse_window_start", r.rmse_window_start)):
             if value is not None and abs(value / dt - round(value / dt)) > 1e-6:
                 raise ConfigError(f"rollout.{key}: must be a whole number of control periods ({dt} s), got {value}")
         n = round(r.duration / dt)

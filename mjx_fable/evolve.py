@@ -50,7 +50,7 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
     """Robot, variants and the jitted evaluator of an evolution (traces are never kept here)."""
     m = robot.load_model(cfg.robot)
     try:
-        spec = rollout.make_spec(cfg.robot, dataclasses.replace(cfg.rollout, trace_every=0), m)
+        spec = rollout.make_spec(cfg.robot, dataclasses.replace(cfg.rollout, trace_every=0), m, cfg.cerebellum)
     except ValueError as e:
         raise config_lib.ConfigError(str(e)) from None
     mx = mjx.put_model(m)

@@ -58,7 +58,7 @@ def evaluate_genome(
     params = jax.tree.map(lambda a: a[None], evolve.physical_to_params(cfg, gspec, jnp.asarray(x, jnp.float32)))
 
     m = robot.load_model(cfg.robot)
-    spec = rollout.make_spec(cfg.robot, cfg.rollout, m)
+    spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
     base = robot.grid(vcfg.hip_damping, vcfg.noise_level, vcfg.friction)
     n_base = base.hip_damping.shape[0]
     variants = jax.tree.map(lambda a: jnp.concatenate([a] * repeats), base)  # repeat-major

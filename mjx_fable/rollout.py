@@ -1,4 +1,4 @@
-"""One robot, one parameter set: CPG -> encoder -> PID -> torque -> MJX physics, as one `lax.scan`.
+"""One robot, one parameter set: CPG -> encoder -> controller -> torque -> MJX physics, as one `lax.scan`.
 
 The rollout is written for a single robot; `evaluate` batches it with `vmap` over individuals and over
 variants under one `jit` (DESIGN.md, "Architecture"). Metrics stream in the scan carry; traces are kept
@@ -8,15 +8,23 @@ Per control step k (period dt_c, `substeps` physics steps of `timestep` each):
 
     theta_ref = clip(CPG step, joint range)                         (cpg.py, Eqs. 1-4)
     q_meas    = q + noise_level * |q| * eps,  eps ~ N(0, 1) fresh     (encoder, "% of the signal")
-    u_fb      = PID(theta_ref - q_meas)                              (pid.py)
-    torque    = clip(u_fb, +-1.56 N m)                               (Eq. 10 without u_im)
+    torque    = controller(theta_ref, q_meas)                        (controller.py: `pid` is
+                clip(u_fb, +-1.56 N m); `pid+cerebellum` is Eq. 10, clip(u_fb + u_lwpr + u_pl))
     physics   = substeps x mjx.step with ctrl = torque, friction from the variant's schedule
+
+The controller is chosen by name (`RolloutConfig.controller`) and reached only through
+`controller.Controller`; its state is created afresh in every rollout, so a cerebellum learns from
+zero in every evaluation, as in the paper.
+
+Contribution ratios (the paper's Fig. 5B/F, which does not define them further): the share of module
+i in {fb, lwpr, pl} is sum |u_i| / sum_j |u_j|, sums over the four legs and the steps of an interval
+(the whole run, the RMSE window, or one trace record's block of `trace_every` steps).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +32,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import cpg, pid, robot
+from mjx_fable import cerebellum, controller, cpg, pid, robot
 
 # Any velocity component (m/s or rad/s, free joint included) above this, or a non-finite state,
 # marks a rollout as exploded.
@@ -39,6 +47,9 @@ class RolloutConfig:
     measured (the paper uses the whole run as fitness and 30-50 s in the tests; window_end=None means
     duration). trace_every: record a decimated trace every this many control steps (0 = no trace).
     cpg_r0: initial CPG radius (rad); coupling and gamma: CPG constants (Eqs. 1-2).
+    controller: "pid" or "pid+cerebellum" (controller.CONTROLLERS).
+    rmse_window_start: the tracking RMSE is also measured from this time to the end, i.e. after the
+    cerebellum has learnt (the paper's figures settle after ~20 s); None means min(20 s, duration / 2).
     """
 
     duration: float = 120.0
@@ -48,6 +59,8 @@ class RolloutConfig:
     cpg_r0: float = 0.1
     coupling: float = 5.0
     gamma: float = 4.0
+    controller: str = "pid"
+    rmse_window_start: float | None = None
 
     def __post_init__(self):
         def bad(key, msg):
@@ -68,6 +81,17 @@ class RolloutConfig:
             bad("coupling", f"must be >= 0, got {self.coupling}")
         if not self.gamma > 0:
             bad("gamma", f"must be > 0, got {self.gamma}")
+        if self.controller not in controller.CONTROLLERS:
+            bad("controller", f"must be one of {sorted(controller.CONTROLLERS)}, got {self.controller!r}")
+        if self.rmse_window_start is not None and not 0.0 <= self.rmse_window_start < self.duration:
+            bad("rmse_window_start", f"must lie in [0, duration={self.duration}), got {self.rmse_window_start}")
+
+    @property
+    def rmse_start(self) -> float:
+        """Start of the RMSE window, s (the default resolved)."""
+        if self.rmse_window_start is None:
+            return min(20.0, 0.5 * self.duration)
+        return self.rmse_window_start
 
 
 class Params(NamedTuple):
@@ -84,6 +108,11 @@ class Metrics(NamedTuple):
     forward: jax.Array  # m, x displacement of the torso over the window
     rmse: jax.Array  # rad, tracking RMSE of all hips over the whole run (true angle vs reference)
     rmse_legs: jax.Array  # shape=(4,), rad
+    rmse_window: jax.Array  # rad, tracking RMSE of all hips from rollout.rmse_window_start to the end
+    share: jax.Array  # shape=(3,): contribution ratios of u_fb, u_lwpr, u_pl over the whole run
+    share_window: jax.Array  # shape=(3,): the same over the RMSE window
+    n_rfs_max: jax.Array  # shape=(4,), int32: most receptive fields a leg had (0 under `pid`)
+    n_overflow: jax.Array  # shape=(4,), int32: field creations dropped for want of capacity, per leg
     mean_abs_torque: jax.Array  # N m, mean |torque| over hips and time
     min_up: jax.Array  # lowest z-component of the torso's up axis (< 0: flipped)
     fallen: jax.Array  # bool, the torso flipped at some point
@@ -98,6 +127,10 @@ class Trace(NamedTuple):
     q: jax.Array  # (N, 4) rad, true hip angle
     torque: jax.Array  # (N, 4) N m
     u_fb: jax.Array  # (N, 4) N m
+    u_lwpr: jax.Array  # (N, 4) N m, Eq. 7 (zeros under `pid`)
+    u_pl: jax.Array  # (N, 4) N m, Eq. 8 (zeros under `pid`)
+    share: jax.Array  # (N, 3) contribution ratios of u_fb, u_lwpr, u_pl over each record's block
+    n_rfs: jax.Array  # (N, 4) int32, receptive fields per leg (zeros under `pid`)
     com_z: jax.Array  # (N,) m, torso height
     com_vz: jax.Array  # (N,) m/s, torso vertical speed
     friction: jax.Array  # (N,) ground friction in force (as written into MJX, i.e. floored)
@@ -108,15 +141,21 @@ class _Acc(NamedTuple):
     xy_start: jax.Array
     xy_end: jax.Array
     sq_err: jax.Array  # (4,)
+    sq_err_win: jax.Array  # (4,), over the RMSE window
+    abs_u: jax.Array  # (3,) sum of |u_fb|, |u_lwpr|, |u_pl| over legs and steps
+    abs_u_win: jax.Array  # (3,), over the RMSE window
+    abs_u_block: jax.Array  # (3,), since the last trace record
     abs_torque: jax.Array
     min_up: jax.Array
+    n_rfs_max: jax.Array  # (4,) int32
+    n_overflow: jax.Array  # (4,) int32
     invalid: jax.Array
 
 
 class _Carry(NamedTuple):
     data: mjx.Data
     cpg: cpg.CPGState
-    pid: pid.PIDState
+    ctrl: Any  # the controller's own state (controller.Controller.init)
     acc: _Acc
     k: jax.Array  # control steps done
 
@@ -129,6 +168,7 @@ class RolloutSpec:
     cfg: RolloutConfig
     index: robot.RobotIndex
     data0: mjx.Data
+    controller: controller.Controller
 
     @property
     def n_steps(self) -> int:
@@ -141,13 +181,24 @@ class RolloutSpec:
         return int(round(self.cfg.window_start / dt)), int(round(end / dt))
 
     @property
+    def rmse_window_start(self) -> int:
+        """First control step (0-based) whose tracking error enters `Metrics.rmse_window`."""
+        return int(round(self.cfg.rmse_start / self.robot_cfg.control_period))
+
+    @property
     def block(self) -> int:
         """Control steps between trace records (the whole run when no trace is kept)."""
         return self.cfg.trace_every if self.cfg.trace_every else self.n_steps
 
 
-def make_spec(robot_cfg: robot.RobotConfig, cfg: RolloutConfig, m: mujoco.MjModel) -> RolloutSpec:
-    """Build the static rollout description for model `m` (compiled with `robot_cfg`)."""
+def make_spec(
+    robot_cfg: robot.RobotConfig,
+    cfg: RolloutConfig,
+    m: mujoco.MjModel,
+    cerebellum_cfg: cerebellum.CerebellumConfig = cerebellum.CerebellumConfig(),
+) -> RolloutSpec:
+    """Build the static rollout description for model `m` (compiled with `robot_cfg`); the controller
+    named by `cfg.controller` reads `cerebellum_cfg` if it has a cerebellum."""
     spec_n = int(round(cfg.duration / robot_cfg.control_period))
     if spec_n < 1:
         raise ValueError(f"rollout.duration={cfg.duration} is shorter than one control period")
@@ -155,6 +206,8 @@ def make_spec(robot_cfg: robot.RobotConfig, cfg: RolloutConfig, m: mujoco.MjMode
         raise ValueError(
             f"rollout.trace_every={cfg.trace_every} must divide the number of control steps ({spec_n})"
         )
+    if int(round(cfg.rmse_start / robot_cfg.control_period)) >= spec_n:
+        raise ValueError(f"rollout.rmse_window_start={cfg.rmse_start} leaves no control step before the end")
     index = robot.robot_index(m)
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, 0)
@@ -165,7 +218,14 @@ def make_spec(robot_cfg: robot.RobotConfig, cfg: RolloutConfig, m: mujoco.MjMode
         # give the scan carry the step's own dtypes from the start.
         out = jax.eval_shape(mjx.step, mjx.put_model(m), data0)
         data0 = jax.tree.map(lambda a, o: jnp.asarray(a, o.dtype), data0, out)
-    return RolloutSpec(robot_cfg=robot_cfg, cfg=cfg, index=index, data0=data0)
+    return RolloutSpec(robot_cfg=robot_cfg, cfg=cfg, index=index, data0=data0,
+                       controller=controller.make(cfg.controller, cerebellum_cfg))
+
+
+def _share(abs_u: jax.Array) -> jax.Array:
+    """Contribution ratios (3,) from summed |u_fb|, |u_lwpr|, |u_pl| (3,); zeros if all are zero."""
+    total = jnp.sum(abs_u)
+    return abs_u / jnp.where(total > 0.0, total, 1.0)
 
 
 def _up_z(qpos: jax.Array) -> jax.Array:
@@ -187,7 +247,7 @@ def rollout(
       spec: static description (closed over or passed via functools.partial).
       model: the mjx.Model of this robot (already carrying the variant's damping and first friction).
       variant: this robot's variant (noise level and friction schedule are read here).
-      params: CPG and PID parameters of the individual.
+      params: CPG and PID parameters of the individual (the controller's state starts fresh here).
       key: PRNG key for the encoder noise of this rollout.
     Returns:
       (metrics, trace); the trace has one record per `trace_every` control steps (the state after the
@@ -198,22 +258,31 @@ def rollout(
     dt = spec.robot_cfg.control_period
     n_sub = spec.robot_cfg.substeps
     k_start, k_end = spec.window
+    k_rmse = spec.rmse_window_start
+    ctrl = spec.controller
     dtype = spec.data0.qpos.dtype  # float32 by default; float64 when the model was put under x64
     low = jnp.asarray(idx.joint_low, dtype)
     high = jnp.asarray(idx.joint_high, dtype)
     scheduled = variant.n_segments > 1
 
     data0 = spec.data0
+    zeros3 = jnp.zeros(3, dtype)
     carry0 = _Carry(
         data=data0,
         cpg=cpg.init(params.cpg, spec.cfg.cpg_r0),
-        pid=pid.init(4, dtype),
+        ctrl=ctrl.init(dtype),
         acc=_Acc(
             xy_start=data0.qpos[:2],
             xy_end=data0.qpos[:2],
             sq_err=jnp.zeros(4, dtype),
+            sq_err_win=jnp.zeros(4, dtype),
+            abs_u=zeros3,
+            abs_u_win=zeros3,
+            abs_u_block=zeros3,
             abs_torque=jnp.zeros((), dtype),
             min_up=jnp.ones((), dtype),
+            n_rfs_max=jnp.zeros(4, jnp.int32),
+            n_overflow=jnp.zeros(4, jnp.int32),
             invalid=jnp.zeros((), bool),
         ),
         k=jnp.zeros((), jnp.int32),
@@ -226,8 +295,8 @@ def rollout(
         q = c.data.qpos[idx.hip_qpos]
         eps = jax.random.normal(jax.random.fold_in(key, c.k), (4,))  # N(0, 1), fresh every step
         q_meas = q + variant.noise_level * jnp.abs(q) * eps
-        pid_state, u_fb = pid.step(params.pid, c.pid, theta_ref - q_meas, dt)
-        torque = jnp.clip(u_fb, -robot.MOTOR_LIMIT, robot.MOTOR_LIMIT)
+        ctrl_state, out = ctrl.step(params.pid, c.ctrl, theta_ref, q_meas, dt)
+        torque = out.torque
 
         # The segment in force during this step: looked up at the step's midpoint, so a switch time
         # that is a multiple of dt applies from that step on despite float rounding of k * dt.
@@ -242,20 +311,32 @@ def rollout(
             jnp.max(jnp.abs(d.qvel)) > EXPLODED_QVEL
         )
         a = c.acc
+        sq = (theta_ref - q_after) ** 2  # reference and angle at the same time t + dt
+        in_win = c.k >= k_rmse
+        abs_u = jnp.stack([jnp.sum(jnp.abs(u)) for u in (out.u_fb, out.u_lwpr, out.u_pl)])
         acc = _Acc(
             xy_start=jnp.where(k1 == k_start, xy, a.xy_start),
             xy_end=jnp.where(k1 == k_end, xy, a.xy_end),
-            sq_err=a.sq_err + (theta_ref - q_after) ** 2,  # reference and angle at the same time t + dt
+            sq_err=a.sq_err + sq,
+            sq_err_win=a.sq_err_win + jnp.where(in_win, sq, 0.0),
+            abs_u=a.abs_u + abs_u,
+            abs_u_win=a.abs_u_win + jnp.where(in_win, abs_u, 0.0),
+            abs_u_block=a.abs_u_block + abs_u,
             abs_torque=a.abs_torque + jnp.mean(jnp.abs(torque)),
             min_up=jnp.minimum(a.min_up, _up_z(d.qpos)),
+            n_rfs_max=jnp.maximum(a.n_rfs_max, out.n_rfs),
+            n_overflow=out.n_overflow,
             invalid=a.invalid | bad,
         )
-        record = Trace(t + dt, theta_ref, q_after, torque, u_fb, d.qpos[2], d.qvel[2], friction, xy)
-        return _Carry(d, cpg_state, pid_state, acc, k1), record
+        record = Trace(t + dt, theta_ref, q_after, torque, out.u_fb, out.u_lwpr, out.u_pl,
+                       _share(acc.abs_u_block), out.n_rfs, d.qpos[2], d.qvel[2], friction, xy)
+        return _Carry(d, cpg_state, ctrl_state, acc, k1), record
 
     if spec.cfg.trace_every:
         def block(c, _):
-            # Only the block's last record leaves the inner scan (XLA drops the others' work).
+            # Only the block's last record leaves the inner scan (XLA drops the others' work); its
+            # contribution ratios cover the whole block.
+            c = c._replace(acc=c.acc._replace(abs_u_block=zeros3))
             c, _ = jax.lax.scan(lambda cc, x: (control_step(cc, x)[0], None), c, None, length=spec.block - 1)
             return control_step(c, None)
 
@@ -268,12 +349,18 @@ def rollout(
     n = spec.n_steps
     disp = a.xy_end - a.xy_start
     rmse_legs = jnp.sqrt(a.sq_err / n)
+    n_win = n - k_rmse
     invalid = a.invalid
     metrics = Metrics(
         distance=jnp.where(invalid, 0.0, jnp.linalg.norm(disp)),
         forward=jnp.where(invalid, 0.0, disp[0]),
         rmse=jnp.sqrt(jnp.mean(a.sq_err) / n),
         rmse_legs=rmse_legs,
+        rmse_window=jnp.sqrt(jnp.mean(a.sq_err_win) / n_win),
+        share=_share(a.abs_u),
+        share_window=_share(a.abs_u_win),
+        n_rfs_max=a.n_rfs_max,
+        n_overflow=a.n_overflow,
         mean_abs_torque=a.abs_torque / n,
         min_up=a.min_up,
         fallen=a.min_up < 0.0,

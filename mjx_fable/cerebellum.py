@@ -1,0 +1,140 @@
+"""The cerebellum-like module: one unit learning machine (ULM) per leg (Massi et al. 2019, §2.2).
+
+A ULM is one LWPR model (the granular/cortical layer, ``mjx_fable.lwpr``) plus a Purkinje layer over
+the same receptive fields. For leg i, with x = (theta_ref_i, q_meas_1..4) (rad, shape (5,)) and the
+PID's torque u_fb,i (N m)::
+
+    p_k      = exp(-1/2 (x - c_k)^T D_k (x - c_k))             activations of the LWPR fields  (Eq. 5)
+    u_lwpr   = sum_k p_k y_k(x) / sum_k p_k                     LWPR prediction                 (Eq. 7)
+    u_pl     = sum_k r_k p_k                                    Purkinje layer                  (Eq. 8)
+    r_k     += beta u_fb p_k                                    climbing-fibre teaching signal  (Eq. 9)
+    u_t      = clip(u_fb + u_lwpr + u_pl, +-motor_limit)        command, u_im = u_lwpr + u_pl   (Eq. 10)
+    LWPR    <- update(x, u_t)                                   efference copy of the command
+
+Order inside one control step, and why:
+  1. ``lwpr.predict`` at x with the model as it stands: u_lwpr and the activations p_k. The command
+     must not depend on a model that has already seen this step's target.
+  2. u_pl with the current r (Eq. 8), then r += beta u_fb p_k (Eq. 9): the teaching signal u_fb is
+     the PID's output of this same step, available before the command is formed. u_pl uses the
+     weights from before the update, as a prediction made before the error is known would.
+  3. u_t from Eq. 10, clipped to the motor limit: the torque the motor actually applies.
+  4. ``lwpr.update`` on (x, u_t): the LWPR is taught the applied command (what the paper calls the
+     global motor command), so its target never exceeds what the motor can do. Creation and pruning
+     happen here; the Purkinje weights then follow their fields (``lwpr.update_with_origin``): a new
+     field starts with r = 0, a pruned field's r is dropped, a moved field keeps its r.
+
+Pure functions over a typed state, vmapped over the four legs (never a Python loop over legs)::
+
+    spec = cerebellum.make_spec(CerebellumConfig())      # static, hashable
+    state = cerebellum.init(spec, jnp.float32)           # leaves with leading axis 4
+    state, out = cerebellum.step(spec, state, theta_ref, q_meas, u_fb)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mjx_fable import lwpr
+
+N_LEGS = 4
+N_IN = 1 + N_LEGS  # this leg's reference angle and the four measured hip angles
+
+
+@dataclasses.dataclass(frozen=True)
+class CerebellumConfig:
+    """The `cerebellum` config section. LWPR parameters under the library's names (§2.4, Table 2);
+    every other LWPR parameter stays at the library's default (``lwpr.LWPRConfig``).
+
+    max_rfs: receptive-field capacity K per leg (fields beyond it are counted as overflow).
+    init_D: distance metric of a new field, times the identity (1/rad^2).
+    init_alpha: initial learning rate of the distance metric.
+    w_gen: create a field where no activation exceeds this.
+    add_threshold: MSE ratio for adding a projection direction.
+    beta: Purkinje learning rate of Eq. 9 (0 turns the Purkinje layer off).
+    """
+
+    max_rfs: int = 32
+    init_D: float = 0.7
+    init_alpha: float = 500.0
+    w_gen: float = 0.6
+    add_threshold: float = 0.95
+    beta: float = 0.07
+
+    def __post_init__(self):
+        if not self.beta >= 0.0:
+            raise ValueError(f"cerebellum.beta: must be >= 0, got {self.beta}")
+        # The LWPR config checks the rest; its message names the LWPR field, which is ours too.
+        try:
+            self.lwpr_config()
+        except ValueError as e:
+            raise ValueError(str(e).replace("LWPRConfig.", "cerebellum.")) from None
+
+    def lwpr_config(self) -> lwpr.LWPRConfig:
+        return lwpr.LWPRConfig(n_in=N_IN, max_rfs=self.max_rfs, init_D=self.init_D,
+                               init_alpha=self.init_alpha, w_gen=self.w_gen,
+                               add_threshold=self.add_threshold)
+
+
+@dataclasses.dataclass(frozen=True)
+class CerebellumSpec:
+    """Static description read at trace time: the LWPR config, beta, the motor limit (N m)."""
+
+    lwpr: lwpr.LWPRConfig
+    beta: float
+    motor_limit: float
+
+
+def make_spec(cfg: CerebellumConfig, motor_limit: float) -> CerebellumSpec:
+    return CerebellumSpec(lwpr=cfg.lwpr_config(), beta=float(cfg.beta), motor_limit=float(motor_limit))
+
+
+class ULMState(NamedTuple):
+    """One leg's learning machine; the cerebellum's state is this with a leading axis of 4 legs."""
+
+    lwpr: lwpr.LWPRState
+    r: jax.Array  # shape=(K,), N m: Purkinje weight of the field in each slot (0 in empty slots)
+
+
+class Output(NamedTuple):
+    """Per-leg outputs of one step, each shape (4,)."""
+
+    u_lwpr: jax.Array  # N m, Eq. 7
+    u_pl: jax.Array  # N m, Eq. 8
+    u_t: jax.Array  # N m, the applied (clipped) command of Eq. 10
+    n_rfs: jax.Array  # int32, active receptive fields after the step
+    n_overflow: jax.Array  # int32, field creations dropped so far for want of a free slot
+
+
+def init(spec: CerebellumSpec, dtype=jnp.float32) -> ULMState:
+    """Four empty ULMs (no field, all r = 0)."""
+    one = ULMState(lwpr=lwpr.init(spec.lwpr, dtype), r=jnp.zeros((spec.lwpr.max_rfs,), dtype))
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (N_LEGS,) + a.shape), one)
+
+
+def inputs(theta_ref: jax.Array, q_meas: jax.Array) -> jax.Array:
+    """LWPR inputs of the four legs, shape (4, 5): row i = (theta_ref_i, q_meas_1..4), rad."""
+    return jnp.concatenate([theta_ref[:, None], jnp.broadcast_to(q_meas, (N_LEGS, N_LEGS))], axis=1)
+
+
+def ulm_step(spec: CerebellumSpec, state: ULMState, x: jax.Array, u_fb: jax.Array):
+    """One leg: x shape (5,) rad, u_fb shape () N m -> (state, (u_lwpr, u_pl, u_t)), in the module's order."""
+    u_lwpr, p = lwpr.predict(spec.lwpr, state.lwpr, x)  # 1.
+    u_pl = jnp.sum(state.r * p)  # 2. Eq. 8
+    r = state.r + spec.beta * u_fb * p  # Eq. 9
+    u_t = jnp.clip(u_fb + u_lwpr + u_pl, -spec.motor_limit, spec.motor_limit)  # 3. Eq. 10
+    model, _, _, origin = lwpr.update_with_origin(spec.lwpr, state.lwpr, x, u_t)  # 4.
+    r = jnp.where(origin >= 0, r[jnp.maximum(origin, 0)], 0.0)
+    return ULMState(lwpr=model, r=r), (u_lwpr, u_pl, u_t)
+
+
+def step(spec: CerebellumSpec, state: ULMState, theta_ref: jax.Array, q_meas: jax.Array,
+         u_fb: jax.Array) -> tuple[ULMState, Output]:
+    """All four legs at once (vmap). theta_ref, q_meas: shape (4,) rad; u_fb: shape (4,) N m."""
+    state, (u_lwpr, u_pl, u_t) = jax.vmap(lambda s, x, u: ulm_step(spec, s, x, u))(
+        state, inputs(theta_ref, q_meas), u_fb)
+    return state, Output(u_lwpr=u_lwpr, u_pl=u_pl, u_t=u_t, n_rfs=state.lwpr.n_rfs,
+                         n_overflow=state.lwpr.n_overflow)

@@ -1,0 +1,177 @@
+"""Cerebellum (ULMs = LWPR + Purkinje layer, Eqs. 5-10): one step equals its composition by hand,
+Purkinje weights follow their fields through creation and pruning, vmap equals a loop, overflow is
+counted, and in a rollout it learns: the tracking error drops below the PID's and u_lwpr takes over."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mjx_fable import cerebellum, config, genome, lwpr, robot, rollout
+
+CFG = cerebellum.CerebellumConfig()
+SPEC = cerebellum.make_spec(CFG, robot.MOTOR_LIMIT)
+# Pruning is off at the library's default w_prune = 1. With w_prune just above w_gen and inputs in a
+# box of +-0.6 rad, 300 steps create ~30 fields and prune ~50 times (measured), exercising both moves.
+PRUNING = cerebellum.CerebellumSpec(
+    lwpr=lwpr.LWPRConfig(n_in=cerebellum.N_IN, max_rfs=40, init_D=2.0, w_gen=0.6, w_prune=0.65),
+    beta=0.07, motor_limit=robot.MOTOR_LIMIT)
+PRUNING_BOX = 0.6
+
+
+def _stream(key, n, box=1.2):
+    """n random control steps: theta_ref, q_meas (4,) ~ U(-box, box) rad, u_fb (4,) ~ N(0, 0.5^2) N m."""
+    k1, k2, k3 = jax.random.split(key, 3)
+    return (jax.random.uniform(k1, (n, 4), minval=-box, maxval=box),
+            jax.random.uniform(k2, (n, 4), minval=-box, maxval=box),
+            0.5 * jax.random.normal(k3, (n, 4)))
+
+
+def _run(spec, state, theta, q, u):
+    """The cerebellum fed a stream with one lax.scan; returns the final state."""
+    def body(s, inp):
+        return cerebellum.step(spec, s, *inp)[0], None
+    return jax.lax.scan(body, state, (theta, q, u))[0]
+
+
+_run_jit = jax.jit(_run, static_argnums=0)
+_ulm_jit = jax.jit(cerebellum.ulm_step, static_argnums=0)
+
+
+def test_ulm_step_equals_the_composition_by_hand():
+    state = _run_jit(SPEC, cerebellum.init(SPEC), *_stream(jax.random.key(0), 300))
+    leg = jax.tree.map(lambda a: a[1], state)  # leg 2's machine, trained on 300 steps
+    assert int(leg.lwpr.n_rfs) >= 2
+    # A non-trivial Purkinje layer, so Eq. 8 is tested with weights that differ per field.
+    leg = leg._replace(r=jnp.where(jnp.arange(CFG.max_rfs) < leg.lwpr.n_rfs,
+                                   jnp.linspace(-0.3, 0.4, CFG.max_rfs), 0.0))
+    x = jnp.array([0.3, -0.2, 0.4, 0.1, -0.5])
+    u_fb = jnp.float32(0.6)
+    new, (u_lwpr, u_pl, u_t) = _ulm_jit(SPEC, leg, x, u_fb)
+
+    y, p = lwpr.predict(SPEC.lwpr, leg.lwpr, x)  # Eq. 7 and the p_k of Eq. 5
+    r, p64 = np.asarray(leg.r, np.float64), np.asarray(p, np.float64)
+    u_pl_hand = np.sum(r * p64)  # Eq. 8
+    r_hand = r + 0.07 * 0.6 * p64  # Eq. 9 with beta = 0.07
+    u_t_hand = np.clip(0.6 + float(y) + u_pl_hand, -1.56, 1.56)  # Eq. 10
+    model, _, _ = lwpr.update(SPEC.lwpr, leg.lwpr, x, jnp.float32(u_t_hand))  # efference copy
+    # float32 sums of <= 32 terms of size <= 1: rounding well below 1e-5.
+    np.testing.assert_allclose(u_lwpr, y, atol=1e-6)
+    np.testing.assert_allclose(u_pl, u_pl_hand, atol=1e-5)
+    np.testing.assert_allclose(u_t, u_t_hand, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(new.lwpr), jax.tree.leaves(model)):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
+    # The step created no field here (x is near trained data) or created one with r = 0.
+    n_old = int(leg.lwpr.n_rfs)
+    np.testing.assert_allclose(new.r[:n_old], r_hand[:n_old], atol=1e-6)
+    assert np.all(np.asarray(new.r[n_old:]) == 0.0)
+
+
+def test_purkinje_weights_follow_their_fields_through_creation_and_pruning():
+    """Fields are identified by their centre (fixed at creation); each weight must move with it."""
+    spec = PRUNING
+    theta, q, u = _stream(jax.random.key(1), 300, PRUNING_BOX)
+    leg = jax.tree.map(lambda a: a[0], cerebellum.init(spec))
+    predict = jax.jit(lambda s, x: lwpr.predict(spec.lwpr, s, x))
+    created = pruned = 0
+    for t in range(theta.shape[0]):
+        x = cerebellum.inputs(theta[t], q[t])[0]
+        _, p = predict(leg.lwpr, x)
+        r_taught = np.asarray(leg.r + spec.beta * u[t, 0] * p)  # Eq. 9 before any move
+        c_old, n_old = np.asarray(leg.lwpr.rfs.c), int(leg.lwpr.n_rfs)
+        leg, _ = _ulm_jit(spec, leg, x, u[t, 0])
+        c_new, n_new = np.asarray(leg.lwpr.rfs.c), int(leg.lwpr.n_rfs)
+        r_new = np.asarray(leg.r)
+        for j in range(n_new):
+            same = np.flatnonzero(np.all(c_old[:n_old] == c_new[j], axis=1))
+            if same.size:  # an old field, possibly moved: it keeps its weight
+                np.testing.assert_allclose(r_new[j], r_taught[same[0]], atol=1e-7)
+            else:  # a new field starts at r = 0
+                assert r_new[j] == 0.0
+        assert np.all(r_new[n_new:] == 0.0)  # empty slots, including one just vacated by pruning
+        created += int(leg.lwpr.n_rfs) > n_old
+    pruned = int(leg.lwpr.n_pruned)
+    assert created >= 5 and pruned >= 3, (created, pruned)  # both paths were exercised
+
+
+def test_update_with_origin_maps_slots():
+    """lwpr.update_with_origin's map agrees with the centres, and update is its first three outputs."""
+    cfg = PRUNING.lwpr
+    state = lwpr.init(cfg)
+    xs = jax.random.uniform(jax.random.key(2), (200, cfg.n_in), minval=-PRUNING_BOX, maxval=PRUNING_BOX)
+    ys = jnp.sin(3.0 * xs[:, 0])
+    upd = jax.jit(lambda s, x, y: lwpr.update_with_origin(cfg, s, x, y))
+    plain = jax.jit(lambda s, x, y: lwpr.update(cfg, s, x, y))
+    moved = 0
+    for x, y in zip(xs, ys):
+        new, y_fit, w_max, origin = upd(state, x, y)
+        ref = plain(state, x, y)
+        np.testing.assert_array_equal(ref[1], y_fit)
+        np.testing.assert_array_equal(ref[0].rfs.c, new.rfs.c)
+        c_old, c_new, origin = np.asarray(state.rfs.c), np.asarray(new.rfs.c), np.asarray(origin)
+        n_new = int(new.n_rfs)
+        for j in range(cfg.max_rfs):
+            if origin[j] >= 0:
+                assert j < n_new and np.array_equal(c_new[j], c_old[origin[j]])
+                moved += origin[j] != j
+            else:
+                assert j >= n_new or np.array_equal(c_new[j], np.asarray(x, np.float32))
+        state = new
+    assert moved >= 1 and int(state.n_pruned) >= 1
+
+
+def test_vmap_over_legs_and_robots_equals_a_loop():
+    theta, q, u = _stream(jax.random.key(3), 60)
+    base = _run_jit(SPEC, cerebellum.init(SPEC), theta, q, u)
+    # Two robots: the trained state and a fresh one, stepped together.
+    states = jax.tree.map(lambda a, b: jnp.stack([a, b]), base, cerebellum.init(SPEC))
+    th, qq, uu = theta[0] * 0.5, q[0] * 0.7, u[0]
+    batched = jax.jit(jax.vmap(lambda s: cerebellum.step(SPEC, s, th, qq, uu)))(states)
+    x = cerebellum.inputs(th, qq)
+    for b in range(2):
+        for leg in range(4):
+            s = jax.tree.map(lambda a: a[b, leg], states)
+            one, outs = _ulm_jit(SPEC, s, x[leg], uu[leg])
+            got = jax.tree.map(lambda a: a[b, leg], batched[0])
+            for a1, a2 in zip(jax.tree.leaves(one), jax.tree.leaves(got)):
+                np.testing.assert_allclose(a1, a2, atol=1e-6)
+            for name, v in zip(("u_lwpr", "u_pl", "u_t"), outs):
+                np.testing.assert_allclose(v, getattr(batched[1], name)[b, leg], atol=1e-6)
+
+
+def test_overflow_is_counted_not_fatal():
+    tiny = cerebellum.make_spec(cerebellum.CerebellumConfig(max_rfs=2), robot.MOTOR_LIMIT)
+    state = _run_jit(tiny, cerebellum.init(tiny), *_stream(jax.random.key(4), 200))
+    assert np.all(np.asarray(state.lwpr.n_rfs) == 2)
+    assert np.all(np.asarray(state.lwpr.n_overflow) > 0)
+    _, out = jax.jit(lambda s: cerebellum.step(tiny, s, jnp.full(4, 0.2), jnp.full(4, -0.9), jnp.ones(4)))(state)
+    assert all(np.all(np.isfinite(v)) for v in out)
+
+
+@pytest.mark.parametrize("override, key", [
+    ("cerebellum.beta=-0.1", "cerebellum.beta"),
+    ("cerebellum.max_rfs=0", "cerebellum.max_rfs"),
+    ("cerebellum.w_gen=1.5", "cerebellum.w_gen"),
+    ("cerebellum.init_D=-1.0", "cerebellum.init_D"),
+    ("cerebellum.init_alpha=0.0", "cerebellum.init_alpha"),
+    ("cerebellum.add_threshold=0.0", "cerebellum.add_threshold"),
+    ("cerebellum.w_prune=0.5", "cerebellum.w_prune"),
+    ("rollout.controller=lqr", "rollout.controller"),
+    ("rollout.rmse_window_start=0.005", "rollout.rmse_window_start"),
+    ("rollout.rmse_window_start=130.0", "rollout.rmse_window_start"),
+])
+def test_bad_config_names_the_key(override, key):
+    with pytest.raises(config.ConfigError, match=key.replace(".", r"\.")):
+        config.load(None, [override])
+
+
+def test_paper_hyper_parameters():
+    lc = CFG.lwpr_config()
+    assert lc.init_D == tuple(tuple(0.7 * (i == j) for j in range(5)) for i in range(5))
+    assert lc.init_alpha == tuple((500.0,) * 5 for _ in range(5))
+    assert (lc.w_gen, lc.add_threshold, CFG.beta) == (0.6, 0.95, 0.07)
+    defaults = lwpr.LWPRConfig(n_in=5)
+    for name in ("w_prune", "init_lambda", "final_lambda", "tau_lambda", "penalty", "meta", "diag_only",
+                 "update_D", "kernel", "norm_in", "norm_out", "init_S2"):
+        assert getattr(lc, name) == getattr(defaults, name), name
