@@ -2,13 +2,21 @@
 Purkinje weights follow their fields through creation and pruning, vmap equals a loop, overflow is
 counted, and in a rollout it learns: the tracking error drops below the PID's and u_lwpr takes over."""
 
+import importlib.util
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_fable import cerebellum, config, genome, lwpr, robot, rollout
+from mjx_fable import cerebellum, config, controller, genome, lwpr, robot, rollout
+
+_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "validate_physics.py"
+_spec = importlib.util.spec_from_file_location("validate_physics", _SCRIPT)
+vp = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(vp)
 
 CFG = cerebellum.CerebellumConfig()
 SPEC = cerebellum.make_spec(CFG, robot.MOTOR_LIMIT)
@@ -175,3 +183,88 @@ def test_paper_hyper_parameters():
     for name in ("w_prune", "init_lambda", "final_lambda", "tau_lambda", "penalty", "meta", "diag_only",
                  "update_D", "kernel", "norm_in", "norm_out", "init_S2"):
         assert getattr(lc, name) == getattr(defaults, name), name
+
+
+# ------------------------------------------------------------------------------------------ rollouts
+LEARN_S = 10.0  # s; see test_it_learns for why not the paper's 60 s
+LEARN_WINDOW_S = 5.0  # s; the RMSE is compared over LEARN_WINDOW_S..LEARN_S
+CORNER_S = 0.5  # s, horizon of the corner check
+CORNER_K = 4  # receptive fields per leg there: small, so that overflow happens and must be harmless
+# (name, hip damping N m s/rad, noise fraction, friction): the extremes of the paper's robot population.
+CORNER_VARIANTS = (("low_damping_noisy_slippery", 0.08, 0.10, 0.3), ("high_damping_grippy", 0.25, 0.0, 1.0),
+                   ("noisy_frictionless", 0.15, 0.10, 0.0))
+
+
+def _table1_initial(rcfg):
+    g14 = genome.genome_spec(evolve_pid=False)
+    c, p = genome.decode(g14, genome.to_physical(g14, genome.initial_search(g14)), fixed_pid=genome.FIXED_PID,
+                         coupling=rcfg.coupling, gamma=rcfg.gamma)
+    return rollout.Params(c, p)
+
+
+def _nominal_run(controller):
+    rc = robot.RobotConfig()
+    rcfg = rollout.RolloutConfig(duration=LEARN_S, controller=controller, rmse_window_start=LEARN_WINDOW_S)
+    m = robot.load_model(rc)
+    spec = rollout.make_spec(rc, rcfg, m)
+    v = robot.make_variant(0.15, 0.0, ((0.0, 1.0),))
+    mv = robot.apply_variant(mjx.put_model(m), spec.index, v)
+    return jax.jit(lambda k: rollout.rollout(spec, mv, v, _table1_initial(rcfg), k)[0])(jax.random.key(0))
+
+
+def test_it_learns():
+    """Table 1's initial gait on the nominal robot: with the cerebellum the error after learning is
+    lower, u_lwpr's share grows and u_fb's shrinks (the paper's Fig. 5A/B and E/F trends).
+
+    Measured (2-core CPU, float32, default config): RMSE over 5-10 s PID alone 0.57 rad, PID + cerebellum
+    0.17 rad; over 40-60 s of a 60 s run 0.575 vs 0.19 rad (K = 32, overflowing; the trend is the same).
+    10 s instead of 60 s: the run costs ~2 s instead of ~12 s per controller, each compile ~40-80 s
+    either way, and the gap is already a factor ~3 after 5 s, so the shorter horizon shows the same.
+    """
+    pid_only, cereb = _nominal_run("pid"), _nominal_run("pid+cerebellum")
+    assert not bool(pid_only.invalid) and not bool(cereb.invalid)
+    assert float(cereb.rmse_window) < 0.6 * float(pid_only.rmse_window), (cereb.rmse_window, pid_only.rmse_window)
+    assert int(np.sum(cereb.n_overflow)) == 0  # the default capacity suffices here
+    # The whole run's ratio is a mediant of the first part's and the window's, so window > whole run
+    # means the share grew from the first part to the window (and < means it shrank).
+    fb, lw = 0, 1
+    assert float(cereb.share_window[lw]) > float(cereb.share[lw]) > 0.5
+    assert float(cereb.share_window[fb]) < float(cereb.share[fb])
+    np.testing.assert_allclose(pid_only.share, [1.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def corners():
+    """Corner genomes x extreme robots, CORNER_S seconds, tiny capacity, one jitted call (made twice)."""
+    rc = robot.RobotConfig()
+    rcfg = rollout.RolloutConfig(duration=CORNER_S, controller="pid+cerebellum")
+    m = robot.load_model(rc)
+    spec = rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=CORNER_K))
+    names, x = vp.corner_genomes(n_random=2, seed=0)
+    params = vp.decode_genomes(x, rcfg)
+    variants = robot.stack_variants([robot.make_variant(c, n, ((0.0, mu),)) for _, c, n, mu in CORNER_VARIANTS])
+    model_b, in_axes = robot.batch_model(mjx.put_model(m), spec.index, variants)
+    evaluate = rollout.make_evaluate(spec, in_axes)
+    first = jax.device_get(evaluate(model_b, variants, params, jax.random.key(0))[0])
+    second = jax.device_get(evaluate(model_b, variants, params, jax.random.key(0))[0])
+    return names, first, second
+
+
+def test_no_nan_at_the_corners_and_overflow_is_harmless(corners):
+    names, met, _ = corners
+    bad = [(names[i], CORNER_VARIANTS[j][0]) for i, j in zip(*np.nonzero(met.invalid))]
+    assert not bad, f"invalid rollouts: {bad}"
+    for name in ("rmse", "rmse_window", "share", "share_window", "distance"):
+        assert np.all(np.isfinite(getattr(met, name))), name
+    assert np.all(met.n_rfs_max <= CORNER_K) and np.all(met.n_rfs_max >= 1)
+    assert np.sum(met.n_overflow) > 0  # the capacity was exceeded, counted, and nothing broke
+
+
+def test_state_is_fresh_in_every_rollout(corners):
+    """The ULMs are created empty inside every rollout (controller.init), so nothing learnt survives an
+    evaluation: a second call on the same inputs gives the same results, bit for bit."""
+    fresh = controller.make("pid+cerebellum").init(jnp.float32).cerebellum
+    assert np.all(np.asarray(fresh.lwpr.n_rfs) == 0) and not np.any(np.asarray(fresh.r))
+    _, first, second = corners
+    for a, b in zip(first, second):
+        np.testing.assert_array_equal(a, b)

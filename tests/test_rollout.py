@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_fable import genome, robot, rollout
+from mjx_fable import config, controller, evolve, genome, pid, robot, rollout
 
 DURATION = 0.4  # s: 40 control steps, enough for the legs to move and the noise to matter
 # The vmap-vs-loop comparison runs in float64: batched and single rollouts run the same operations in
@@ -149,3 +149,28 @@ def test_friction_schedule_lookup():
     assert got == [1.0, 1.0, 0.0, 0.0, 0.5, 0.5]
     with pytest.raises(ValueError, match="friction schedule"):
         robot.make_variant(friction=((1.0, 1.0),))
+
+
+def test_pid_controller_carries_no_cerebellum(setup):
+    """Under `pid` (the default) the controller's state is the PID's alone, and the cerebellum's
+    outputs in the trace are zeros (documented in controller.py)."""
+    assert setup["spec"].controller.name == "pid"
+    assert isinstance(setup["spec"].controller.init(jnp.float32), pid.PIDState)
+    tr, met = setup["trace"], setup["metrics"]
+    assert not np.any(np.asarray(tr.u_lwpr)) and not np.any(np.asarray(tr.u_pl)) and not np.any(np.asarray(tr.n_rfs))
+    np.testing.assert_allclose(met.share, np.broadcast_to([1.0, 0.0, 0.0], met.share.shape))
+    np.testing.assert_allclose(tr.share[..., 0], 1.0)
+    # The RMSE window defaults to min(20 s, duration / 2); its error is part of the whole run's.
+    assert setup["spec"].rmse_window_start == int(round(DURATION / 2 / 0.01))
+    assert np.all(np.asarray(met.rmse_window) > 0)
+
+
+def test_build_problem_passes_the_controller_and_its_config():
+    cfg = config.load(None, ["rollout.controller=pid+cerebellum", "cerebellum.max_rfs=7", "rollout.duration=0.1"])
+    problem = evolve.build_problem(cfg)
+    ctrl = problem.spec.controller
+    assert ctrl.name == "pid+cerebellum"
+    state = ctrl.init(jnp.float32)
+    assert state.cerebellum.r.shape == (4, 7)  # four legs, K from the config
+    with pytest.raises(ValueError, match="rollout.controller"):
+        controller.make("mpc")
