@@ -28,7 +28,7 @@ pid:
   ki: 0.005
   kd: 0.04
 cerebellum:
-  max_rfs: 32
+  max_rfs: 128
   init_D: 0.7
   init_alpha: 500.0
   w_gen: 0.6

@@ -57,7 +57,7 @@ class CerebellumConfig:
     beta: Purkinje learning rate of Eq. 9 (0 turns the Purkinje layer off).
     """
 
-    max_rfs: int = 32
+    max_rfs: int = 128
     init_D: float = 0.7
     init_alpha: float = 500.0
     w_gen: float = 0.6

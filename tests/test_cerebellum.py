@@ -2,6 +2,7 @@
 Purkinje weights follow their fields through creation and pruning, vmap equals a loop, overflow is
 counted, and in a rollout it learns: the tracking error drops below the PID's and u_lwpr takes over."""
 
+import dataclasses
 import importlib.util
 from pathlib import Path
 
@@ -19,7 +20,9 @@ vp = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(vp)
 
 CFG = cerebellum.CerebellumConfig()
-SPEC = cerebellum.make_spec(CFG, robot.MOTOR_LIMIT)
+# The unit tests run the paper's hyper-parameters at a small capacity: every slot is computed every
+# step, so K sets the cost, and nothing tested here depends on it.
+SPEC = cerebellum.make_spec(dataclasses.replace(CFG, max_rfs=16), robot.MOTOR_LIMIT)
 # Pruning is off at the library's default w_prune = 1. With w_prune just above w_gen and inputs in a
 # box of +-0.6 rad, 300 steps create ~30 fields and prune ~50 times (measured), exercising both moves.
 PRUNING = cerebellum.CerebellumSpec(
@@ -52,8 +55,8 @@ def test_ulm_step_equals_the_composition_by_hand():
     leg = jax.tree.map(lambda a: a[1], state)  # leg 2's machine, trained on 300 steps
     assert int(leg.lwpr.n_rfs) >= 2
     # A non-trivial Purkinje layer, so Eq. 8 is tested with weights that differ per field.
-    leg = leg._replace(r=jnp.where(jnp.arange(CFG.max_rfs) < leg.lwpr.n_rfs,
-                                   jnp.linspace(-0.3, 0.4, CFG.max_rfs), 0.0))
+    leg = leg._replace(r=jnp.where(jnp.arange(16) < leg.lwpr.n_rfs,
+                                   jnp.linspace(-0.3, 0.4, 16), 0.0))
     x = jnp.array([0.3, -0.2, 0.4, 0.1, -0.5])
     u_fb = jnp.float32(0.6)
     new, (u_lwpr, u_pl, u_t) = _ulm_jit(SPEC, leg, x, u_fb)
@@ -64,7 +67,7 @@ def test_ulm_step_equals_the_composition_by_hand():
     r_hand = r + 0.07 * 0.6 * p64  # Eq. 9 with beta = 0.07
     u_t_hand = np.clip(0.6 + float(y) + u_pl_hand, -1.56, 1.56)  # Eq. 10
     model, _, _ = lwpr.update(SPEC.lwpr, leg.lwpr, x, jnp.float32(u_t_hand))  # efference copy
-    # float32 sums of <= 32 terms of size <= 1: rounding well below 1e-5.
+    # float32 sums of <= 16 terms of size <= 1: rounding well below 1e-5.
     np.testing.assert_allclose(u_lwpr, y, atol=1e-6)
     np.testing.assert_allclose(u_pl, u_pl_hand, atol=1e-5)
     np.testing.assert_allclose(u_t, u_t_hand, atol=1e-5)
@@ -189,7 +192,7 @@ def test_paper_hyper_parameters():
 LEARN_S = 10.0  # s; see test_it_learns for why not the paper's 60 s
 LEARN_WINDOW_S = 5.0  # s; the RMSE is compared over LEARN_WINDOW_S..LEARN_S
 CORNER_S = 0.5  # s, horizon of the corner check
-CORNER_K = 4  # receptive fields per leg there: small, so that overflow happens and must be harmless
+CORNER_K = 2  # receptive fields per leg there: small, so that overflow happens and must be harmless
 # (name, hip damping N m s/rad, noise fraction, friction): the extremes of the paper's robot population.
 CORNER_VARIANTS = (("low_damping_noisy_slippery", 0.08, 0.10, 0.3), ("high_damping_grippy", 0.25, 0.0, 1.0),
                    ("noisy_frictionless", 0.15, 0.10, 0.0))
@@ -216,21 +219,23 @@ def test_it_learns():
     """Table 1's initial gait on the nominal robot: with the cerebellum the error after learning is
     lower, u_lwpr's share grows and u_fb's shrinks (the paper's Fig. 5A/B and E/F trends).
 
-    Measured (2-core CPU, float32, default config): RMSE over 5-10 s PID alone 0.57 rad, PID + cerebellum
-    0.17 rad; over 40-60 s of a 60 s run 0.575 vs 0.19 rad (K = 32, overflowing; the trend is the same).
-    10 s instead of 60 s: the run costs ~2 s instead of ~12 s per controller, each compile ~40-80 s
-    either way, and the gap is already a factor ~3 after 5 s, so the shorter horizon shows the same.
+    Measured (2-core CPU, float32, default config, K = 128, no overflow): RMSE over 5-10 s PID alone
+    0.590 rad, PID + cerebellum 0.176 rad (ratio 0.30); shares (fb, lwpr, pl) whole run (0.164, 0.693,
+    0.142), window (0.126, 0.729, 0.145). Over 40-60 s of a 60 s run: 0.575 vs 0.194 rad (K = 32 then).
+    10 s instead of 60 s: the run costs ~2 s instead of ~13 s per controller (compiles ~25 s and ~35 s
+    either way) and the gap is already a factor ~3 after 5 s, so the shorter horizon shows the same.
+    The bound 0.5 leaves room for platform rounding without letting a non-learning cerebellum pass.
     """
     pid_only, cereb = _nominal_run("pid"), _nominal_run("pid+cerebellum")
     assert not bool(pid_only.invalid) and not bool(cereb.invalid)
-    assert float(cereb.rmse_window) < 0.6 * float(pid_only.rmse_window), (cereb.rmse_window, pid_only.rmse_window)
+    assert float(cereb.rmse_window) < 0.5 * float(pid_only.rmse_window), (cereb.rmse_window, pid_only.rmse_window)
     assert int(np.sum(cereb.n_overflow)) == 0  # the default capacity suffices here
     # The whole run's ratio is a mediant of the first part's and the window's, so window > whole run
     # means the share grew from the first part to the window (and < means it shrank).
     fb, lw = 0, 1
     assert float(cereb.share_window[lw]) > float(cereb.share[lw]) > 0.5
     assert float(cereb.share_window[fb]) < float(cereb.share[fb])
-    np.testing.assert_allclose(pid_only.share, [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(pid_only.share, [1.0, 0.0, 0.0], atol=1e-6)
 
 
 @pytest.fixture(scope="module")

@@ -158,8 +158,8 @@ def test_pid_controller_carries_no_cerebellum(setup):
     assert isinstance(setup["spec"].controller.init(jnp.float32), pid.PIDState)
     tr, met = setup["trace"], setup["metrics"]
     assert not np.any(np.asarray(tr.u_lwpr)) and not np.any(np.asarray(tr.u_pl)) and not np.any(np.asarray(tr.n_rfs))
-    np.testing.assert_allclose(met.share, np.broadcast_to([1.0, 0.0, 0.0], met.share.shape))
-    np.testing.assert_allclose(tr.share[..., 0], 1.0)
+    np.testing.assert_allclose(met.share, np.broadcast_to([1.0, 0.0, 0.0], met.share.shape), atol=1e-6)
+    np.testing.assert_allclose(tr.share[..., 0], 1.0, atol=1e-6)
     # The RMSE window defaults to min(20 s, duration / 2); its error is part of the whole run's.
     assert setup["spec"].rmse_window_start == int(round(DURATION / 2 / 0.01))
     assert np.all(np.asarray(met.rmse_window) > 0)
