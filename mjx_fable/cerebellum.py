@@ -25,7 +25,7 @@ Order inside one control step, and why:
 
 Pure functions over a typed state, vmapped over the four legs (never a Python loop over legs)::
 
-    spec = cerebellum.make_spec(CerebellumConfig())      # static, hashable
+    spec = cerebellum.make_spec(CerebellumConfig(), 1.56)  # static, hashable; motor limit in N m
     state = cerebellum.init(spec, jnp.float32)           # leaves with leading axis 4
     state, out = cerebellum.step(spec, state, theta_ref, q_meas, u_fb)
 """
