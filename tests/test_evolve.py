@@ -94,6 +94,8 @@ def test_invalid_rollouts_rank_worst():
     m = rollout.Metrics(
         distance=jnp.array([[1.0], [jnp.nan], [0.5], [2.0]]),
         forward=jnp.zeros((4, 1)), rmse=jnp.zeros((4, 1)), rmse_legs=jnp.zeros((4, 1, 4)),
+        rmse_window=jnp.zeros((4, 1)), share=jnp.zeros((4, 1, 3)), share_window=jnp.zeros((4, 1, 3)),
+        n_rfs_max=jnp.zeros((4, 1, 4), jnp.int32), n_overflow=jnp.zeros((4, 1, 4), jnp.int32),
         mean_abs_torque=jnp.zeros((4, 1)), min_up=jnp.ones((4, 1)), fallen=jnp.zeros((4, 1), bool),
         invalid=jnp.array([[False], [False], [False], [True]]),
     )
@@ -207,8 +209,10 @@ def _stub_problem(problem, distance_fn):
         distance, invalid = distance_fn(params, p, v)
         zeros = jnp.zeros((p, v))
         return rollout.Metrics(distance=distance, forward=distance, rmse=jnp.full((p, v), jnp.nan),
-                               rmse_legs=jnp.zeros((p, v, 4)), mean_abs_torque=zeros, min_up=zeros + 1,
-                               fallen=zeros > 1, invalid=invalid), None
+                               rmse_legs=jnp.zeros((p, v, 4)), rmse_window=jnp.full((p, v), jnp.nan),
+                               share=jnp.zeros((p, v, 3)), share_window=jnp.zeros((p, v, 3)),
+                               n_rfs_max=jnp.zeros((p, v, 4), jnp.int32), n_overflow=jnp.zeros((p, v, 4), jnp.int32),
+                               mean_abs_torque=zeros, min_up=zeros + 1, fallen=zeros > 1, invalid=invalid), None
 
     return problem._replace(evaluate=evaluate)
 
