@@ -12,6 +12,7 @@ robot:
   fixed_joint_deg: 90.0
   armature: 0.001
   hip_frictionloss: 0.1
+  leg_inertial: offset
   hip_convention: nrp
 rollout:
   duration: 120.0

@@ -34,6 +34,16 @@ MOTOR_LIMIT = 1.56  # N m, effort limit of a Fable module
 MIN_FRICTION = 1e-4  # floor on the friction written into MJX (0 itself gives NaN there)
 
 HIP_CONVENTIONS = ("nrp", "uniform")
+LEG_INERTIALS = ("offset", "sdf")
+LEG_MASS = 0.1  # kg, the top (leg) link of a Fable module (SDF)
+# The SDF's leg link: centre of mass on the hip axis, inertia 2.45e-4 kg m^2 about that axis (its izz; the
+# SDF link frame has z along joint 2). In MuJoCo's leg body frame the hip axis is y, and with the centre of
+# mass at the joint (the body origin) no parallel-axis term is added, so 2.45e-4 goes in the y slot of the
+# CoM-frame diagonal. DESIGN.md records no other component: a large inertia about y means mass spread in
+# the x-z plane, for which I_x + I_z >= I_y (MuJoCo rejects less); each is set to 0.525 I_y, i.e. a thin
+# plate with a little thickness. They enter only the torso's roll and yaw (joint 1 is fixed).
+SDF_LEG_IYY = 2.45e-4
+SDF_LEG_INERTIA = (0.525 * SDF_LEG_IYY, SDF_LEG_IYY, 0.525 * SDF_LEG_IYY)  # kg m^2, diagonal, CoM frame
 
 _SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
 _CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
@@ -51,7 +61,9 @@ class RobotConfig:
     timestep: physics step, s. control_period: controller period, s (an integer multiple of timestep).
     iterations / ls_iterations: constraint-solver and line-search iterations. fixed_joint_deg: the
     baked angle of joint 1 (90 = legs down). armature: reflected rotor inertia of a hip, kg m^2.
-    hip_frictionloss: Coulomb friction of a hip, N m. hip_convention: what a positive hip angle means —
+    hip_frictionloss: Coulomb friction of a hip, N m. leg_inertial: the leg link's mass distribution —
+    "offset" (centre of mass 3 cm below the hip, 1.37e-4 kg m^2 about it) or "sdf" (the NRP model's:
+    centre of mass on the hip axis, 2.45e-4 kg m^2 about it); see `_set_leg_inertial`. hip_convention: what a positive hip angle means —
     "nrp" (the NRP model the paper used: left feet swing forward, right feet backward) or "uniform"
     (every foot forward); see `hip_axis`. Hip damping and ground friction are per-robot quantities:
     they live in `Variant` (the MJCF's 0.15 N m s/rad and friction 1 are the nominal robot).
@@ -66,6 +78,7 @@ class RobotConfig:
     fixed_joint_deg: float = 90.0
     armature: float = 0.001
     hip_frictionloss: float = 0.1
+    leg_inertial: str = "offset"
     hip_convention: str = "nrp"
 
     def __post_init__(self):
@@ -83,6 +96,11 @@ class RobotConfig:
         _check(0.0 < self.fixed_joint_deg <= 90.0, "fixed_joint_deg", f"must lie in (0, 90], got {self.fixed_joint_deg}")
         _check(self.armature >= 0.0, "armature", f"must be >= 0, got {self.armature}")
         _check(self.hip_frictionloss >= 0.0, "hip_frictionloss", f"must be >= 0, got {self.hip_frictionloss}")
+        _check(
+            self.leg_inertial in LEG_INERTIALS,
+            "leg_inertial",
+            f"must be one of {list(LEG_INERTIALS)}, got {self.leg_inertial!r}",
+        )
         _check(
             self.hip_convention in HIP_CONVENTIONS,
             "hip_convention",
@@ -123,6 +141,20 @@ def hip_axis(leg: str, convention: str) -> np.ndarray:
     return forward
 
 
+def _set_leg_inertial(body, kind: str) -> None:
+    """Write a leg body's inertial (MjSpec body) for `RobotConfig.leg_inertial`.
+
+    "offset" keeps the MJCF's (0.1 kg at 3 cm below the hip, 4.7e-5 kg m^2 about the CoM: 1.37e-4 about
+    the hip). "sdf" puts the CoM on the hip (the body origin is the joint) with SDF_LEG_INERTIA.
+    """
+    if kind == "sdf":
+        body.mass = LEG_MASS
+        body.ipos = [0.0, 0.0, 0.0]
+        body.iquat = [1.0, 0.0, 0.0, 0.0]
+        body.inertia = list(SDF_LEG_INERTIA)
+        body.explicitinertial = True
+
+
 def load_model(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -> mujoco.MjModel:
     """Compile the Fable MJCF with the physics options of `cfg` (native MuJoCo, float64)."""
     path = Path(path)
@@ -137,6 +169,7 @@ def load_model(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) 
     for leg, module in zip(LEGS, MODULES):
         spec.body(module).quat = _module_quat(leg, cfg.fixed_joint_deg)
     for leg, name in zip(LEGS, HIP_JOINTS):
+        _set_leg_inertial(spec.body(f"{leg}_leg"), cfg.leg_inertial)
         joint = spec.joint(name)
         joint.axis = hip_axis(leg, cfg.hip_convention)
         joint.armature = cfg.armature
