@@ -14,9 +14,13 @@ Two studies, each one jitted, vmapped `rollout.make_evaluate` call over (genomes
            with the fixed PID, not the paper's adapt-in-evo controller.
 * chatter: the armature question. Table 1's three CPGs with PID gains at Kd = 0.06 (Table 2's upper
            bound) and Kp, Ki at the four corners of Table 2's box, hip damping 0.08 (the paper's lowest),
-           armature 0 vs 1e-3, 20 s with every control step traced: the fraction of control steps on
+           armature 0 vs 1e-3 (plus a positive control: no armature at hip damping 0.04, which the
+           linear analysis below predicts to be unstable), 20 s with every control step traced: the fraction of control steps on
            which a hip's torque changes sign (a sampled loop past its stability limit alternates sign on
            nearly every step).
+
+Plus (no simulation) the spectral radius of the linear sampled PD loop of one hip, I q'' + b q' = tau with
+tau held over the control period, for the leg inertias, dampings and armatures in question.
 
 Models that differ in static parameters (hip axis, leg inertial, friction loss, armature, damping) are
 batched like robot.batch_model batches variants: every mjx.Model leaf that differs between the compiled
@@ -66,6 +70,7 @@ GENOMES = {
 NOMINAL_DAMPING = 0.15  # N m s/rad, the MJCF's hip damping (the nominal robot)
 CHATTER_DAMPING = 0.08  # N m s/rad, the paper's lowest hip damping (least damped loop)
 CHATTER_KD = 0.06  # N m s/rad, Table 2's upper bound
+CONTROL_DAMPING = 0.005  # N m s/rad, far below the paper's range: the linear sampled loop is unstable there
 NOISE = 0.02  # encoder noise of the spread runs, fraction of the signal
 
 BASE = robot.RobotConfig(hip_convention="nrp", leg_inertial="offset", hip_frictionloss=0.1, armature=1e-3)
@@ -125,6 +130,55 @@ def stack_models(models: list[mujoco.MjModel]) -> tuple[mjx.Model, mjx.Model]:
         leaves.append(col[0] if same else jnp.stack([jnp.asarray(c) for c in col]))
         axes.append(None if same else 0)
     return jax.tree_util.tree_unflatten(treedef, leaves), jax.tree_util.tree_unflatten(treedef, axes)
+
+
+def sampled_pd_radius(inertia: float, damping: float, kp: float, kd: float, dt: float) -> float:
+    """Spectral radius of one hip's sampled PD loop (> 1: unstable, a negative pole alternates sign).
+
+    Plant I q'' + b q' = tau, tau held constant over dt (exact zero-order-hold discretisation); controller
+    tau_k = -Kp q_k - Kd (q_k - q_{k-1}) / dt, as pid.py (the slow integral term is left out). State
+    (q, v, q_prev). With b = 0 this is the Kd dt / I < 2 rule; with the hip damping the velocity settles
+    within I / b, and the rule no longer applies.
+    """
+    from scipy.linalg import expm
+
+    a = np.array([[0.0, 1.0], [0.0, -damping / inertia]])
+    bvec = np.array([[0.0], [1.0 / inertia]])
+    zoh = expm(np.block([[a, bvec], [np.zeros((1, 3))]]) * dt)
+    ad, bd = zoh[:2, :2], zoh[:2, 2:]
+    gain = np.array([[-(kp + kd / dt), 0.0, kd / dt]])
+    f = np.zeros((3, 3))
+    f[:2, :2] = ad
+    f[:2, :] += bd @ gain
+    f[2, 0] = 1.0
+    return float(np.max(np.abs(np.linalg.eigvals(f))))
+
+
+def run_poles() -> list[dict]:
+    """sampled_pd_radius at Kd = 0.06 (and 0.02, 0.04), Kp at Table 2's bounds, over I, b and armature."""
+    legs = {"offset": 1.37e-4, "sdf": robot.SDF_LEG_IYY}  # kg m^2 about the hip (tests/test_robot.py)
+    rows = []
+    for leg, i_leg in legs.items():
+        for arm in (0.0, 1e-3):
+            for b in (0.0, CONTROL_DAMPING, 0.02, CHATTER_DAMPING, NOMINAL_DAMPING, 0.25):
+                for kd in (0.02, 0.04, CHATTER_KD):
+                    r = max(sampled_pd_radius(i_leg + arm, b, kp, kd, 0.01) for kp in genome.BOUNDS["kp"])
+                    rows.append({"leg_inertial": leg, "armature": arm, "hip_damping": b, "kd": kd,
+                                 "inertia": i_leg + arm, "kd_dt_over_I": kd * 0.01 / (i_leg + arm),
+                                 "inertia_over_damping_s": (i_leg + arm) / b if b else None,
+                                 "spectral_radius": r})
+    return rows
+
+
+def print_poles(rows: list[dict]) -> None:
+    print("\n== linear sampled PD loop, dt 10 ms, worst of Kp 0.5 / 1.0: spectral radius (>1 unstable)")
+    print(f"{'leg':6s} {'armature':>8s} {'b':>6s} {'I/b ms':>7s} " + " ".join(f"Kd={kd:<5g}" for kd in (0.02, 0.04, 0.06)))
+    keys = sorted({(r["leg_inertial"], r["armature"], r["hip_damping"]) for r in rows})
+    for leg, arm, b in keys:
+        rs = [r for r in rows if (r["leg_inertial"], r["armature"], r["hip_damping"]) == (leg, arm, b)]
+        tau = rs[0]["inertia_over_damping_s"]
+        print(f"{leg:6s} {arm:8.0e} {b:6.3f} {('%.2f' % (1e3 * tau)) if tau else '-':>7s} "
+              + " ".join(f"{r['spectral_radius']:8.3f}" for r in rs))
 
 
 def sign_flips(torque: np.ndarray) -> np.ndarray:
@@ -203,10 +257,12 @@ def run_chatter(args) -> dict:
         labels += [(g, kp, ki) for g in names]
         params.append(genome_params(names, rcfg_roll, dict(kp=kp, ki=ki, kd=CHATTER_KD)))
     params = jax.tree.map(lambda *xs: jnp.concatenate(xs), *params)
-    armatures = (0.0, 1e-3)
-    models = [compile_model(dataclasses.replace(BASE, armature=a), CHATTER_DAMPING) for a in armatures]
+    # (armature, hip damping): the two of the question, and a positive control that `sampled_pd_radius`
+    # predicts to be unstable (no armature, b = 0.005: spectral radius 1.4), to show the metric sees chatter.
+    cases = ((0.0, CHATTER_DAMPING), (1e-3, CHATTER_DAMPING), (0.0, CONTROL_DAMPING))
+    models = [compile_model(dataclasses.replace(BASE, armature=a), b) for a, b in cases]
     model_b, in_axes = stack_models(models)
-    variants = robot.stack_variants([robot.make_variant(CHATTER_DAMPING, 0.0, 1.0) for _ in armatures])
+    variants = robot.stack_variants([robot.make_variant(b, 0.0, 1.0) for _, b in cases])
     spec = rollout.make_spec(BASE, rcfg_roll, models[0])
     t0 = time.perf_counter()
     metrics, trace = jax.block_until_ready(
@@ -215,9 +271,9 @@ def run_chatter(args) -> dict:
     flips = sign_flips(np.asarray(trace.torque))
     rows = []
     for p, (g, kp, ki) in enumerate(labels):
-        for v, a in enumerate(armatures):
+        for v, (a, b) in enumerate(cases):
             rows.append({"genome": g, "kp": kp, "ki": ki, "kd": CHATTER_KD, "armature": a,
-                         "hip_damping": CHATTER_DAMPING, "torque_sign_flips": float(flips[p, v]),
+                         "hip_damping": b, "torque_sign_flips": float(flips[p, v]),
                          "rmse_rad": float(metrics.rmse[p, v]), "distance_m": float(metrics.distance[p, v]),
                          "invalid": bool(metrics.invalid[p, v])})
     return {"duration_s": args.chatter_duration, "wall_s": wall, "rows": rows}
@@ -238,19 +294,19 @@ def print_main(res: dict) -> None:
 
 
 def print_chatter(res: dict) -> None:
-    print(f"\n== chatter: {res['duration_s']} s, hip damping {CHATTER_DAMPING}, Kd {CHATTER_KD}, {res['wall_s']:.0f} s wall")
-    print(f"{'genome':10s} {'kp':>4s} {'ki':>6s} {'armature':>8s} {'flips':>6s} {'rmse':>6s} {'dist m':>7s}")
+    print(f"\n== chatter: {res['duration_s']} s, Kd {CHATTER_KD}, {res['wall_s']:.0f} s wall")
+    print(f"{'genome':10s} {'kp':>4s} {'ki':>6s} {'armature':>8s} {'damping':>7s} {'flips':>6s} {'rmse':>6s} {'dist m':>7s}")
     for r in res["rows"]:
-        print(f"{r['genome']:10s} {r['kp']:4.2f} {r['ki']:6.3f} {r['armature']:8.0e} {r['torque_sign_flips']:6.3f} "
-              f"{r['rmse_rad']:6.3f} {r['distance_m']:7.3f}")
-    for a in (0.0, 1e-3):
-        f = [r["torque_sign_flips"] for r in res["rows"] if r["armature"] == a]
-        print(f"armature {a:g}: sign flips mean {np.mean(f):.4f}, max {np.max(f):.4f}")
+        print(f"{r['genome']:10s} {r['kp']:4.2f} {r['ki']:6.3f} {r['armature']:8.0e} {r['hip_damping']:7.2f} "
+              f"{r['torque_sign_flips']:6.3f} {r['rmse_rad']:6.3f} {r['distance_m']:7.3f}")
+    for a, b in sorted({(r["armature"], r["hip_damping"]) for r in res["rows"]}):
+        f = [r["torque_sign_flips"] for r in res["rows"] if (r["armature"], r["hip_damping"]) == (a, b)]
+        print(f"armature {a:g}, damping {b:g}: sign flips mean {np.mean(f):.4f}, min {np.min(f):.4f}, max {np.max(f):.4f}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", choices=("all", "main", "chatter"), default="all")
+    ap.add_argument("--part", choices=("all", "main", "chatter", "poles"), default="all")
     ap.add_argument("--duration", type=float, default=120.0, help="s, main study")
     ap.add_argument("--chatter-duration", type=float, default=20.0, help="s, chatter study")
     ap.add_argument("--seeds", type=int, default=3, help=f"noise draws at noise {NOISE} for the spread runs")
@@ -260,6 +316,8 @@ def main() -> None:
     out = {"machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
                       f"jax {jax.__version__} ({jax.default_backend()}), mujoco {mujoco.__version__}",
            "genomes": GENOMES}
+    out["poles"] = run_poles()
+    print_poles(out["poles"])
     if args.part in ("all", "chatter"):
         out["chatter"] = run_chatter(args)
         print_chatter(out["chatter"])
