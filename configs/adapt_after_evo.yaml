@@ -10,9 +10,9 @@ robot:
   iterations: 8
   ls_iterations: 8
   fixed_joint_deg: 90.0
-  armature: 0.001
+  armature: 0.0
   hip_frictionloss: 0.1
-  leg_inertial: offset
+  leg_inertial: sdf
   hip_convention: nrp
 rollout:
   duration: 120.0

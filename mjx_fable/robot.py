@@ -42,6 +42,8 @@ LEG_MASS = 0.1  # kg, the top (leg) link of a Fable module (SDF)
 # CoM-frame diagonal. DESIGN.md records no other component: a large inertia about y means mass spread in
 # the x-z plane, for which I_x + I_z >= I_y (MuJoCo rejects less); each is set to 0.525 I_y, i.e. a thin
 # plate with a little thickness. They enter only the torso's roll and yaw (joint 1 is fixed).
+OFFSET_LEG_POS = (0.0, 0.0, -0.03)  # m, the "offset" leg CoM below the hip
+OFFSET_LEG_INERTIA = (4.7e-5, 4.7e-5, 3.4e-5)  # kg m^2, about that CoM
 SDF_LEG_IYY = 2.45e-4
 SDF_LEG_INERTIA = (0.525 * SDF_LEG_IYY, SDF_LEG_IYY, 0.525 * SDF_LEG_IYY)  # kg m^2, diagonal, CoM frame
 
@@ -60,10 +62,12 @@ class RobotConfig:
 
     timestep: physics step, s. control_period: controller period, s (an integer multiple of timestep).
     iterations / ls_iterations: constraint-solver and line-search iterations. fixed_joint_deg: the
-    baked angle of joint 1 (90 = legs down). armature: reflected rotor inertia of a hip, kg m^2.
-    hip_frictionloss: Coulomb friction of a hip, N m. leg_inertial: the leg link's mass distribution —
-    "offset" (centre of mass 3 cm below the hip, 1.37e-4 kg m^2 about it) or "sdf" (the NRP model's:
-    centre of mass on the hip axis, 2.45e-4 kg m^2 about it); see `_set_leg_inertial`. hip_convention: what a positive hip angle means —
+    baked angle of joint 1 (90 = legs down). armature: reflected rotor inertia of a hip, kg m^2 (0 as in
+    the SDF: the hip damping keeps the sampled PID stable without it, docs/physics.md).
+    hip_frictionloss: Coulomb friction of a hip, N m (the SDF's 1.0 stalls the PID-only gaits; 0.1 is
+    kept, docs/decisions.md "SDF dynamics"). leg_inertial: the leg link's mass distribution — "sdf" (the
+    NRP model's: centre of mass on the hip axis, 2.45e-4 kg m^2 about it) or "offset" (centre of mass
+    3 cm below the hip, 1.37e-4 kg m^2 about it); see `_set_leg_inertial`. hip_convention: what a positive hip angle means —
     "nrp" (the NRP model the paper used: left feet swing forward, right feet backward) or "uniform"
     (every foot forward); see `hip_axis`. Hip damping and ground friction are per-robot quantities:
     they live in `Variant` (the MJCF's 0.15 N m s/rad and friction 1 are the nominal robot).
@@ -76,9 +80,9 @@ class RobotConfig:
     iterations: int = 8
     ls_iterations: int = 8
     fixed_joint_deg: float = 90.0
-    armature: float = 0.001
+    armature: float = 0.0
     hip_frictionloss: float = 0.1
-    leg_inertial: str = "offset"
+    leg_inertial: str = "sdf"
     hip_convention: str = "nrp"
 
     def __post_init__(self):
@@ -142,17 +146,21 @@ def hip_axis(leg: str, convention: str) -> np.ndarray:
 
 
 def _set_leg_inertial(body, kind: str) -> None:
-    """Write a leg body's inertial (MjSpec body) for `RobotConfig.leg_inertial`.
+    """Write a leg body's inertial (MjSpec body) for `RobotConfig.leg_inertial`; both kinds are written, so
+    the MJCF's own values (the "sdf" ones) do not matter.
 
-    "offset" keeps the MJCF's (0.1 kg at 3 cm below the hip, 4.7e-5 kg m^2 about the CoM: 1.37e-4 about
-    the hip). "sdf" puts the CoM on the hip (the body origin is the joint) with SDF_LEG_INERTIA.
+    "sdf" puts the CoM on the hip (the body origin is the joint) with SDF_LEG_INERTIA. "offset" is the
+    earlier mjx_fable guess: 0.1 kg 3 cm below the hip, 4.7e-5 kg m^2 about the CoM (1.37e-4 about the hip).
     """
+    body.mass = LEG_MASS
+    body.iquat = [1.0, 0.0, 0.0, 0.0]
+    body.explicitinertial = True
     if kind == "sdf":
-        body.mass = LEG_MASS
         body.ipos = [0.0, 0.0, 0.0]
-        body.iquat = [1.0, 0.0, 0.0, 0.0]
         body.inertia = list(SDF_LEG_INERTIA)
-        body.explicitinertial = True
+    else:
+        body.ipos = list(OFFSET_LEG_POS)
+        body.inertia = list(OFFSET_LEG_INERTIA)
 
 
 def load_model(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -> mujoco.MjModel:

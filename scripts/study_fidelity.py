@@ -83,8 +83,10 @@ MAIN_CONFIGS = (
     ("fric_1.0", dataclasses.replace(BASE, hip_frictionloss=1.0)),
     ("armature_0", dataclasses.replace(BASE, armature=0.0)),
     ("sdf_as_written", dataclasses.replace(BASE, leg_inertial="sdf", hip_frictionloss=1.0)),
+    # The defaults decided from the rows above (docs/decisions.md): SDF inertial, no armature, 0.1 N m.
+    ("sdf_armature_0", dataclasses.replace(BASE, leg_inertial="sdf", armature=0.0)),
 )
-SPREAD_CONFIGS = ("nrp", "uniform")  # also run at NOISE with --seeds noise draws
+SPREAD_CONFIGS = ("nrp", "uniform", "sdf_armature_0")  # also run at NOISE with --seeds noise draws
 
 
 def genome_params(names: list[str], rcfg_roll: rollout.RolloutConfig, pid_override=None) -> rollout.Params:
@@ -211,10 +213,16 @@ def run_main(args) -> dict:
     rows = []  # (config name, noise level, seed)
     models = []
     cfg_by_name = dict(MAIN_CONFIGS)
+    chosen = args.configs.split(",") if args.configs else list(cfg_by_name)
+    unknown = [c for c in chosen if c not in cfg_by_name]
+    if unknown:
+        raise SystemExit(f"--configs: unknown {unknown}; known {list(cfg_by_name)}")
     for cname, cfg in MAIN_CONFIGS:
+        if cname not in chosen:
+            continue
         rows.append((cname, 0.0, 0))
         models.append(compile_model(cfg, NOMINAL_DAMPING))
-    for cname in SPREAD_CONFIGS:
+    for cname in (c for c in SPREAD_CONFIGS if c in chosen):
         for s in range(args.seeds):
             rows.append((cname, NOISE, s))
             models.append(compile_model(cfg_by_name[cname], NOMINAL_DAMPING))
@@ -311,6 +319,7 @@ def main() -> None:
     ap.add_argument("--chatter-duration", type=float, default=20.0, help="s, chatter study")
     ap.add_argument("--seeds", type=int, default=3, help=f"noise draws at noise {NOISE} for the spread runs")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--configs", default="", help="comma list of main-study configs (default: all)")
     ap.add_argument("--out", type=Path, default=None, help="JSON file to write")
     args = ap.parse_args()
     out = {"machine": f"{platform.node()} {platform.processor() or platform.machine()}, "

@@ -97,22 +97,22 @@ def _leg_inertia_about_hip(m):
     return np.diag(full)[idx.hip_dof] - m.dof_armature[idx.hip_dof]
 
 
-def test_leg_inertial_offset_default_and_sdf_on_the_hip_axis(model):
-    # Default "offset": 0.1 kg, CoM 3 cm below the hip, 4.7e-5 + 0.1 * 0.03^2 = 1.37e-4 kg m^2 about it.
-    assert robot.RobotConfig().leg_inertial == "offset"
-    np.testing.assert_allclose(_leg_inertia_about_hip(model), 1.37e-4, rtol=1e-9)
-    # "sdf" (4_legs_model.sdf): CoM on the hip axis, izz 2.45e-4 about that axis. The hip axis is the leg
-    # body's y in MuJoCo, and the CoM sits at the joint, so the whole 2.45e-4 is the y entry (no
-    # parallel-axis term) and is what the joint feels.
-    m = robot.load_model(robot.RobotConfig(leg_inertial="sdf"))
+def test_leg_inertial_sdf_default_on_the_hip_axis_and_offset_option(model):
+    # Default "sdf" (4_legs_model.sdf): CoM on the hip axis, izz 2.45e-4 about that axis. The hip axis is
+    # the leg body's y in MuJoCo, and the CoM sits at the joint, so the whole 2.45e-4 is the y entry (no
+    # parallel-axis term) and is what the joint feels. (Default since issue 12, docs/decisions.md.)
+    assert robot.RobotConfig().leg_inertial == "sdf"
     for leg in robot.LEGS:
-        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{leg}_leg")
-        j = m.body_jntadr[b]
-        np.testing.assert_allclose(m.body_ipos[b], m.jnt_pos[j], atol=1e-12)  # CoM at the joint anchor
-        np.testing.assert_allclose(np.abs(m.jnt_axis[j]), [0.0, 1.0, 0.0])
-        np.testing.assert_allclose(m.body_inertia[b][1], 2.45e-4, rtol=1e-9)
-        assert m.body_mass[b] == pytest.approx(0.1)
-    np.testing.assert_allclose(_leg_inertia_about_hip(m), 2.45e-4, rtol=1e-9)
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{leg}_leg")
+        j = model.body_jntadr[b]
+        np.testing.assert_allclose(model.body_ipos[b], model.jnt_pos[j], atol=1e-12)  # CoM at the joint anchor
+        np.testing.assert_allclose(np.abs(model.jnt_axis[j]), [0.0, 1.0, 0.0])
+        np.testing.assert_allclose(model.body_inertia[b][1], 2.45e-4, rtol=1e-9)
+        assert model.body_mass[b] == pytest.approx(0.1)
+    np.testing.assert_allclose(_leg_inertia_about_hip(model), 2.45e-4, rtol=1e-9)
+    # "offset": 0.1 kg, CoM 3 cm below the hip, 4.7e-5 + 0.1 * 0.03^2 = 1.37e-4 kg m^2 about it.
+    m = robot.load_model(robot.RobotConfig(leg_inertial="offset"))
+    np.testing.assert_allclose(_leg_inertia_about_hip(m), 1.37e-4, rtol=1e-9)
     assert mujoco.mj_getTotalmass(m) == pytest.approx(1.31, abs=1e-9)
     with pytest.raises(ValueError, match="robot.leg_inertial"):
         robot.RobotConfig(leg_inertial="urdf")

@@ -16,7 +16,9 @@
     RobotConfig.hip_convention: "nrp" (default, the NRP model's mirrored right hips: positive swings the
     right feet backward) or "uniform". Compiling this file by hand gives the uniform convention.
   * Torque motors, ctrl range +-1.56 N m; hip damping 0.15 N m s/rad, Coulomb friction 0.1 N m
-    (frictionloss), limits +-90 deg, reflected rotor inertia (armature) 1e-3 kg m^2.
+    (frictionloss; the SDF's 1.0 stalls the gaits), limits +-90 deg, no armature (as in the SDF).
+  * Leg link as in the SDF: 0.1 kg with its centre of mass on the hip axis, 2.45e-4 kg m^2 about that
+    axis (the body's y); RobotConfig.leg_inertial="offset" gives the earlier 3 cm offset instead.
   * Only the feet and the torso collide, and only with the floor (contype 1 / conaffinity 2 on the
     robot, contype 2 / conaffinity 1 on the floor).
   Leg order follows the paper's Table 1: 1 = left front, 2 = right front, 3 = left hind, 4 = right hind.
@@ -30,7 +32,7 @@
   <default>
     <geom contype="0" conaffinity="0" friction="1 0.005 0.0001" rgba="0.85 0.85 0.8 1"/>
     <default class="hip">
-      <joint type="hinge" axis="0 -1 0" range="-90 90" damping="0.15" frictionloss="0.1" armature="0.001"/>
+      <joint type="hinge" axis="0 -1 0" range="-90 90" damping="0.15" frictionloss="0.1" armature="0"/>
     </default>
     <default class="collide">
       <geom contype="1" conaffinity="2" condim="3" rgba="0.2 0.2 0.2 1"/>
@@ -52,7 +54,7 @@
         <geom type="capsule" fromto="0 0 0 0 0 -0.0457" size="0.008"/>
         <body name="lf_leg" pos="0 0 -0.0457">
           <joint name="lf_hip" class="hip"/>
-          <inertial pos="0 0 -0.03" mass="0.1" diaginertia="4.7e-5 4.7e-5 3.4e-5"/>
+          <inertial pos="0 0 0" mass="0.1" diaginertia="1.28625e-4 2.45e-4 1.28625e-4"/>
           <geom type="box" pos="0 0 -0.03" size="0.0225 0.0225 0.025"/>
           <geom name="lf_foot" class="collide" type="box" pos="0 0 -0.06" size="0.005 0.005 0.005"/>
         </body>
@@ -63,7 +65,7 @@
         <geom type="capsule" fromto="0 0 0 0 0 -0.0457" size="0.008"/>
         <body name="rf_leg" pos="0 0 -0.0457">
           <joint name="rf_hip" class="hip"/>
-          <inertial pos="0 0 -0.03" mass="0.1" diaginertia="4.7e-5 4.7e-5 3.4e-5"/>
+          <inertial pos="0 0 0" mass="0.1" diaginertia="1.28625e-4 2.45e-4 1.28625e-4"/>
           <geom type="box" pos="0 0 -0.03" size="0.0225 0.0225 0.025"/>
           <geom name="rf_foot" class="collide" type="box" pos="0 0 -0.06" size="0.005 0.005 0.005"/>
         </body>
@@ -74,7 +76,7 @@
         <geom type="capsule" fromto="0 0 0 0 0 -0.0457" size="0.008"/>
         <body name="lh_leg" pos="0 0 -0.0457">
           <joint name="lh_hip" class="hip"/>
-          <inertial pos="0 0 -0.03" mass="0.1" diaginertia="4.7e-5 4.7e-5 3.4e-5"/>
+          <inertial pos="0 0 0" mass="0.1" diaginertia="1.28625e-4 2.45e-4 1.28625e-4"/>
           <geom type="box" pos="0 0 -0.03" size="0.0225 0.0225 0.025"/>
           <geom name="lh_foot" class="collide" type="box" pos="0 0 -0.06" size="0.005 0.005 0.005"/>
         </body>
@@ -85,7 +87,7 @@
         <geom type="capsule" fromto="0 0 0 0 0 -0.0457" size="0.008"/>
         <body name="rh_leg" pos="0 0 -0.0457">
           <joint name="rh_hip" class="hip"/>
-          <inertial pos="0 0 -0.03" mass="0.1" diaginertia="4.7e-5 4.7e-5 3.4e-5"/>
+          <inertial pos="0 0 0" mass="0.1" diaginertia="1.28625e-4 2.45e-4 1.28625e-4"/>
           <geom type="box" pos="0 0 -0.03" size="0.0225 0.0225 0.025"/>
           <geom name="rh_foot" class="collide" type="box" pos="0 0 -0.06" size="0.005 0.005 0.005"/>
         </body>
