@@ -10,7 +10,7 @@ robot:
   iterations: 8
   ls_iterations: 8
   fixed_joint_deg: 90.0
-  armature: 0.0
+  armature: 0.001
   hip_frictionloss: 0.1
   leg_inertial: sdf
   hip_convention: nrp

@@ -62,8 +62,9 @@ class RobotConfig:
 
     timestep: physics step, s. control_period: controller period, s (an integer multiple of timestep).
     iterations / ls_iterations: constraint-solver and line-search iterations. fixed_joint_deg: the
-    baked angle of joint 1 (90 = legs down). armature: reflected rotor inertia of a hip, kg m^2 (0 as in
-    the SDF: the hip damping keeps the sampled PID stable without it, docs/physics.md).
+    baked angle of joint 1 (90 = legs down). armature: reflected rotor inertia of a hip, kg m^2 (not
+    needed for stability, docs/physics.md; kept because the paper's evolved gaits walk forward only with
+    it, docs/decisions.md "SDF dynamics").
     hip_frictionloss: Coulomb friction of a hip, N m (the SDF's 1.0 stalls the PID-only gaits; 0.1 is
     kept, docs/decisions.md "SDF dynamics"). leg_inertial: the leg link's mass distribution — "sdf" (the
     NRP model's: centre of mass on the hip axis, 2.45e-4 kg m^2 about it) or "offset" (centre of mass
@@ -80,7 +81,7 @@ class RobotConfig:
     iterations: int = 8
     ls_iterations: int = 8
     fixed_joint_deg: float = 90.0
-    armature: float = 0.0
+    armature: float = 0.001
     hip_frictionloss: float = 0.1
     leg_inertial: str = "sdf"
     hip_convention: str = "nrp"

@@ -83,10 +83,10 @@ MAIN_CONFIGS = (
     ("fric_1.0", dataclasses.replace(BASE, hip_frictionloss=1.0)),
     ("armature_0", dataclasses.replace(BASE, armature=0.0)),
     ("sdf_as_written", dataclasses.replace(BASE, leg_inertial="sdf", hip_frictionloss=1.0)),
-    # The defaults decided from the rows above (docs/decisions.md): SDF inertial, no armature, 0.1 N m.
+    # The SDF's inertial and armature together (the chosen defaults are sdf_inertial: docs/decisions.md).
     ("sdf_armature_0", dataclasses.replace(BASE, leg_inertial="sdf", armature=0.0)),
 )
-SPREAD_CONFIGS = ("nrp", "uniform", "sdf_armature_0")  # also run at NOISE with --seeds noise draws
+SPREAD_CONFIGS = ("nrp", "uniform", "sdf_inertial", "sdf_armature_0")  # also run at NOISE with --seeds noise draws
 
 
 def genome_params(names: list[str], rcfg_roll: rollout.RolloutConfig, pid_override=None) -> rollout.Params:

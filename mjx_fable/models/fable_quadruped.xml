@@ -16,7 +16,8 @@
     RobotConfig.hip_convention: "nrp" (default, the NRP model's mirrored right hips: positive swings the
     right feet backward) or "uniform". Compiling this file by hand gives the uniform convention.
   * Torque motors, ctrl range +-1.56 N m; hip damping 0.15 N m s/rad, Coulomb friction 0.1 N m
-    (frictionloss; the SDF's 1.0 stalls the gaits), limits +-90 deg, no armature (as in the SDF).
+    (frictionloss; the SDF's 1.0 stalls the gaits), limits +-90 deg, reflected rotor inertia (armature)
+    1e-3 kg m^2 (the SDF has none; docs/decisions.md says why it is kept).
   * Leg link as in the SDF: 0.1 kg with its centre of mass on the hip axis, 2.45e-4 kg m^2 about that
     axis (the body's y); RobotConfig.leg_inertial="offset" gives the earlier 3 cm offset instead.
   * Only the feet and the torso collide, and only with the floor (contype 1 / conaffinity 2 on the
@@ -32,7 +33,7 @@
   <default>
     <geom contype="0" conaffinity="0" friction="1 0.005 0.0001" rgba="0.85 0.85 0.8 1"/>
     <default class="hip">
-      <joint type="hinge" axis="0 -1 0" range="-90 90" damping="0.15" frictionloss="0.1" armature="0"/>
+      <joint type="hinge" axis="0 -1 0" range="-90 90" damping="0.15" frictionloss="0.1" armature="0.001"/>
     </default>
     <default class="collide">
       <geom contype="1" conaffinity="2" condim="3" rgba="0.2 0.2 0.2 1"/>
