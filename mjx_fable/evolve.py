@@ -123,11 +123,15 @@ class EvoState(NamedTuple):
     best_x: jax.Array  # (S, n) its physical genome, exactly as decoded and scored in the generation
     best_distance: jax.Array  # (S,)
     best_rmse: jax.Array  # (S,)
+    best_rmse_window: jax.Array  # (S,) its RMSE over the after-learning window (rollout.rmse_window_start on)
 
 
 class GenLog(NamedTuple):
     distance: jax.Array  # (S, P) mean distance per individual
     rmse: jax.Array  # (S, P)
+    rmse_window: jax.Array  # (S, P) RMSE after learning (mean over variants)
+    n_rfs_max: jax.Array  # (S, P) int32, most receptive fields any leg reached on any variant (0 under pid)
+    overflow: jax.Array  # (S, P) int32, field creations dropped for want of capacity, all legs and variants
     invalid: jax.Array  # (S, P)
     fallen: jax.Array  # (S, P) any variant fallen
     std: jax.Array  # (S,) strategy step size (mean over dims if vector)
@@ -152,6 +156,7 @@ def init_state(problem: Problem, strategy, key: jax.Array) -> EvoState:
         best_x=jnp.tile(genome.to_physical(problem.gspec, mean), (s, 1)),
         best_distance=jnp.zeros((s,)),
         best_rmse=jnp.full((s,), jnp.nan),
+        best_rmse_window=jnp.full((s,), jnp.nan),
     )
     # Strong dtypes: a weakly typed leaf here would come back strong from the generation step and
     # make the second generation recompile.
@@ -179,6 +184,7 @@ def generation_fn(problem: Problem, strategy):
         )
         fitness, distance, invalid = _fitness(metrics)
         rmse = jnp.mean(metrics.rmse, axis=-1)
+        rmse_window = jnp.mean(metrics.rmse_window, axis=-1)
         fallen = jnp.any(metrics.fallen, axis=-1)
         told, _ = jax.vmap(lambda k, zz, f, st: strategy.tell(k, zz, f, st, params))(
             jax.random.split(k_tell, s), z, fitness, strat
@@ -199,9 +205,14 @@ def generation_fn(problem: Problem, strategy):
             best_x=jnp.where(better[:, None], x[jnp.arange(s), i], state.best_x),
             best_distance=jnp.where(better, distance[jnp.arange(s), i], state.best_distance),
             best_rmse=jnp.where(better, rmse[jnp.arange(s), i], state.best_rmse),
+            best_rmse_window=jnp.where(better, rmse_window[jnp.arange(s), i], state.best_rmse_window),
         )
         std = jnp.mean(jnp.reshape(strat.std, (s, -1)), axis=1)
-        return new, GenLog(distance=distance, rmse=rmse, invalid=invalid, fallen=fallen, std=std, told=any_valid, x=x)
+        return new, GenLog(
+            distance=distance, rmse=rmse, rmse_window=rmse_window,
+            n_rfs_max=jnp.max(metrics.n_rfs_max, axis=(-2, -1)), overflow=jnp.sum(metrics.n_overflow, axis=(-2, -1)),
+            invalid=invalid, fallen=fallen, std=std, told=any_valid, x=x,
+        )
 
     return generation
 
@@ -313,6 +324,7 @@ def _best_genome_doc(problem: Problem, state: EvoState, generation: int) -> dict
                 "run": r,
                 "distance_m": _num(state.best_distance[r]),
                 "rmse_rad": _num(state.best_rmse[r]),
+                "rmse_window_rad": _num(state.best_rmse_window[r]),
                 "params": genome.as_dict(problem.gspec, x),
             }
         )
@@ -353,6 +365,9 @@ def _log_row(g: int, cfg: config_lib.ExperimentConfig, state: EvoState, log: Gen
         "mean_distance": float(np.mean(log.distance)),
         "best_so_far": float(np.max(np.asarray(state.best_distance))),
         "best_rmse": _num(np.asarray(log.rmse).reshape(-1)[np.argmax(log.distance)]),
+        "best_rmse_window": _num(np.asarray(log.rmse_window).reshape(-1)[np.argmax(log.distance)]),
+        "n_rfs_max": int(np.max(log.n_rfs_max)),  # receptive fields of the fullest leg (0 under pid)
+        "overflow": int(np.sum(log.overflow)),  # field creations dropped for want of capacity
         "std": float(np.mean(log.std)),
         "invalid": int(np.sum(log.invalid)),
         "not_told": int(np.sum(~np.asarray(log.told))),  # runs whose generation had no valid rollout

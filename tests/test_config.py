@@ -1,5 +1,6 @@
 """Configs: the shipped files load and the paper file is exactly the embedded default."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -26,6 +27,9 @@ def test_paper_protocol_numbers():
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.name)
 def test_every_shipped_config_loads(path):
+    if config.is_sweep(path):
+        assert len(config.load_sweep(path).arms) >= 2
+        return
     cfg = config.load(path)
     assert config.load(None, []) != cfg or path.name == "adapt_after_evo.yaml"
 
@@ -36,3 +40,10 @@ def test_overrides_and_round_trip(tmp_path):
     p = tmp_path / "c.yaml"
     p.write_text(config.dump(cfg))
     assert config.load(p) == cfg
+
+
+def test_paper_sweep_arms_are_the_two_protocol_files():
+    sweep = config.load_sweep(CONFIGS / "paper_both.yaml")
+    strip = lambda c: dataclasses.replace(c, name="")
+    assert strip(sweep.arm("adapt_after_evo")) == strip(config.load(CONFIGS / "adapt_after_evo.yaml"))
+    assert strip(sweep.arm("adapt_in_evo")) == strip(config.load(CONFIGS / "adapt_in_evo.yaml"))

@@ -47,7 +47,8 @@ def test_run_writes_all_outputs(runs):
         assert (full / name).is_file(), name
     rows = [json.loads(x) for x in (full / "generations.jsonl").read_text().splitlines()]
     assert [r["generation"] for r in rows] == [0, 1]
-    for key in ("best_distance", "mean_distance", "std", "invalid", "wall_s", "best_so_far"):
+    for key in ("best_distance", "mean_distance", "std", "invalid", "wall_s", "best_so_far", "best_rmse_window",
+                "n_rfs_max", "overflow", "not_told"):
         assert key in rows[0]
     best = json.loads((full / "best_genome.json").read_text())
     assert best["runs"][0]["distance_m"] == pytest.approx(rows[-1]["best_so_far"], rel=1e-5)
@@ -300,7 +301,7 @@ rollout: {duration: 0.2}
 evolve: {generations: 2, population: 4, n_runs: 2}
 arms:
   after_evo: {evolve: {evolve_pid: true}}
-  in_evo: {evolve: {evolve_pid: false, population: 3}}
+  in_evo: {evolve: {evolve_pid: false, population: 3}, rollout: {controller: pid+cerebellum}, cerebellum: {max_rfs: 8}}
 """
 
 
@@ -332,6 +333,10 @@ def test_sweep_of_two_arms_writes_every_arm_and_resumes_bit_for_bit(tmp_path):
         b = (cut / arm / "generations.jsonl").read_text().splitlines()
         assert len(a) == 2 and [json.loads(x)["best_distance_per_run"] for x in a] == \
                [json.loads(x)["best_distance_per_run"] for x in b]
+    # Each arm runs its own controller: only the adapt-in-evo arm grows receptive fields.
+    fields = {arm: [json.loads(x)["n_rfs_max"] for x in (full / arm / "generations.jsonl").read_text().splitlines()]
+              for arm in sizes}
+    assert fields["after_evo"] == [0, 0] and min(fields["in_evo"]) >= 1
     with np.load(full / "checkpoint.npz") as fa, np.load(cut / "checkpoint.npz") as fb:
         assert set(fa) == set(fb) and fa["in_evo/.strategy.mean"].shape == (2, 14)
         for k in fa:

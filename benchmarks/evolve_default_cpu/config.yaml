@@ -9,6 +9,8 @@ robot:
   fixed_joint_deg: 90.0
   armature: 0.001
   hip_frictionloss: 0.1
+  leg_inertial: sdf
+  hip_convention: nrp
 rollout:
   duration: 120.0
   window_start: 0.0
@@ -17,10 +19,19 @@ rollout:
   cpg_r0: 0.1
   coupling: 5.0
   gamma: 4.0
+  controller: pid
+  rmse_window_start: null
 pid:
   kp: 0.81
   ki: 0.005
   kd: 0.04
+cerebellum:
+  max_rfs: 128
+  init_D: 0.7
+  init_alpha: 500.0
+  w_gen: 0.6
+  add_threshold: 0.95
+  beta: 0.07
 variants:
   hip_damping:
   - 0.15
