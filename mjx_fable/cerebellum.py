@@ -106,7 +106,7 @@ class Output(NamedTuple):
     u_pl: jax.Array  # N m, Eq. 8
     u_t: jax.Array  # N m, the applied (clipped) command of Eq. 10
     n_rfs: jax.Array  # int32, active receptive fields after the step
-    n_overflow: jax.Array  # int32, field creations dropped so far for want of a free slot
+    n_overflow: jax.Array  # int32, updates so far that wanted a new field while all K slots were full
 
 
 def init(spec: CerebellumSpec, dtype=jnp.float32) -> ULMState:

@@ -267,7 +267,8 @@ class SweepConfig:
         return dict(self.arms)[name]
 
 
-_ARM_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+_ARM_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")  # no '.': arms.NAME.key=value splits on dots
+_RESERVED_ARM_NAMES = ("checkpoint", "sweep")  # would sit beside out/checkpoint.npz and out/sweep.yaml
 ARMS_KEY = "arms"
 
 
@@ -296,17 +297,28 @@ def load_sweep(path: str | Path, overrides: list[str] = ()) -> SweepConfig:
     arms_data = data.pop(ARMS_KEY, None)
     if not isinstance(arms_data, dict) or not arms_data:
         raise ConfigError(f"config file {path}: {ARMS_KEY} must map arm names to their overrides, got {arms_data!r}")
+    arms_data = {str(k): v for k, v in arms_data.items()}
     extra = parse_overrides(list(overrides))
     arm_extra = extra.pop(ARMS_KEY, {})
+    if not isinstance(arm_extra, dict):
+        raise ConfigError(f"override {ARMS_KEY}: expected {ARMS_KEY}.NAME.section.key=value, got {arm_extra!r}")
+    arm_extra = {str(k): v for k, v in arm_extra.items()}
     unknown = sorted(set(arm_extra) - set(arms_data))
     if unknown:
         raise ConfigError(f"override {ARMS_KEY}.{unknown[0]}: no such arm (arms: {', '.join(arms_data)})")
-    name = data.get("name", path.stem)
+    for arm_name, arm_over in arm_extra.items():
+        if not isinstance(arm_over, dict):
+            raise ConfigError(f"override {ARMS_KEY}.{arm_name}: expected {ARMS_KEY}.{arm_name}.section.key=value")
+        if "name" in arm_over:
+            raise ConfigError(f"override {ARMS_KEY}.{arm_name}.name: an arm's name is its key in {ARMS_KEY}")
+    name = extra.pop("name", data.get("name", path.stem))
     arms = []
     for arm_name, arm_data in arms_data.items():
-        arm_name = str(arm_name)
-        if not _ARM_NAME.match(arm_name):
-            raise ConfigError(f"{ARMS_KEY}.{arm_name}: an arm name must be letters, digits, '_', '-' or '.'")
+        if not _ARM_NAME.match(arm_name) or arm_name in _RESERVED_ARM_NAMES:
+            raise ConfigError(
+                f"{ARMS_KEY}.{arm_name}: an arm name must be letters, digits, '_' or '-' and not one of "
+                f"{list(_RESERVED_ARM_NAMES)}"
+            )
         if arm_data is None:
             arm_data = {}
         if not isinstance(arm_data, dict):

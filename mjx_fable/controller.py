@@ -33,7 +33,7 @@ class ControlOutput(NamedTuple):
     u_lwpr: jax.Array  # N m, Eq. 7 (zeros under `pid`)
     u_pl: jax.Array  # N m, Eq. 8 (zeros under `pid`)
     n_rfs: jax.Array  # int32, receptive fields per leg (zeros under `pid`)
-    n_overflow: jax.Array  # int32, field creations dropped for want of capacity, per leg
+    n_overflow: jax.Array  # int32, per leg: updates that wanted a new field while all K slots were full
 
 
 class Controller(NamedTuple):

@@ -131,7 +131,7 @@ class GenLog(NamedTuple):
     rmse: jax.Array  # (S, P)
     rmse_window: jax.Array  # (S, P) RMSE after learning (mean over variants)
     n_rfs_max: jax.Array  # (S, P) int32, most receptive fields any leg reached on any variant (0 under pid)
-    overflow: jax.Array  # (S, P) int32, field creations dropped for want of capacity, all legs and variants
+    overflow: jax.Array  # (S, P) int32, updates that wanted a new field while all K slots were full (legs, variants)
     invalid: jax.Array  # (S, P)
     fallen: jax.Array  # (S, P) any variant fallen
     std: jax.Array  # (S,) strategy step size (mean over dims if vector)
@@ -237,7 +237,10 @@ def _unflatten(template, arrays: dict[str, np.ndarray], source: Path):
     for path, leaf in leaves:
         name = jax.tree_util.keystr(path)
         if name not in arrays:
-            raise config_lib.ConfigError(f"checkpoint {source}: missing array {name}; was it written by another config?")
+            raise config_lib.ConfigError(
+                f"checkpoint {source}: missing array {name}; it was written by another config or by an older "
+                "mjx_fable whose state had other fields (start a fresh run)"
+            )
         arr = arrays[name]
         if arr.shape != np.shape(leaf):
             raise config_lib.ConfigError(f"checkpoint {source}: {name} has shape {arr.shape}, expected {np.shape(leaf)}")
@@ -367,7 +370,7 @@ def _log_row(g: int, cfg: config_lib.ExperimentConfig, state: EvoState, log: Gen
         "best_rmse": _num(np.asarray(log.rmse).reshape(-1)[np.argmax(log.distance)]),
         "best_rmse_window": _num(np.asarray(log.rmse_window).reshape(-1)[np.argmax(log.distance)]),
         "n_rfs_max": int(np.max(log.n_rfs_max)),  # receptive fields of the fullest leg (0 under pid)
-        "overflow": int(np.sum(log.overflow)),  # field creations dropped for want of capacity
+        "overflow": int(np.sum(log.overflow)),  # LWPR updates that wanted a new field while all K slots were full
         "std": float(np.mean(log.std)),
         "invalid": int(np.sum(log.invalid)),
         "not_told": int(np.sum(~np.asarray(log.told))),  # runs whose generation had no valid rollout
@@ -377,6 +380,15 @@ def _log_row(g: int, cfg: config_lib.ExperimentConfig, state: EvoState, log: Gen
     if cfg.evolve.n_runs > 1:
         row["best_distance_per_run"] = np.max(log.distance, axis=1).round(5).tolist()
     return row
+
+
+def _logged_before(line: str, start: int) -> bool:
+    """Whether a generations.jsonl line is a generation the checkpoint covers; a line cut off by a kill
+    in mid-write (not JSON) is not."""
+    try:
+        return json.loads(line)["generation"] < start
+    except (json.JSONDecodeError, KeyError, TypeError):
+        return False
 
 
 def _run_arms(
@@ -410,8 +422,7 @@ def _run_arms(
         for a in arms:  # drop log lines written after the checkpoint (a crash between log and checkpoint)
             log_path = a.folder / "generations.jsonl"
             if log_path.exists():
-                lines = [ln for ln in log_path.read_text().splitlines() if ln.strip()]
-                kept = [ln for ln in lines if json.loads(ln)["generation"] < start]
+                kept = [ln for ln in log_path.read_text().splitlines() if _logged_before(ln, start)]
                 log_path.write_text("".join(ln + "\n" for ln in kept))
     fns = {a.name: generation_fn(problems[a.name], strategies[a.name]) for a in arms}
     generation = jax.jit(lambda sts: {name: fns[name](st) for name, st in sts.items()})

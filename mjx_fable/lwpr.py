@@ -204,7 +204,8 @@ class LWPRState(NamedTuple):
 
     rfs: ReceptiveFields
     n_rfs: jax.Array  # shape=(), int32: active slots 0 .. n_rfs-1
-    n_overflow: jax.Array  # shape=(), int32: creations dropped because all K slots were taken
+    n_overflow: jax.Array  # shape=(), int32: updates whose field creation was dropped (all K slots taken); one
+    # uncovered region counts again at every visit, so this counts dropped attempts, not missing fields
     n_pruned: jax.Array  # shape=(), int32: RFs removed by pruning (the library's n_pruned)
     n_updates: jax.Array  # shape=(), int32: training samples seen
 

@@ -237,6 +237,12 @@ class Variant(NamedTuple):
         return self.friction_values.shape[-1]
 
 
+def _real():
+    """The default real dtype: float32, or float64 under x64 (so a float64 evaluation gets the variant's
+    exact values, not their float32 roundings)."""
+    return jnp.result_type(float)
+
+
 def make_variant(
     hip_damping: float = 0.15,
     noise_level: float = 0.0,
@@ -258,10 +264,10 @@ def make_variant(
     if hip_damping < 0:
         raise ValueError(f"hip_damping must be >= 0, got {hip_damping}")
     return Variant(
-        hip_damping=jnp.asarray(hip_damping, jnp.float32),
-        noise_level=jnp.asarray(noise_level, jnp.float32),
-        friction_times=jnp.asarray(times, jnp.float32),
-        friction_values=jnp.asarray(values, jnp.float32),
+        hip_damping=jnp.asarray(hip_damping, _real()),
+        noise_level=jnp.asarray(noise_level, _real()),
+        friction_times=jnp.asarray(times, _real()),
+        friction_values=jnp.asarray(values, _real()),
     )
 
 
@@ -290,17 +296,17 @@ def random_robots(
 
 def grid(hip_damping, noise_level, frictions) -> Variant:
     """Cartesian product robots x frictions, robot-major: index = robot * n_frictions + friction."""
-    damping = np.asarray(hip_damping, np.float32).reshape(-1)
-    noise = np.asarray(noise_level, np.float32).reshape(-1)
-    mu = np.asarray(frictions, np.float32).reshape(-1)
+    damping = np.asarray(hip_damping, np.float64).reshape(-1)
+    noise = np.asarray(noise_level, np.float64).reshape(-1)
+    mu = np.asarray(frictions, np.float64).reshape(-1)
     if damping.shape != noise.shape:
         raise ValueError(f"grid: hip_damping {damping.shape} and noise_level {noise.shape} differ in shape")
     n_r, n_f = damping.size, mu.size
     return Variant(
-        hip_damping=jnp.asarray(np.repeat(damping, n_f)),
-        noise_level=jnp.asarray(np.repeat(noise, n_f)),
-        friction_times=jnp.zeros((n_r * n_f, 1), jnp.float32),
-        friction_values=jnp.asarray(np.tile(mu, n_r)[:, None]),
+        hip_damping=jnp.asarray(np.repeat(damping, n_f), _real()),
+        noise_level=jnp.asarray(np.repeat(noise, n_f), _real()),
+        friction_times=jnp.zeros((n_r * n_f, 1), _real()),
+        friction_values=jnp.asarray(np.tile(mu, n_r)[:, None], _real()),
     )
 
 

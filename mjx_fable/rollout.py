@@ -88,7 +88,7 @@ class RolloutConfig:
 
     @property
     def rmse_start(self) -> float:
-        """Start of the RMSE window, s (the default resolved)."""
+        """Start of the RMSE window, s (the default resolved; the spec rounds it to a whole control step)."""
         if self.rmse_window_start is None:
             return min(20.0, 0.5 * self.duration)
         return self.rmse_window_start
@@ -112,7 +112,7 @@ class Metrics(NamedTuple):
     share: jax.Array  # shape=(3,): contribution ratios of u_fb, u_lwpr, u_pl over the whole run
     share_window: jax.Array  # shape=(3,): the same over the RMSE window
     n_rfs_max: jax.Array  # shape=(4,), int32: most receptive fields a leg had (0 under `pid`)
-    n_overflow: jax.Array  # shape=(4,), int32: field creations dropped for want of capacity, per leg
+    n_overflow: jax.Array  # shape=(4,), int32, per leg: updates that wanted a new field while all K slots were full
     mean_abs_torque: jax.Array  # N m, mean |torque| over hips and time
     min_up: jax.Array  # lowest z-component of the torso's up axis (< 0: flipped)
     fallen: jax.Array  # bool, the torso flipped at some point

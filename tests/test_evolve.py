@@ -37,6 +37,7 @@ def runs(tmp_path_factory):
     # cover; resume must drop it, not keep a duplicate.
     with open(cut / "generations.jsonl", "a") as f:
         f.write(json.dumps({"generation": 1, "best_distance": -1.0}) + "\n")
+        f.write('{"generation": 2, "best_dis')  # and a line cut off by a kill in mid-write
     assert cli.main(["evolve", "--out", str(cut), "--resume"]) == 0
     return full, cut, interrupted_lines
 
@@ -353,6 +354,16 @@ def test_sweep_config_errors_name_the_arm(tmp_path, capsys):
     with pytest.raises(config.ConfigError, match="same evolve.generations"):
         config.load_sweep(path, ["arms.in_evo.evolve.generations=3"])
     assert config.load_sweep(path, ["evolve.seed=4"]).arm("in_evo").evolve.seed == 4
+    assert config.load_sweep(path, ["name=renamed"]).name == "renamed"
+    with pytest.raises(config.ConfigError, match="override arms.in_evo: expected arms.in_evo.section.key=value"):
+        config.load_sweep(path, ["arms.in_evo=3"])
+    with pytest.raises(config.ConfigError, match="arms.in_evo.name"):
+        config.load_sweep(path, ["arms.in_evo.name=x"])
+    for bad_name in ("a.b", "checkpoint"):
+        other = tmp_path / f"{bad_name}.yaml"
+        other.write_text(SWEEP.replace("in_evo:", f"{bad_name}:"))
+        with pytest.raises(config.ConfigError, match=f"arms.{bad_name}: an arm name must be"):
+            config.load_sweep(other)
     with pytest.raises(config.ConfigError, match="is a sweep"):
         config.load(path)
     assert cli.main(["evolve", "--config", str(path), "--out", str(tmp_path / "o"), "arms.after_evo.bogus.x=1"]) == 2
