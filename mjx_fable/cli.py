@@ -1,4 +1,4 @@
-"""Command line: `mjx-fable evolve | evaluate | bench`.
+"""Command line: `mjx-fable evolve | evaluate | reproduce | bench`.
 
 Every command runs with no arguments on the embedded default config (the paper's adapt-after-evo
 protocol); `--config FILE` and `section.key=value` overrides change it. Errors in the input (config
@@ -157,6 +157,25 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from mjx_fable import reproduce
+
+    out = Path(args.out) if args.out else Path("runs") / f"reproduce_{args.scale}_{time.strftime('%Y%m%d-%H%M%S')}"
+    saved = out / reproduce.STUDY_FILE
+    if saved.is_file() and args.config is None and not args.overrides:
+        # Continuing a study: its saved settings, whatever --scale says.
+        study = config_lib.load_study(saved, scale=reproduce._saved_scale(saved))
+    else:
+        study = config_lib.load_study(args.config, args.overrides, scale=args.scale)
+    console = _console()
+    runs = study.sweep.arm("adapt_in_evo").evolve.n_runs
+    console.print(f"[bold]mjx-fable reproduce[/] {study.sweep.name} ({study.scale} scale, {runs} run(s) per arm) -> {out}")
+    stages = reproduce.run(study, out, redo=args.redo, x64=args.x64, log=console.print, until=args.until)
+    total = sum(s["wall_s"] for k, s in stages.items() if k != "machine")
+    console.print(f"done: {total:.1f} s of stages; report in {out / 'report.md'}")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from mjx_fable import bench
 
@@ -194,6 +213,17 @@ def build_parser() -> argparse.ArgumentParser:
     ea.add_argument("--x64", action="store_true",
                     help="evaluate in float64: results do not depend on the batch (float32 ones do, chaotically)")
     ea.set_defaults(fn=cmd_evaluate)
+
+    rp = sub.add_parser("reproduce", help="the paper's whole protocol: evolutions, tests, statistics, figures, report")
+    rp.add_argument("--out", default=None, help="output folder (default runs/reproduce_<scale>_<time>); an existing one continues")
+    rp.add_argument("--scale", default="paper", choices=list(config_lib.SCALES),
+                    help="paper: the paper's budgets; quick: the same code path in minutes on a CPU")
+    rp.add_argument("--config", default=None, help="a sweep file with the arms adapt_after_evo/adapt_in_evo and a study section")
+    rp.add_argument("--redo", default=None, help="rerun this stage and every later one (evolve select base dynamic grid stats figures report)")
+    rp.add_argument("--until", default=None, help="stop after this stage (e.g. simulate on a GPU, analyse elsewhere)")
+    rp.add_argument("--x64", action="store_true", help="run the tests after evolution in float64")
+    rp.add_argument("overrides", nargs="*", help="overrides: study.grid_robots=30, evolve.n_runs=8, arms.adapt_in_evo.evolve.seed=1")
+    rp.set_defaults(fn=cmd_reproduce)
 
     be = sub.add_parser("bench", help="throughput benchmark: rollout vs bare mjx.step vs native MuJoCo")
     be.add_argument("--batches", default="1,10,64,256", help="batch sizes, comma-separated")

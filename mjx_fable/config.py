@@ -293,10 +293,15 @@ def load_sweep(path: str | Path, overrides: list[str] = ()) -> SweepConfig:
     """A sweep file <- overrides. `section.key=value` applies to every arm, `arms.NAME.section.key=value`
     to one arm. Each arm is validated as a whole config; errors name `arms.NAME.section.key`."""
     path = Path(path)
-    data = _read_yaml(path)
+    return sweep_from_data(_read_yaml(path), overrides, f"config file {path}", path.stem)
+
+
+def sweep_from_data(data: dict, overrides: list[str] = (), source: str = "sweep", default_name: str = "sweep") -> SweepConfig:
+    """load_sweep on an already-read mapping (`source` names it in errors)."""
+    data = dict(data)
     arms_data = data.pop(ARMS_KEY, None)
     if not isinstance(arms_data, dict) or not arms_data:
-        raise ConfigError(f"config file {path}: {ARMS_KEY} must map arm names to their overrides, got {arms_data!r}")
+        raise ConfigError(f"{source}: {ARMS_KEY} must map arm names to their overrides, got {arms_data!r}")
     arms_data = {str(k): v for k, v in arms_data.items()}
     extra = parse_overrides(list(overrides))
     arm_extra = extra.pop(ARMS_KEY, {})
@@ -311,7 +316,7 @@ def load_sweep(path: str | Path, overrides: list[str] = ()) -> SweepConfig:
             raise ConfigError(f"override {ARMS_KEY}.{arm_name}: expected {ARMS_KEY}.{arm_name}.section.key=value")
         if "name" in arm_over:
             raise ConfigError(f"override {ARMS_KEY}.{arm_name}.name: an arm's name is its key in {ARMS_KEY}")
-    name = extra.pop("name", data.get("name", path.stem))
+    name = extra.pop("name", data.get("name", default_name))
     arms = []
     for arm_name, arm_data in arms_data.items():
         if not _ARM_NAME.match(arm_name) or arm_name in _RESERVED_ARM_NAMES:
@@ -364,3 +369,191 @@ def to_dict(cfg) -> dict:
 
 def dump(cfg: ExperimentConfig) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole study (`mjx-fable reproduce`): both evolutions as a sweep, then the paper's tests.
+
+Window = tuple[float, ...]  # (start, end) in s
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """The tests after the evolutions (Massi et al. 2019, Sect. 3). Times in s, noise as a fraction.
+
+    select_*: the cerebellum is plugged into the `select_top` best adapt-after-evo individuals of each
+    run, each evaluated `select_repeats` times on the evolution's own robots and horizon; the best is that
+    run's adapt-after-evo winner. base_*: both winners (with the cerebellum) on the nominal robot
+    (damping 0.15, `base_noise`, friction 1). grid_*: `grid_robots` robots drawn from `grid_seed`
+    (damping ~ U(grid_damping), noise ~ U(grid_noise)) x `grid_frictions` x `grid_repeats`. dynamic_*:
+    one robot under the friction schedule ((t0 = 0, mu0), (t1, mu1), ...). *_window: the distance window.
+    trace_every: control steps between trace records of every post-evolution rollout (the figures).
+    max_batch: rollouts per jitted call (0: as many as fit in memory, experiments.auto_batch). seed: the
+    encoder-noise keys of the tests.
+    """
+
+    select_top: int = 3
+    select_repeats: int = 1
+    base_repeats: int = 10
+    base_duration: float = 60.0
+    base_window: Window = (30.0, 50.0)
+    base_noise: float = 0.0
+    grid_robots: int = 15
+    grid_seed: int = 0
+    grid_damping: Window = (0.08, 0.25)
+    grid_noise: Window = (0.0, 0.10)
+    grid_frictions: tuple[float, ...] = (0.3, 0.5, 0.95)
+    grid_repeats: int = 10
+    grid_duration: float = 60.0
+    grid_window: Window = (30.0, 50.0)
+    dynamic_noise: float = 0.02
+    dynamic_damping: float = 0.19
+    dynamic_schedule: tuple[tuple[float, ...], ...] = ((0.0, 1.0), (50.0, 0.0), (100.0, 0.5))
+    dynamic_repeats: int = 5
+    dynamic_duration: float = 120.0
+    dynamic_window: Window = (50.0, 120.0)
+    trace_every: int = 10
+    max_batch: int = 0
+    seed: int = 0
+
+    def __post_init__(self):
+        def bad(key, msg):
+            raise ConfigError(f"study.{key}: {msg}")
+
+        for key in ("select_top", "select_repeats", "base_repeats", "grid_robots", "grid_repeats", "dynamic_repeats"):
+            if getattr(self, key) < 1:
+                bad(key, f"must be >= 1, got {getattr(self, key)}")
+        for key in ("trace_every", "max_batch", "seed", "grid_seed"):
+            if getattr(self, key) < 0:
+                bad(key, f"must be >= 0, got {getattr(self, key)}")
+        for prefix in ("base", "grid", "dynamic"):
+            duration, window = getattr(self, f"{prefix}_duration"), getattr(self, f"{prefix}_window")
+            if not duration > 0:
+                bad(f"{prefix}_duration", f"must be > 0, got {duration}")
+            if len(window) != 2 or not 0.0 <= window[0] < window[1] <= duration:
+                bad(f"{prefix}_window", f"must be (start, end) with 0 <= start < end <= {prefix}_duration={duration}, got {list(window)}")
+        for key, lo, hi in (("grid_damping", 0.0, 10.0), ("grid_noise", 0.0, 1.0)):
+            r = getattr(self, key)
+            if len(r) != 2 or not lo <= r[0] <= r[1] <= hi:
+                bad(key, f"must be (low, high) with {lo} <= low <= high <= {hi}, got {list(r)}")
+        if not self.grid_frictions or any(not 0.0 <= mu <= 5.0 for mu in self.grid_frictions):
+            bad("grid_frictions", f"needs coefficients in [0, 5], got {list(self.grid_frictions)}")
+        if len(set(self.grid_frictions)) != len(self.grid_frictions):
+            bad("grid_frictions", f"has a repeated value: {list(self.grid_frictions)}")
+        if not 0.0 <= self.base_noise <= 1.0 or not 0.0 <= self.dynamic_noise <= 1.0:
+            bad("base_noise / dynamic_noise", "must lie in [0, 1] (a fraction of the signal)")
+        if self.dynamic_damping < 0:
+            bad("dynamic_damping", f"must be >= 0, got {self.dynamic_damping}")
+        sched = self.dynamic_schedule
+        if not sched or any(len(seg) != 2 for seg in sched):
+            bad("dynamic_schedule", f"must be a list of [time, friction] pairs, got {[list(x) for x in sched]}")
+        times = [t for t, _ in sched]
+        if times[0] != 0.0 or any(b <= a for a, b in zip(times, times[1:])) or times[-1] >= self.dynamic_duration:
+            bad("dynamic_schedule", f"times must start at 0, increase and stay below dynamic_duration, got {times}")
+        if any(not 0.0 <= mu <= 5.0 for _, mu in sched):
+            bad("dynamic_schedule", f"frictions must lie in [0, 5], got {[mu for _, mu in sched]}")
+
+    def times_to_check(self) -> dict[str, float]:
+        """Every time of the study by key (each must be a whole number of control periods)."""
+        out = {}
+        for prefix in ("base", "grid", "dynamic"):
+            out[f"{prefix}_duration"] = getattr(self, f"{prefix}_duration")
+            w = getattr(self, f"{prefix}_window")
+            out[f"{prefix}_window[0]"], out[f"{prefix}_window[1]"] = w
+        for i, (t, _) in enumerate(self.dynamic_schedule):
+            out[f"dynamic_schedule[{i}]"] = t
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """A whole reproduction: the evolutions (a sweep with the arms `adapt_after_evo` and `adapt_in_evo`)
+    and the tests after them."""
+
+    sweep: SweepConfig
+    study: StudyConfig
+    scale: str
+
+
+STUDY_ARMS = ("adapt_after_evo", "adapt_in_evo")
+# configs/paper_both.yaml, embedded so that `reproduce` runs from an installed package (a test checks
+# that the file and this agree).
+PAPER_BOTH = {
+    "name": "paper_both",
+    "evolve": {"generations": 16, "population": 10, "n_runs": 1, "seed": 0},
+    ARMS_KEY: {
+        "adapt_after_evo": {"rollout": {"controller": "pid"}, "evolve": {"evolve_pid": True}},
+        "adapt_in_evo": {"rollout": {"controller": "pid+cerebellum"}, "evolve": {"evolve_pid": False}},
+    },
+}
+# `--scale quick`: the same code path in a few minutes on a 2-core CPU (every number is smaller, times
+# keep the paper's proportions: windows and friction switches at the same fractions of the horizon).
+QUICK = {
+    "evolve": {"generations": 3, "population": 6},
+    "rollout": {"duration": 6.0},
+    "study": {
+        "select_top": 2, "base_repeats": 2, "base_duration": 6.0, "base_window": [3.0, 5.0],
+        "grid_robots": 4, "grid_repeats": 2, "grid_duration": 6.0, "grid_window": [3.0, 5.0],
+        "dynamic_repeats": 2, "dynamic_duration": 6.0, "dynamic_window": [2.5, 6.0],
+        "dynamic_schedule": [[0.0, 1.0], [2.5, 0.0], [5.0, 0.5]], "trace_every": 10,
+    },
+}
+SCALES = ("paper", "quick")
+
+
+def load_study(path: str | Path | None = None, overrides: list[str] = (), scale: str = "paper") -> Study:
+    """The study: the embedded paper sweep (or a sweep file with a `study` section) <- the scale's
+    preset <- overrides. `study.key=value` sets the tests, everything else the evolutions as in
+    load_sweep (`evolve.n_runs=4` for every arm, `arms.NAME.section.key=value` for one)."""
+    if scale not in SCALES:
+        raise ConfigError(f"--scale: must be one of {list(SCALES)}, got {scale!r}")
+    if path is None:
+        data, source, stem = PAPER_BOTH, "the embedded paper_both sweep", "paper_both"
+    else:
+        path = Path(path)
+        data, source, stem = _read_yaml(path), f"config file {path}", path.stem
+    data = dict(data)
+    data.pop("scale", None)  # written by dump_study; the scale is an argument
+    study_data = data.pop("study", {}) or {}
+    if scale == "quick":
+        quick = dict(QUICK)
+        study_data = _merge(quick.pop("study"), study_data)
+        data = _merge(quick, data) if path is not None else _merge(data, quick)
+    extra = parse_overrides(list(overrides))
+    study_data = _merge(study_data, extra.pop("study", {}) or {})
+    flat = [o for o in overrides if not o.split("=", 1)[0].strip().startswith("study.")]
+    sweep = sweep_from_data(data, flat, source, stem)
+    names = tuple(n for n, _ in sweep.arms)
+    if sorted(names) != sorted(STUDY_ARMS):
+        raise ConfigError(f"{source}: a study needs exactly the arms {list(STUDY_ARMS)}, got {list(names)}")
+    if sweep.arm("adapt_in_evo").rollout.controller != "pid+cerebellum":
+        raise ConfigError(f"{source}: arms.adapt_in_evo.rollout.controller must be pid+cerebellum (it learns in evolution)")
+    if sweep.arm("adapt_after_evo").rollout.controller != "pid":
+        raise ConfigError(f"{source}: arms.adapt_after_evo.rollout.controller must be pid (the cerebellum comes after)")
+    runs = {cfg.evolve.n_runs for _, cfg in sweep.arms}
+    if len(runs) != 1:
+        raise ConfigError(f"{source}: both arms need the same evolve.n_runs (winners are paired by run), got {sorted(runs)}")
+    study = _build(StudyConfig, study_data, "study")
+    dt = sweep.arms[0][1].robot.control_period
+    for key, value in study.times_to_check().items():
+        if abs(value / dt - round(value / dt)) > 1e-6:
+            raise ConfigError(f"study.{key}: must be a whole number of control periods ({dt} s), got {value}")
+    for prefix in ("base", "grid", "dynamic"):
+        n = round(getattr(study, f"{prefix}_duration") / dt)
+        if study.trace_every and n % study.trace_every:
+            raise ConfigError(f"study.trace_every: must divide {prefix}_duration's {n} control steps, got {study.trace_every}")
+    cone = sweep.arms[0][1].robot.cone
+    try:
+        check_cone_friction(cone, study.grid_frictions, "study.grid_frictions")
+        check_cone_friction(cone, [mu for _, mu in study.dynamic_schedule], "study.dynamic_schedule")
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return Study(sweep=sweep, study=study, scale=scale)
+
+
+def dump_study(s: Study) -> str:
+    """The resolved study as YAML (the sweep written out in full, plus `study` and `scale`)."""
+    doc = yaml.safe_load(dump_sweep(s.sweep))
+    doc["study"] = to_dict(s.study)
+    doc["scale"] = s.scale
+    return yaml.safe_dump(doc, sort_keys=False)

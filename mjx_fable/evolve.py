@@ -382,6 +382,73 @@ def _log_row(g: int, cfg: config_lib.ExperimentConfig, state: EvoState, log: Gen
     return row
 
 
+INDIVIDUALS_FILE = "individuals.jsonl"
+
+
+def _individuals_row(g: int, log: GenLog) -> dict:
+    """Every individual a generation scored: its physical genome exactly as scored (float32 values, which
+    JSON's shortest float64 repr gives back bit for bit) and its results, arrays shaped (S, P[, n])."""
+    return {
+        "generation": g,
+        "x": np.asarray(log.x, np.float64).tolist(),
+        "distance": [[_num(v) for v in r] for r in np.asarray(log.distance)],
+        "rmse": [[_num(v) for v in r] for r in np.asarray(log.rmse)],
+        "rmse_window": [[_num(v) for v in r] for r in np.asarray(log.rmse_window)],
+        "invalid": np.asarray(log.invalid).tolist(),
+        "fallen": np.asarray(log.fallen).tolist(),
+    }
+
+
+def load_individuals(folder: str | Path) -> dict[str, np.ndarray]:
+    """An arm's individuals.jsonl as arrays with leading (generation, run, individual): x (G, S, P, n)
+    float32 and distance, rmse, rmse_window (float64, NaN for null), invalid, fallen (bool), generation (G,)."""
+    path = Path(folder) / INDIVIDUALS_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no individuals log (runs made before it existed keep only best_genome.json)")
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines()):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            raise config_lib.ConfigError(f"{path}: line {i + 1} is not JSON (cut off?)") from None
+    if not rows:
+        raise config_lib.ConfigError(f"{path}: holds no generation")
+
+    def col(name, dtype):
+        return np.asarray([[[np.nan if v is None else v for v in r] for r in row[name]] if dtype is np.float64
+                           else row[name] for row in rows], dtype)
+
+    return {
+        "generation": np.asarray([row["generation"] for row in rows]),
+        "x": np.asarray([row["x"] for row in rows], np.float32),
+        "distance": col("distance", np.float64),
+        "rmse": col("rmse", np.float64),
+        "rmse_window": col("rmse_window", np.float64),
+        "invalid": col("invalid", bool),
+        "fallen": col("fallen", bool),
+    }
+
+
+def top_individuals(folder: str | Path, run: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The k best valid individuals run `run` of an arm ever scored, best first, identical genomes once:
+    (x (k', n) float32, distance (k',), generation (k',)), k' <= k."""
+    ind = load_individuals(folder)
+    n_runs = ind["x"].shape[1]
+    if not 0 <= run < n_runs:
+        raise config_lib.ConfigError(f"{folder}: run {run} not in [0, {n_runs})")
+    x = ind["x"][:, run].reshape(-1, ind["x"].shape[-1])
+    d = np.where(ind["invalid"][:, run], -np.inf, np.nan_to_num(ind["distance"][:, run], nan=-np.inf)).reshape(-1)
+    gen = np.repeat(ind["generation"], ind["x"].shape[2])
+    picked, seen = [], set()
+    for i in np.argsort(-d, kind="stable"):
+        if not np.isfinite(d[i]) or len(picked) == k:
+            break
+        if x[i].tobytes() not in seen:
+            seen.add(x[i].tobytes())
+            picked.append(i)
+    return x[picked], d[picked], gen[picked]
+
+
 def _logged_before(line: str, start: int) -> bool:
     """Whether a generations.jsonl line is a generation the checkpoint covers; a line cut off by a kill
     in mid-write (not JSON) is not."""
@@ -416,14 +483,15 @@ def _run_arms(
             a.folder.mkdir(parents=True, exist_ok=True)
             (a.folder / "config.yaml").write_text(config_lib.dump(a.cfg))
             (a.folder / "generations.jsonl").write_text("")  # a fresh run owns its log
+            (a.folder / INDIVIDUALS_FILE).write_text("")
         write_config()
     else:
         states, start = load_checkpoint(out, states)
         for a in arms:  # drop log lines written after the checkpoint (a crash between log and checkpoint)
-            log_path = a.folder / "generations.jsonl"
-            if log_path.exists():
-                kept = [ln for ln in log_path.read_text().splitlines() if _logged_before(ln, start)]
-                log_path.write_text("".join(ln + "\n" for ln in kept))
+            for log_path in (a.folder / "generations.jsonl", a.folder / INDIVIDUALS_FILE):
+                if log_path.exists():
+                    kept = [ln for ln in log_path.read_text().splitlines() if _logged_before(ln, start)]
+                    log_path.write_text("".join(ln + "\n" for ln in kept))
     fns = {a.name: generation_fn(problems[a.name], strategies[a.name]) for a in arms}
     generation = jax.jit(lambda sts: {name: fns[name](st) for name, st in sts.items()})
 
@@ -439,6 +507,8 @@ def _run_arms(
             rows[a.name] = row = _log_row(g, a.cfg, state, log, wall)
             with open(a.folder / "generations.jsonl", "a") as f:
                 f.write(json.dumps(row) + "\n")
+            with open(a.folder / INDIVIDUALS_FILE, "a") as f:
+                f.write(json.dumps(_individuals_row(g, log)) + "\n")
             doc = _best_genome_doc(problems[a.name], state, g)
             _atomic_write(a.folder / "best_genome.json", lambda p: p.write_text(json.dumps(doc, indent=2)))
         save_checkpoint(out, states if arms[0].name else states[""], g + 1)

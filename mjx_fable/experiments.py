@@ -14,8 +14,11 @@ dtype and batch shape (tests/test_evolve.py).
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
 from pathlib import Path
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -112,3 +115,277 @@ def evaluate_genome(
         "dtype": "float64" if x64 else "float32",
         "rows": rows,
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's tests after the evolutions (Sect. 3): every one is a flat batch of rollouts
+# (controllers x robots x grounds x repetitions), evaluated by one jitted, vmapped program in chunks.
+
+
+class Controller(NamedTuple):
+    """A tested controller: an evolved genome run with the cerebellum. label: e.g. "adapt_in_evo" (or
+    "adapt_in_evo/run1" with several runs); arm and run: where it was evolved; cfg: that arm's config
+    (genome layout, fixed PID, CPG constants); x: its physical genome (float32 values as scored)."""
+
+    label: str
+    arm: str
+    run: int
+    cfg: config_lib.ExperimentConfig
+    x: np.ndarray
+
+
+TABLE_METRICS = ("distance", "forward", "rmse", "rmse_window", "mean_abs_torque", "min_up")
+
+
+def controller_params(c: Controller) -> rollout.Params:
+    gspec = genome.genome_spec(evolve_pid=c.cfg.evolve.evolve_pid)
+    x = np.asarray(c.x, np.float64)
+    if x.shape != (gspec.size,):
+        raise config_lib.ConfigError(f"controller {c.label}: genome has shape {x.shape}, its arm needs ({gspec.size},)")
+    return evolve.physical_to_params(c.cfg, gspec, jnp.asarray(x, jnp.result_type(float)))
+
+
+def _test_config(controllers: list[Controller], duration: float, window: tuple[float, float],
+                 trace_every: int) -> config_lib.ExperimentConfig:
+    """The rollout settings of a test: the controllers' robot and cerebellum (they must agree), the
+    cerebellum on, the test's horizon, distance window and trace."""
+    first = controllers[0].cfg
+    for c in controllers[1:]:
+        for section in ("robot", "cerebellum"):
+            if getattr(c.cfg, section) != getattr(first, section):
+                raise config_lib.ConfigError(
+                    f"controllers {controllers[0].label} and {c.label}: their arms' {section} sections differ; "
+                    "a test runs every controller on the same robot and cerebellum"
+                )
+    r = dataclasses.replace(
+        first.rollout, duration=float(duration), window_start=float(window[0]), window_end=float(window[1]),
+        controller="pid+cerebellum", trace_every=int(trace_every), rmse_window_start=None,
+    )
+    return dataclasses.replace(first, rollout=r)
+
+
+def _bytes(tree) -> int:
+    return int(sum(np.prod(a.shape) * np.dtype(a.dtype).itemsize for a in jax.tree.leaves(tree) if hasattr(a, "shape")))
+
+
+# Peak memory of one rollout in the batched program ~ this many times its scan carry (MJX's step
+# temporaries, the double-buffered carry); set from XLA's memory analysis (docs/decisions.md).
+MEMORY_PER_CARRY = 8
+
+
+def _available_bytes() -> int:
+    dev = jax.devices()[0]
+    stats = None
+    try:
+        stats = dev.memory_stats()
+    except Exception:  # CPU devices have none
+        stats = None
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
+
+
+def auto_batch(spec: rollout.RolloutSpec, n: int, fraction: float = 0.5) -> int:
+    """Rollouts per call that fit in `fraction` of the free memory of the default device (at most n):
+    each needs about MEMORY_PER_CARRY times its scan carry plus its trace."""
+    dtype = spec.data0.qpos.dtype
+    carry = _bytes(spec.data0) + _bytes(jax.eval_shape(lambda: spec.controller.init(dtype)))
+    records = spec.n_steps // spec.block if spec.cfg.trace_every else 0
+    trace = records * 64 * np.dtype(dtype).itemsize  # 46 numbers a record (Trace), rounded up
+    per = MEMORY_PER_CARRY * carry + 2 * trace
+    return int(max(1, min(n, fraction * _available_bytes() // per)))
+
+
+_EVALUATORS: dict = {}
+
+
+def _flat_evaluator(spec: rollout.RolloutSpec, cache_key):
+    """The jitted flat evaluator of `spec`, kept per `cache_key` (None: a new one), so tests that share a
+    setting and chunk shape (e.g. the selection, base and grid of a small study) trace and compile once
+    per process. The key must determine the spec: the robot, rollout and cerebellum configs and dtype."""
+    if cache_key is None:
+        return rollout.make_evaluate_flat(spec)
+    if cache_key not in _EVALUATORS:
+        _EVALUATORS[cache_key] = rollout.make_evaluate_flat(spec)
+    return _EVALUATORS[cache_key]
+
+
+def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: robot.Variant,
+                      params: rollout.Params, keys: jax.Array, max_batch: int = 0,
+                      progress: Callable[[int, int], None] | None = None, cache_key=None):
+    """Run B rollouts (leading axis B of variants, params, keys) in chunks of `max_batch` (0: auto_batch)
+    of one jitted program; the last chunk is padded with copies of its last rollout, so every call has
+    the same shape and compiles once. Returns numpy (Metrics, Trace | None) with leading axis B.
+
+    In float64 the results do not depend on the chunking (tested at 1e-8); in float32 a walking robot's
+    rollout depends on the batch it is computed in at the rounding level, amplified by the chaos of
+    contacts (module docstring), so a different chunk size gives statistically equal, not equal, results.
+    """
+    n = int(keys.shape[0])
+    chunk = int(max_batch) if max_batch else auto_batch(spec, n)
+    chunk = max(1, min(chunk, n))
+    fn = _flat_evaluator(spec, cache_key)
+    outs = []
+    for start in range(0, n, chunk):
+        idx = np.minimum(np.arange(start, start + chunk), n - 1)
+        take = lambda a: a[idx]  # noqa: E731
+        m, tr = fn(model, jax.tree.map(take, variants), jax.tree.map(take, params), keys[idx])
+        outs.append(jax.device_get((m, tr)))
+        if progress is not None:
+            progress(min(start + chunk, n), n)
+    cat = lambda *xs: np.concatenate(xs)[:n]  # noqa: E731
+    metrics = jax.tree.map(cat, *[o[0] for o in outs])
+    trace = None if outs[0][1] is None else jax.tree.map(cat, *[o[1] for o in outs])
+    return metrics, trace
+
+
+def robot_population(n: int, seed: int, damping_range=(0.08, 0.25), noise_range=(0.0, 0.10)) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's perturbed robots, reproducible from `seed`: (hip_damping (n,), noise_level (n,)), float64."""
+    d, z = robot.random_robots(jax.random.key(seed), n, tuple(damping_range), tuple(noise_range))
+    return np.asarray(d, np.float64), np.asarray(z, np.float64)
+
+
+def run_test(controllers: list[Controller], damping, noise, schedules: list[tuple[tuple[float, float], ...]],
+             ground_labels: list, repeats: int, duration: float, window: tuple[float, float], seed: int,
+             trace_every: int = 0, max_batch: int = 0, x64: bool = False,
+             progress: Callable[[int, int], None] | None = None) -> tuple[dict[str, np.ndarray], dict | None]:
+    """Every controller on every robot x ground x repetition, with the cerebellum, as one batch.
+
+    Robots are (damping[r], noise[r]); a ground is a friction schedule ((0, mu0), (t1, mu1), ...), all
+    with the same number of segments. Repetition n of robot r on ground f draws the same encoder noise
+    for every controller (paired comparisons), from key fold_in(key(seed), (r * F + f) * N + n).
+    Returns (table, traces): the table is a dict of equal-length columns, one row per rollout
+    (controller, arm, run, robot, ground, repeat, hip_damping, noise_level, friction, the metrics of
+    TABLE_METRICS, share_*, n_rfs_max, overflow, fallen, invalid), ordered controller, robot, ground,
+    repeat; traces (trace_every > 0) maps each Trace field to an array with that leading axis.
+    """
+    damping = np.asarray(damping, np.float64).reshape(-1)
+    noise = np.asarray(noise, np.float64).reshape(-1)
+    if damping.shape != noise.shape or damping.size == 0:
+        raise config_lib.ConfigError(f"robots: damping {damping.shape} and noise {noise.shape} must be equal, non-empty")
+    if len(schedules) != len(ground_labels) or not schedules:
+        raise config_lib.ConfigError("grounds: need one label per friction schedule, and at least one")
+    if not controllers:
+        raise config_lib.ConfigError("a test needs at least one controller")
+    n_c, n_r, n_f, n_n = len(controllers), damping.size, len(schedules), int(repeats)
+    cfg = _test_config(controllers, duration, window, trace_every)
+    for sched in schedules:
+        try:
+            robot.check_cone_friction(cfg.robot.cone, [mu for _, mu in sched], "friction")
+        except ValueError as e:
+            raise config_lib.ConfigError(str(e)) from None
+    with jax.enable_x64(x64):
+        m = robot.load_model(cfg.robot)
+        spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
+        one = [[robot.make_variant(float(damping[r]), float(noise[r]), sched) for sched in schedules] for r in range(n_r)]
+        base = robot.stack_variants([v for row in one for v in row])  # (R * F,), robot-major
+        base_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.arange(n_r * n_f * n_n))
+        params = jax.tree.map(lambda *xs: jnp.stack(xs), *[controller_params(c) for c in controllers])  # (C,)
+        # Flat index b = ((c * R + r) * F + f) * N + n.
+        b = np.arange(n_c * n_r * n_f * n_n)
+        c_i, rfn = b // (n_r * n_f * n_n), b % (n_r * n_f * n_n)
+        rf_i = rfn // n_n
+        variants = jax.tree.map(lambda a: a[rf_i], base)
+        flat_params = jax.tree.map(lambda a: a[c_i], params)
+        metrics, trace = evaluate_rollouts(spec, mjx.put_model(m), variants, flat_params, base_keys[rfn],
+                                           max_batch, progress, cache_key=(cfg.robot, cfg.rollout, cfg.cerebellum, x64))
+    r_i, f_i, n_i = rf_i // n_f, rf_i % n_f, rfn % n_n
+    table = {
+        "controller": np.asarray([controllers[i].label for i in c_i]),
+        "arm": np.asarray([controllers[i].arm for i in c_i]),
+        "run": np.asarray([controllers[i].run for i in c_i]),
+        "robot": r_i,
+        "ground": np.asarray([ground_labels[i] for i in f_i]),
+        "repeat": n_i,
+        "hip_damping": damping[r_i],
+        "noise_level": noise[r_i],
+        "friction": np.asarray([schedules[i][0][1] for i in f_i], np.float64),
+    }
+    for name in TABLE_METRICS:
+        table[name] = np.asarray(getattr(metrics, name), np.float64)
+    for j, part in enumerate(("fb", "lwpr", "pl")):
+        table[f"share_{part}"] = np.asarray(metrics.share[:, j], np.float64)
+        table[f"share_window_{part}"] = np.asarray(metrics.share_window[:, j], np.float64)
+    table["n_rfs_max"] = np.max(metrics.n_rfs_max, axis=1)
+    table["overflow"] = np.sum(metrics.n_overflow, axis=1)
+    table["fallen"] = np.asarray(metrics.fallen)
+    table["invalid"] = np.asarray(metrics.invalid)
+    traces = None if trace is None else {k: np.asarray(v) for k, v in trace._asdict().items()}
+    return table, traces
+
+
+def _rows(table: dict, mask: np.ndarray) -> dict:
+    return {k: v[mask] for k, v in table.items()}
+
+
+def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
+                     max_batch: int = 0) -> tuple[dict[str, np.ndarray], dict[int, int]]:
+    """The paper's adapt-after-evo selection (Sect. 3): the cerebellum plugged into the best evolved
+    individuals of each run, each re-evaluated study.select_repeats times on its evolution's own robots
+    and horizon (score = mean distance over the whole run, the fitness). All candidates of all runs go in
+    one batch. Returns (table with a `candidate` column = index into `candidates`, {run: index of its best}).
+    """
+    cfg = candidates[0].cfg
+    v = cfg.variants
+    schedules = [((0.0, float(mu)),) for mu in v.friction]
+    labelled = [c._replace(label=f"{c.label}#{i}") for i, c in enumerate(candidates)]
+    # The study's trace setting when it fits the horizon (the trace is dropped; a test of the same horizon
+    # then reuses this program), else none.
+    steps = int(round(cfg.rollout.duration / cfg.robot.control_period))
+    trace_every = study.trace_every if study.trace_every and steps % study.trace_every == 0 else 0
+    table, _ = run_test(labelled, v.hip_damping, v.noise_level, schedules, list(v.friction), study.select_repeats,
+                        cfg.rollout.duration, (0.0, cfg.rollout.duration), study.seed, trace_every, max_batch, x64)
+    table["candidate"] = np.asarray([int(lbl.rsplit("#", 1)[1]) for lbl in table["controller"]])
+    score = np.array([np.mean(table["distance"][table["candidate"] == i]) for i in range(len(candidates))])
+    best = {}
+    for run in sorted({c.run for c in candidates}):
+        mine = [i for i, c in enumerate(candidates) if c.run == run]
+        best[run] = mine[int(np.argmax(score[mine]))]
+    return table, best
+
+
+def base_comparison(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False):
+    """Each winner with the cerebellum on the nominal robot (damping 0.15, noise study.base_noise,
+    friction 1), study.base_repeats times, distance in study.base_window."""
+    return run_test(controllers, [robot.NOMINAL_DAMPING], [study.base_noise], [((0.0, 1.0),)], [1.0],
+                    study.base_repeats, study.base_duration, study.base_window, study.seed + 1,
+                    study.trace_every, study.max_batch, x64)
+
+
+def robustness_grid(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
+                    progress: Callable[[int, int], None] | None = None):
+    """The 15 perturbed robots (drawn from study.grid_seed) x study.grid_frictions x repetitions."""
+    damping, noise = robot_population(study.grid_robots, study.grid_seed, study.grid_damping, study.grid_noise)
+    schedules = [((0.0, float(mu)),) for mu in study.grid_frictions]
+    return run_test(controllers, damping, noise, schedules, [float(mu) for mu in study.grid_frictions],
+                    study.grid_repeats, study.grid_duration, study.grid_window, study.seed + 2,
+                    study.trace_every, study.max_batch, x64, progress)
+
+
+def dynamic_friction(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False):
+    """The representative robot under the friction schedule (paper: 1 -> 0 at 50 s -> 0.5 at 100 s)."""
+    sched = tuple((float(t), float(mu)) for t, mu in study.dynamic_schedule)
+    label = " -> ".join(f"{mu:g}" for _, mu in sched)
+    return run_test(controllers, [study.dynamic_damping], [study.dynamic_noise], [sched], [label],
+                    study.dynamic_repeats, study.dynamic_duration, study.dynamic_window, study.seed + 3,
+                    study.trace_every, study.max_batch, x64)
+
+
+def representative(table: dict[str, np.ndarray]) -> tuple[int, dict[tuple[str, object], int]]:
+    """The rollouts of Figures 7-9: the robot whose per-cell mean distances are closest (least squares) to
+    the all-robot cell means over every controller and ground, and for each (controller, ground) its
+    repetition closest to that robot's cell mean. Returns (robot, {(controller, ground): table row})."""
+    ctrl, ground, rob, dist = table["controller"], table["ground"], table["robot"], table["distance"]
+    cells = sorted({(c, g) for c, g in zip(ctrl.tolist(), ground.tolist())}, key=str)
+    robots = np.unique(rob)
+    cost = np.zeros(robots.size)
+    for c, g in cells:
+        in_cell = (ctrl == c) & (ground == g)
+        means = np.array([np.mean(dist[in_cell & (rob == r)]) for r in robots])
+        cost += (means - np.mean(means)) ** 2
+    best = int(robots[np.argmin(cost)])
+    rows = {}
+    for c, g in cells:
+        idx = np.nonzero((ctrl == c) & (ground == g) & (rob == best))[0]
+        rows[(c, g)] = int(idx[np.argmin(np.abs(dist[idx] - np.mean(dist[idx])))])
+    return best, rows

@@ -219,6 +219,9 @@ def robot_index(m: mujoco.MjModel) -> RobotIndex:
     )
 
 
+NOMINAL_DAMPING = 0.15  # N m s/rad, the SDF's hip damping (the nominal robot)
+
+
 class Variant(NamedTuple):
     """One robot-in-an-environment, batchable (stack along axis 0 for a batch).
 
@@ -244,7 +247,7 @@ def _real():
 
 
 def make_variant(
-    hip_damping: float = 0.15,
+    hip_damping: float = NOMINAL_DAMPING,
     noise_level: float = 0.0,
     friction: float | tuple[tuple[float, float], ...] = 1.0,
 ) -> Variant:

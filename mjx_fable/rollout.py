@@ -388,3 +388,23 @@ def make_evaluate(spec: RolloutSpec, in_axes: mjx.Model):
         return over_pop(model, variants, params, keys)
 
     return jax.jit(evaluate)
+
+
+def make_evaluate_flat(spec: RolloutSpec):
+    """The jitted evaluation of a flat batch of rollouts, each with its own individual, variant and key.
+
+    Returns `evaluate(model, variants, params, keys) -> (Metrics, Trace | None)` with leading shape (B,),
+    where `model` is the unbatched mjx.Model, and `variants`, `params` and `keys` all have leading axis B:
+    rollout b runs individual params[b] on variant variants[b] with noise key keys[b]. Each rollout's
+    damping and first friction are written into its own copy of the model inside the vmap. With explicit
+    per-rollout keys a rollout's inputs do not depend on which batch it sits in, so an experiment can be
+    cut into chunks (experiments.evaluate_rollouts) and pair controllers on the same noise draws.
+    """
+
+    def evaluate(model, variants, params, keys):
+        def one(v, p, k):
+            return rollout(spec, robot.apply_variant(model, spec.index, v), v, p, k)
+
+        return jax.vmap(one)(variants, params, keys)
+
+    return jax.jit(evaluate)

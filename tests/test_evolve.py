@@ -334,6 +334,17 @@ def test_sweep_of_two_arms_writes_every_arm_and_resumes_bit_for_bit(tmp_path):
         b = (cut / arm / "generations.jsonl").read_text().splitlines()
         assert len(a) == 2 and [json.loads(x)["best_distance_per_run"] for x in a] == \
                [json.loads(x)["best_distance_per_run"] for x in b]
+        # Every scored individual is logged (the resumed run too, without the generation cut short),
+        # and the best genome is one of them, bit for bit.
+        ind_a, ind_b = evolve.load_individuals(full / arm), evolve.load_individuals(cut / arm)
+        assert ind_a["x"].shape == (2, 2, 4 if arm == "after_evo" else 3, sizes[arm])
+        np.testing.assert_array_equal(ind_a["x"], ind_b["x"])
+        np.testing.assert_array_equal(ind_a["distance"], ind_b["distance"])
+        for r, rec in enumerate(runs):
+            best = genome.from_dict(genome.genome_spec(evolve_pid=arm == "after_evo"), rec["params"]).astype(np.float32)
+            top, dist, _ = evolve.top_individuals(full / arm, r, 2)
+            np.testing.assert_array_equal(top[0], best)
+            assert dist[0] == pytest.approx(rec["distance_m"], rel=1e-6) and dist[0] >= dist[-1]
     # Each arm runs its own controller: only the adapt-in-evo arm grows receptive fields.
     fields = {arm: [json.loads(x)["n_rfs_max"] for x in (full / arm / "generations.jsonl").read_text().splitlines()]
               for arm in sizes}

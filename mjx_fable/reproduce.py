@@ -1,0 +1,413 @@
+"""`mjx-fable reproduce`: the paper's whole protocol (Massi et al. 2019, Sects. 2.4 and 3) in one command.
+
+Stages, in order; each writes its results under the output folder and records itself in `stages.json`
+when it is done, so a rerun skips it (`--redo STAGE` runs that stage and every later one again):
+
+    evolve    both evolutions, one sweep (evolution/: a resumable `mjx-fable evolve` folder)
+    select    the cerebellum plugged into the best `study.select_top` adapt-after-evo individuals of each
+              run, re-evaluated; the best is that run's adapt-after-evo winner (select/)
+    base      both winners with the cerebellum on the nominal robot, 10 x 60 s (base/)
+    dynamic   the representative robot, friction 1 -> 0 -> 0.5 (dynamic/)
+    grid      the robustness grid: 15 robots x 3 frictions x 10 repetitions x 2 controllers (grid/)
+    stats     two-way repeated-measures ANOVA controller x ground on the grid, per run (stats/)
+    figures   Figures 5-10 as PNG + CSV (figures/)
+    report    report.md: the paper's numbers beside the ones measured here, wall time per stage, machine
+
+A killed run resumes: the evolution from its checkpoint, every later stage from its start (each is
+minutes on a GPU). `--until STAGE` stops after that stage, so the simulations can run on one machine
+and the analysis on another (stages.json records the machine of every stage). With `evolve.n_runs` = S > 1 every run's pair of winners goes through every test in
+the same batches, and the report says how often the paper's ordering holds across runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from mjx_fable import config as config_lib
+from mjx_fable import evolve, experiments, genome
+
+STAGES = ("evolve", "select", "base", "dynamic", "grid", "stats", "figures", "report")
+STUDY_FILE = "study.yaml"
+STAGES_FILE = "stages.json"
+
+# The paper's numbers (Sect. 3, Table 3), for the report.
+PAPER = {
+    "base": {"adapt_in_evo": (1.72, 0.20), "adapt_after_evo": (1.48, 0.11)},
+    "grid": {  # friction: (in-evo mean, std), (after-evo mean, std), stars
+        0.3: ((1.69, 0.71), (0.80, 0.27), "***"),
+        0.5: ((1.66, 0.45), (1.34, 0.55), "*"),
+        0.95: ((1.68, 0.38), (1.28, 0.31), "***"),
+    },
+    "interaction": {"ddof1": 1.412, "ddof2": 19.767, "F": 4.288, "p": 0.04, "eps": 0.706, "np2": 0.234},
+    "mauchly": {"chi2": 7.003, "dof": 2, "p": 0.03},
+    "table3": {0.95: (0.056, 0.035), 0.5: (0.039, 0.033), 0.3: (0.044, 0.041)},  # (after, in) rad
+    "dynamic": {"adapt_after_evo": (6.18, 2.25), "adapt_in_evo": (10.28, 2.40), "rmse": (0.05, 0.04)},
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Files
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_table(path: Path, table: dict[str, np.ndarray]) -> None:
+    """A long table as CSV (pandas), written atomically."""
+    import pandas as pd
+
+    _atomic_text(path, pd.DataFrame(table).to_csv(index=False))
+
+
+def read_table(path: Path):
+    import pandas as pd
+
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing (its stage has not run; rerun with --redo)")
+    return pd.read_csv(path)
+
+
+def _save_traces(path: Path, traces: dict[str, dict[str, np.ndarray]]) -> None:
+    """Named single-rollout traces -> one npz (keys "i.field") + the names in "names"."""
+    names = list(traces)
+    arrays = {f"{i}.{k}": v for i, name in enumerate(names) for k, v in traces[name].items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, names=np.asarray(names), **arrays)
+    os.replace(tmp, path)
+
+
+def load_traces(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing (its stage has not run; rerun with --redo)")
+    with np.load(path) as z:
+        names = [str(n) for n in z["names"]]
+        out = {name: {} for name in names}
+        for key in z.files:
+            if key == "names":
+                continue
+            i, field = key.split(".", 1)
+            out[names[int(i)]][field] = z[key]
+    return out
+
+
+def _pick(traces: dict[str, np.ndarray], row: int) -> dict[str, np.ndarray]:
+    return {k: v[row] for k, v in traces.items()}
+
+
+def machine() -> dict:
+    import jax
+
+    dev = jax.devices()[0]
+    return {
+        "backend": jax.default_backend(),
+        "device": getattr(dev, "device_kind", str(dev)),
+        "devices": jax.device_count(),
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Stages
+
+
+@dataclasses.dataclass
+class Context:
+    study: config_lib.Study
+    out: Path
+    x64: bool
+    log: Callable[[str], None]
+
+    @property
+    def evolution(self) -> Path:
+        return self.out / "evolution"
+
+    @property
+    def n_runs(self) -> int:
+        return self.study.sweep.arm("adapt_in_evo").evolve.n_runs
+
+    def label(self, arm: str, run: int) -> str:
+        return arm if self.n_runs == 1 else f"{arm}/run{run}"
+
+
+def stage_evolve(ctx: Context) -> dict:
+    resume = (ctx.evolution / "checkpoint.npz").exists()
+
+    def progress(done, total, rows):
+        ctx.log(f"  evolution: generation {done}/{total}: " + ", ".join(
+            f"{arm} best-so-far {row['best_so_far']:.3f} m" for arm, row in rows.items()))
+
+    results = evolve.run_sweep(ctx.study.sweep, ctx.evolution, resume=resume, progress=progress)
+    return {arm: {"best_distance_m": r.best_distance.tolist()} for arm, r in results.items()}
+
+
+def _winner_in_evo(ctx: Context, run: int) -> experiments.Controller:
+    cfg = ctx.study.sweep.arm("adapt_in_evo")
+    x, _ = experiments.load_genome(ctx.evolution / "adapt_in_evo" / "best_genome.json",
+                                   genome.genome_spec(evolve_pid=False), run)
+    return experiments.Controller(ctx.label("adapt_in_evo", run), "adapt_in_evo", run, cfg, np.asarray(x, np.float32))
+
+
+def stage_select(ctx: Context) -> dict:
+    cfg = ctx.study.sweep.arm("adapt_after_evo")
+    folder = ctx.evolution / "adapt_after_evo"
+    candidates, origin = [], []
+    gspec = genome.genome_spec(evolve_pid=True)
+    k = ctx.study.study.select_top
+    for run in range(ctx.n_runs):
+        # The run's best ever (best_genome.json) is always a candidate; the individuals log adds the next
+        # best (it can lack early generations, e.g. of a run resumed by an older version).
+        best_x, best_rec = experiments.load_genome(folder / "best_genome.json", gspec, run)
+        found = [(np.asarray(best_x, np.float32), float(best_rec["distance_m"] or 0.0), None)]
+        try:
+            xs, dist, gens = evolve.top_individuals(folder, run, k)
+            found += [(x, float(d), int(g)) for x, d, g in zip(xs, dist, gens)]
+        except FileNotFoundError:
+            ctx.log(f"  select: {folder / evolve.INDIVIDUALS_FILE} missing; run {run}'s best genome is the only candidate")
+        seen = set()
+        for x, d, g in sorted(found, key=lambda t: (-t[1], t[2] is None)):  # a logged twin names its generation
+            if x.tobytes() in seen or len(seen) == k:
+                continue
+            seen.add(x.tobytes())
+            candidates.append(experiments.Controller(ctx.label("adapt_after_evo", run), "adapt_after_evo", run, cfg, x))
+            origin.append({"run": run, "generation": g, "distance_evolution_m": d})
+    table, best = experiments.select_after_evo(candidates, ctx.study.study, ctx.x64, ctx.study.study.max_batch)
+    write_table(ctx.out / "select" / "table.csv", table)
+    winners = []
+    for run in range(ctx.n_runs):
+        i = best[run]
+        scored = float(np.mean(table["distance"][table["candidate"] == i]))
+        winners.append({**origin[i], "candidate": i, "distance_with_cerebellum_m": scored,
+                        "params": genome.as_dict(gspec, np.asarray(candidates[i].x, np.float64))})
+    candidates_doc = [{**o, "candidate": i, "distance_with_cerebellum_m":
+                       float(np.mean(table["distance"][table["candidate"] == i]))} for i, o in enumerate(origin)]
+    doc = {"winners": winners, "candidates": candidates_doc}
+    _atomic_text(ctx.out / "select" / "winners.json", json.dumps(doc, indent=2))
+    return {"winners": [{k: w[k] for k in ("run", "candidate", "generation", "distance_with_cerebellum_m")} for w in winners]}
+
+
+def winners(ctx: Context) -> list[experiments.Controller]:
+    """Every run's two winners: adapt-after-evo (from the selection) then adapt-in-evo."""
+    path = ctx.out / "select" / "winners.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing (the select stage has not run)")
+    doc = json.loads(path.read_text())
+    cfg = ctx.study.sweep.arm("adapt_after_evo")
+    gspec = genome.genome_spec(evolve_pid=True)
+    out = []
+    for w in doc["winners"]:
+        run = int(w["run"])
+        x = np.asarray(genome.from_dict(gspec, w["params"]), np.float32)
+        out.append(experiments.Controller(ctx.label("adapt_after_evo", run), "adapt_after_evo", run, cfg, x))
+        out.append(_winner_in_evo(ctx, run))
+    return out
+
+
+def _representatives_by_controller(table: dict, traces: dict) -> dict[str, dict]:
+    """Per controller (one ground): the repetition closest to its mean distance."""
+    out = {}
+    for c in dict.fromkeys(table["controller"].tolist()):
+        idx = np.nonzero(table["controller"] == c)[0]
+        row = int(idx[np.argmin(np.abs(table["distance"][idx] - np.mean(table["distance"][idx])))])
+        out[c] = _pick(traces, row)
+    return out
+
+
+def _run_test_stage(ctx: Context, name: str, fn) -> dict:
+    ctx.log(f"  {name}: evaluating")
+    table, traces = fn(winners(ctx), ctx.study.study, ctx.x64)
+    write_table(ctx.out / name / "table.csv", table)
+    summary = {}
+    for c in dict.fromkeys(table["controller"].tolist()):
+        m = table["controller"] == c
+        summary[c] = {"distance_mean": float(np.mean(table["distance"][m])), "distance_std": float(np.std(table["distance"][m])),
+                      "rmse_mean": float(np.mean(table["rmse"][m])), "rmse_window_mean": float(np.mean(table["rmse_window"][m])),
+                      "fallen": int(np.sum(table["fallen"][m])), "invalid": int(np.sum(table["invalid"][m])),
+                      "overflow": int(np.sum(table["overflow"][m])), "n_rfs_max": int(np.max(table["n_rfs_max"][m])),
+                      "rollouts": int(np.sum(m))}
+    if traces is not None:
+        if name == "grid":
+            rob, rows = experiments.representative(table)
+            reps = {f"{c}|{g}": _pick(traces, r) for (c, g), r in rows.items()}
+            _atomic_text(ctx.out / name / "representative.json", json.dumps(
+                {"robot": rob, "hip_damping": float(table["hip_damping"][table["robot"] == rob][0]),
+                 "noise_level": float(table["noise_level"][table["robot"] == rob][0]),
+                 "rows": {f"{c}|{g}": r for (c, g), r in rows.items()}}, indent=2))
+        else:
+            reps = _representatives_by_controller(table, traces)
+        _save_traces(ctx.out / name / "traces.npz", reps)
+    return summary
+
+
+def stage_base(ctx: Context) -> dict:
+    return _run_test_stage(ctx, "base", experiments.base_comparison)
+
+
+def stage_grid(ctx: Context) -> dict:
+    return _run_test_stage(ctx, "grid", experiments.robustness_grid)
+
+
+def stage_dynamic(ctx: Context) -> dict:
+    return _run_test_stage(ctx, "dynamic", experiments.dynamic_friction)
+
+
+def stage_stats(ctx: Context) -> dict:
+    from mjx_fable import stats
+
+    grid = read_table(ctx.out / "grid" / "table.csv")
+    out = {}
+    for run in range(ctx.n_runs):
+        sub = grid[grid["run"] == run]
+        res = stats.rm_anova(sub, dv="distance", subject="robot", within=("arm", "ground"))
+        out[f"run{run}"] = res
+        _atomic_text(ctx.out / "stats" / f"anova_run{run}.json", json.dumps(res, indent=2))
+        _atomic_text(ctx.out / "stats" / f"anova_run{run}.md", stats.format_anova(res))
+    return {k: {"interaction": next((r for r in v["anova"] if "*" in str(r["source"])), None)} for k, v in out.items()}
+
+
+def _fitness_curves(ctx: Context) -> dict[str, np.ndarray]:
+    curves = {}
+    for arm in config_lib.STUDY_ARMS:
+        rows = [json.loads(x) for x in (ctx.evolution / arm / "generations.jsonl").read_text().splitlines() if x.strip()]
+        if ctx.n_runs > 1:
+            per = np.asarray([r["best_distance_per_run"] for r in rows], np.float64)  # (G, S)
+        else:
+            per = np.asarray([[r["best_distance"]] for r in rows], np.float64)
+        curves[arm] = np.maximum.accumulate(per, axis=0).T  # best so far, (S, G)
+    return curves
+
+
+def stage_figures(ctx: Context) -> dict:
+    from mjx_fable import plots
+
+    fig = ctx.out / "figures"
+    written = []
+    written += plots.fitness_curves(_fitness_curves(ctx), fig / "fitness")
+    base = load_traces(ctx.out / "base" / "traces.npz")
+    written += plots.tracking_error(base, fig / "fig5_tracking_error")
+    written += plots.contribution_ratios(base, fig / "fig5_contribution_ratios")
+    written += plots.receptive_fields(base, fig / "fig5_receptive_fields")
+    written += plots.limit_cycle(base, fig / "fig5_limit_cycle")
+    written += plots.com_phase(base, None, fig / "fig5_com_phase")
+    grid = load_traces(ctx.out / "grid" / "traces.npz")
+    grounds = list(dict.fromkeys(name.split("|", 1)[1] for name in grid))
+    for g in grounds:
+        tr = {name.split("|", 1)[0]: t for name, t in grid.items() if name.split("|", 1)[1] == g}
+        ref = {c: base[c] for c in tr if c in base}
+        tag = f"grid_mu{g}"
+        written += plots.tracking_error(tr, fig / f"{tag}_tracking_error")
+        written += plots.contribution_ratios(tr, fig / f"{tag}_contribution_ratios")
+        written += plots.limit_cycle(tr, fig / f"{tag}_limit_cycle", reference=ref if len(ref) == len(tr) else None)
+        written += plots.com_phase(tr, ref if len(ref) == len(tr) else None, fig / f"{tag}_com_phase")
+    dyn = load_traces(ctx.out / "dynamic" / "traces.npz")
+    ref = {c: base[c] for c in dyn if c in base}
+    written += plots.tracking_error(dyn, fig / "fig10_tracking_error")
+    written += plots.contribution_ratios(dyn, fig / "fig10_contribution_ratios")
+    written += plots.limit_cycle(dyn, fig / "fig10_limit_cycle", reference=ref if len(ref) == len(dyn) else None)
+    written += plots.com_phase(dyn, ref if len(ref) == len(dyn) else None, fig / "fig10_com_phase")
+    written += plots.friction_response(dyn, fig / "fig10_friction_response")
+    table = read_table(ctx.out / "grid" / "table.csv")
+    for run in range(ctx.n_runs):
+        sub = table[table["run"] == run]
+        anova = json.loads((ctx.out / "stats" / f"anova_run{run}.json").read_text())
+        effects = [{"ground": e["ground"], "p": e["p"]} for e in anova["simple_effects"]]
+        written += plots.grid_bars(sub, fig / f"fig6_grid_bars_run{run}", simple_effects=effects, controller="arm")
+    return {"files": [str(Path(p).relative_to(ctx.out)) for p in written]}
+
+
+def stage_report(ctx: Context) -> dict:
+    from mjx_fable import report
+
+    text = report.render(ctx, PAPER)
+    _atomic_text(ctx.out / "report.md", text)
+    return {"file": "report.md"}
+
+
+STAGE_FNS = {
+    "evolve": stage_evolve, "select": stage_select, "base": stage_base, "grid": stage_grid,
+    "dynamic": stage_dynamic, "stats": stage_stats, "figures": stage_figures, "report": stage_report,
+}
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def load_stages(out: Path) -> dict:
+    path = out / STAGES_FILE
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        raise config_lib.ConfigError(f"{path}: not JSON; delete it to rerun every stage") from None
+
+
+def run(study: config_lib.Study, out: str | Path, redo: str | None = None, x64: bool = False,
+        log: Callable[[str], None] = print, until: str | None = None) -> dict:
+    """Run (or continue) the whole study in `out`. A folder that holds a study continues it only with an
+    equal study (the saved study.yaml is the reference); `redo` reruns that stage and every later one;
+    `until` stops after that stage."""
+    out = Path(out)
+    for flag, value in (("--redo", redo), ("--until", until)):
+        if value is not None and value not in STAGES:
+            raise config_lib.ConfigError(f"{flag}: unknown stage {value!r} (stages: {', '.join(STAGES)})")
+    saved = out / STUDY_FILE
+    if saved.is_file():
+        old = config_lib.load_study(saved, scale=_saved_scale(saved))
+        if old != study:
+            raise config_lib.ConfigError(
+                f"{out} holds a different study ({saved}); rerun it with the same settings (or only --out, "
+                "which loads the saved ones) or choose another --out"
+            )
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        _atomic_text(saved, config_lib.dump_study(study))
+    stages = load_stages(out)
+    if redo is not None:
+        for s in STAGES[STAGES.index(redo):]:
+            stages.pop(s, None)
+        if redo == "evolve" and (out / "evolution").exists():
+            raise config_lib.ConfigError(
+                f"--redo evolve: {out / 'evolution'} holds the evolution; delete that folder to evolve again "
+                "(it is never deleted for you)"
+            )
+    ctx = Context(study=study, out=out, x64=x64, log=log)
+    if "machine" not in stages:
+        stages["machine"] = machine()
+    for name in STAGES:
+        if stages.get(name, {}).get("done"):
+            log(f"{name}: done ({stages[name]['wall_s']:.1f} s), skipped")
+            continue
+        log(f"{name}: running")
+        t0 = time.perf_counter()
+        summary = STAGE_FNS[name](ctx)
+        wall = time.perf_counter() - t0
+        stages[name] = {"done": True, "wall_s": round(wall, 2), "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+                        "machine": machine(), "summary": summary}
+        _atomic_text(out / STAGES_FILE, json.dumps(stages, indent=2))
+        log(f"{name}: done in {wall:.1f} s")
+        if name == until:
+            log(f"stopped after {name} (--until); rerun without it to go on")
+            break
+    return stages
+
+
+def _saved_scale(path: Path) -> str:
+    import yaml
+
+    return str((yaml.safe_load(path.read_text()) or {}).get("scale", "paper"))
