@@ -31,7 +31,7 @@ def _load_cfg(args) -> config_lib.ExperimentConfig:
 def _describe(cfg: config_lib.ExperimentConfig) -> str:
     e = cfg.evolve
     return (
-        f"{e.population} individuals x {len(cfg.variants.hip_damping) * len(cfg.variants.friction)} variants"
+        f"{e.population} individuals x {cfg.variants.n_robots * len(cfg.variants.friction)} variants"
         f" x {cfg.rollout.duration:g} s ({e.n_runs} run{'s' if e.n_runs > 1 else ''}, {e.strategy})"
     )
 

@@ -61,6 +61,29 @@ class VariantsConfig:
     hip_damping: tuple[float, ...] = (0.15,)
     noise_level: tuple[float, ...] = (0.0,)
     friction: tuple[float, ...] = (1.0,)
+    # Robust evolution (beyond the paper): random_robots > 0 replaces hip_damping / noise_level by that
+    # many robots drawn from random_seed, damping ~ U(random_damping), noise ~ U(random_noise) (the
+    # robustness grid's population, experiments.robot_population); each meets every friction.
+    random_robots: int = 0
+    random_seed: int = 0
+    random_damping: tuple[float, ...] = (0.08, 0.25)
+    random_noise: tuple[float, ...] = (0.0, 0.10)
+
+    def robots(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(hip_damping, noise_level) of the evaluation robots."""
+        if not self.random_robots:
+            return self.hip_damping, self.noise_level
+        import jax
+
+        from mjx_fable.robot import random_robots
+
+        d, n = random_robots(jax.random.key(self.random_seed), self.random_robots,
+                             tuple(self.random_damping), tuple(self.random_noise))
+        return tuple(float(x) for x in d), tuple(float(x) for x in n)
+
+    @property
+    def n_robots(self) -> int:
+        return self.random_robots or len(self.hip_damping)
 
     def __post_init__(self):
         if len(self.hip_damping) != len(self.noise_level) or not self.hip_damping:
@@ -78,6 +101,13 @@ class VariantsConfig:
             for v in values:
                 if not lo <= v <= hi:
                     raise ConfigError(f"variants.{key}: values must lie in [{lo}, {hi}], got {v}")
+        if not 0 <= self.random_robots <= 100_000:
+            raise ConfigError(f"variants.random_robots: must lie in [0, 100000], got {self.random_robots}")
+        if self.random_seed < 0:
+            raise ConfigError(f"variants.random_seed: must be >= 0, got {self.random_seed}")
+        for key, r, lo, hi in (("random_damping", self.random_damping, 0.0, 10.0), ("random_noise", self.random_noise, 0.0, 1.0)):
+            if len(r) != 2 or not lo <= r[0] <= r[1] <= hi:
+                raise ConfigError(f"variants.{key}: must be (low, high) with {lo} <= low <= high <= {hi}, got {list(r)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,8 +123,16 @@ class EvolveConfig:
     evolve_pid: bool = True
     n_runs: int = 1
     seed: int = 0
+    # How an individual's distances over its variants become one score: "mean" (the paper) or
+    # "quantile" (the fitness_quantile-quantile over the variants: a robust, worst-case-leaning score).
+    fitness: str = "mean"
+    fitness_quantile: float = 0.25
 
     def __post_init__(self):
+        if self.fitness not in ("mean", "quantile"):
+            raise ConfigError(f"evolve.fitness: must be mean or quantile, got {self.fitness!r}")
+        if not 0.0 <= self.fitness_quantile <= 1.0:
+            raise ConfigError(f"evolve.fitness_quantile: must lie in [0, 1], got {self.fitness_quantile}")
         if self.strategy not in STRATEGIES:
             raise ConfigError(f"evolve.strategy: must be one of {sorted(STRATEGIES)}, got {self.strategy!r}")
         if self.generations < 1:

@@ -61,7 +61,8 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
         raise config_lib.ConfigError(str(e)) from None
     mx = mjx.put_model(m)
     v = cfg.variants
-    variants = robot.grid(v.hip_damping, v.noise_level, v.friction)
+    damping, noise = v.robots()
+    variants = robot.grid(damping, noise, v.friction)
     model_b, in_axes = robot.batch_model(mx, spec.index, variants)
     return Problem(
         cfg=cfg,
@@ -102,9 +103,14 @@ def initial_mean(cfg: config_lib.ExperimentConfig, gspec: genome.GenomeSpec) -> 
         raise config_lib.ConfigError(f"pid: the starting gains must lie in Table 2's bounds when evolved: {e}") from None
 
 
-def _fitness(metrics: rollout.Metrics) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """(fitness to minimise, mean distance, invalid flag) per individual from (P, V) metrics."""
-    distance = jnp.mean(metrics.distance, axis=-1)
+def _fitness(metrics: rollout.Metrics, cfg: config_lib.EvolveConfig = config_lib.EvolveConfig()
+             ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(fitness to minimise, score, invalid flag) per individual from (P, V) metrics; the score is the
+    mean distance over the variants, or their `cfg.fitness_quantile`-quantile (evolve.fitness)."""
+    if cfg.fitness == "quantile":
+        distance = jnp.quantile(metrics.distance, cfg.fitness_quantile, axis=-1)
+    else:
+        distance = jnp.mean(metrics.distance, axis=-1)
     invalid = jnp.any(metrics.invalid, axis=-1) | ~jnp.isfinite(distance)
     fitness = jnp.where(invalid, INVALID_FITNESS, -distance)
     return fitness, jnp.where(invalid, 0.0, distance), invalid
@@ -182,7 +188,7 @@ def generation_fn(problem: Problem, strategy):
         metrics, _ = jax.vmap(problem.evaluate, in_axes=(None, None, 0, 0))(
             problem.model, problem.variants, params_sp, jax.random.split(k_eval, s)
         )
-        fitness, distance, invalid = _fitness(metrics)
+        fitness, distance, invalid = _fitness(metrics, cfg)
         rmse = jnp.mean(metrics.rmse, axis=-1)
         rmse_window = jnp.mean(metrics.rmse_window, axis=-1)
         fallen = jnp.any(metrics.fallen, axis=-1)

@@ -333,7 +333,8 @@ def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig
     # then reuses this program), else none.
     steps = int(round(cfg.rollout.duration / cfg.robot.control_period))
     trace_every = study.trace_every if study.trace_every and steps % study.trace_every == 0 else 0
-    table, _ = run_test(labelled, v.hip_damping, v.noise_level, schedules, list(v.friction), study.select_repeats,
+    damping, noise = v.robots()
+    table, _ = run_test(labelled, damping, noise, schedules, list(v.friction), study.select_repeats,
                         cfg.rollout.duration, (0.0, cfg.rollout.duration), study.seed, trace_every, max_batch, x64)
     table["candidate"] = np.asarray([int(lbl.rsplit("#", 1)[1]) for lbl in table["controller"]])
     score = np.array([np.mean(table["distance"][table["candidate"] == i]) for i in range(len(candidates))])

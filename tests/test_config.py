@@ -29,6 +29,8 @@ def test_paper_protocol_numbers():
 def test_every_shipped_config_loads(path):
     if config.is_sweep(path):
         assert len(config.load_sweep(path).arms) >= 2
+        if path.name.startswith("reproduce"):
+            assert config.load_study(path).sweep.name == config.load_sweep(path).name
         return
     cfg = config.load(path)
     assert config.load(None, []) != cfg or path.name == "adapt_after_evo.yaml"

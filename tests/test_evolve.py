@@ -379,3 +379,25 @@ def test_sweep_config_errors_name_the_arm(tmp_path, capsys):
         config.load(path)
     assert cli.main(["evolve", "--config", str(path), "--out", str(tmp_path / "o"), "arms.after_evo.bogus.x=1"]) == 2
     assert "arms.after_evo: unknown config key bogus" in capsys.readouterr().err
+
+
+def test_robust_fitness_options():
+    """Beyond the paper: a drawn robot population inside the fitness, and a quantile score."""
+    cfg = config.load(overrides=["variants.random_robots=5", "variants.random_seed=3", "variants.friction=[0.3,1.0]"])
+    damping, noise = cfg.variants.robots()
+    d_ref, n_ref = experiments.robot_population(5, seed=3)  # the robustness grid's population, same draw
+    np.testing.assert_allclose(damping, d_ref, rtol=1e-6)
+    np.testing.assert_allclose(noise, n_ref, rtol=1e-6)
+    assert cfg.variants.n_robots == 5
+    distance = jnp.asarray([[0.0, 1.0, 2.0, 3.0, 4.0], [2.0, 2.0, 2.0, 2.0, 2.0]])
+    metrics = rollout.Metrics(*([None] * len(rollout.Metrics._fields)))._replace(
+        distance=distance, invalid=jnp.zeros_like(distance, bool))
+    mean_fit, mean_d, _ = evolve._fitness(metrics, config.EvolveConfig())
+    q_fit, q_d, _ = evolve._fitness(metrics, config.EvolveConfig(fitness="quantile", fitness_quantile=0.25))
+    np.testing.assert_allclose(mean_d, [2.0, 2.0])
+    np.testing.assert_allclose(q_d, [1.0, 2.0])  # numpy's linear quantile: the spread-out gait scores lower
+    assert float(q_fit[1]) < float(q_fit[0]) and float(mean_fit[0]) == float(mean_fit[1])
+    for bad, key in (("evolve.fitness=median", "evolve.fitness"), ("evolve.fitness_quantile=1.5", "fitness_quantile"),
+                     ("variants.random_robots=-1", "random_robots"), ("variants.random_noise=[0.2,0.1]", "random_noise")):
+        with pytest.raises(config.ConfigError, match=key):
+            config.load(overrides=[bad])
