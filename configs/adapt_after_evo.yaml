@@ -42,6 +42,14 @@ variants:
   - 0.0
   friction:
   - 1.0
+  random_robots: 0
+  random_seed: 0
+  random_damping:
+  - 0.08
+  - 0.25
+  random_noise:
+  - 0.0
+  - 0.1
 evolve:
   strategy: CMA_ES
   generations: 16
@@ -50,3 +58,5 @@ evolve:
   evolve_pid: true
   n_runs: 1
   seed: 0
+  fitness: mean
+  fitness_quantile: 0.25

@@ -29,6 +29,14 @@ from mjx_fable import config as config_lib
 from mjx_fable import evolve, genome, robot, rollout
 
 
+def _enable_x64(on: bool):
+    """jax.enable_x64 (a context manager since jax 0.4.x), or its older home in jax.experimental."""
+    fn = getattr(jax, "enable_x64", None)
+    if fn is None:  # pragma: no cover - older/newer jax layouts
+        from jax.experimental import enable_x64 as fn
+    return fn(on)
+
+
 def load_genome(path: str | Path, gspec: genome.GenomeSpec, run: int | None = None) -> tuple[np.ndarray, dict]:
     """Read best_genome.json -> (physical vector in gspec order, the run's record)."""
     path = Path(path)
@@ -74,7 +82,7 @@ def evaluate_genome(
         raise config_lib.ConfigError(str(e)) from None
     gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
     x, record = load_genome(genome_path, gspec, run)
-    with jax.enable_x64(x64):
+    with _enable_x64(x64):
         dtype = jnp.float64 if x64 else jnp.float32
         params = jax.tree.map(lambda a: a[None], evolve.physical_to_params(cfg, gspec, jnp.asarray(x, dtype)))
         m = robot.load_model(cfg.robot)
@@ -169,8 +177,10 @@ def _bytes(tree) -> int:
 
 
 # Peak memory of one rollout in the batched program ~ this many times its scan carry (MJX's step
-# temporaries, the double-buffered carry); set from XLA's memory analysis (docs/decisions.md).
-MEMORY_PER_CARRY = 8
+# temporaries, the double-buffered carry). XLA's memory analysis of the flat evaluator on the CPU gave
+# 1.46x (K = 8) and 1.54x (K = 128) temporaries per rollout (batches 8 and 32, docs/decisions.md); 3 leaves
+# a 2x margin for other backends' layouts.
+MEMORY_PER_CARRY = 3
 
 
 def _available_bytes() -> int:
@@ -274,7 +284,7 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
             robot.check_cone_friction(cfg.robot.cone, [mu for _, mu in sched], "friction")
         except ValueError as e:
             raise config_lib.ConfigError(str(e)) from None
-    with jax.enable_x64(x64):
+    with _enable_x64(x64):
         m = robot.load_model(cfg.robot)
         spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
         one = [[robot.make_variant(float(damping[r]), float(noise[r]), sched) for sched in schedules] for r in range(n_r)]
