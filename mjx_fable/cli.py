@@ -126,6 +126,8 @@ def cmd_evaluate(args) -> int:
         raise config_lib.ConfigError(f"genome file not found: {genome_path}")
     saved = genome_path.parent / "config.yaml"
     base = args.config if args.config is not None else (saved if saved.is_file() else None)
+    if args.experiment is not None:
+        return _evaluate_experiment(args, genome_path, base)
     cfg = config_lib.load(base, args.overrides)
     damping = _parse_floats(args.damping, "damping")
     noise = _parse_floats(args.noise, "noise")
@@ -154,6 +156,40 @@ def cmd_evaluate(args) -> int:
     Console().print(table)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+def _evaluate_experiment(args, genome_path: Path, base) -> int:
+    """`mjx-fable evaluate GENOME --experiment base|grid|dynamic`: one of the paper's tests on one saved
+    genome, with the cerebellum, at the study's settings (`study.key=value` overrides them)."""
+    from rich.table import Table
+
+    from mjx_fable import experiments, genome, reproduce
+
+    study_over = [o for o in args.overrides if o.split("=", 1)[0].strip().startswith("study.")]
+    cfg = config_lib.load(base, [o for o in args.overrides if o not in study_over])
+    data = config_lib.parse_overrides(study_over).get("study", {})
+    study = config_lib._build(config_lib.StudyConfig, data, "study")
+    gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
+    x, record = experiments.load_genome(genome_path, gspec, args.run)
+    ctrl = experiments.Controller(cfg.name, cfg.name, int(record.get("run") or 0), cfg, np.asarray(x, np.float32))
+    fn = {"base": experiments.base_comparison, "grid": experiments.robustness_grid,
+          "dynamic": experiments.dynamic_friction}[args.experiment]
+    table, _ = fn([ctrl], study, args.x64)
+    title = f"{genome_path}: {args.experiment} test with the cerebellum (mean ± std over robots x repeats)"
+    out = Table(title=title)
+    for col in ("ground", "rollouts", "distance m", "rmse rad", "rmse after learning", "fallen", "invalid", "overflow"):
+        out.add_column(col, justify="right")
+    for g in dict.fromkeys(table["ground"].tolist()):
+        m = table["ground"] == g
+        out.add_row(str(g), str(int(m.sum())), f"{table['distance'][m].mean():.3f} ± {table['distance'][m].std():.3f}",
+                    f"{table['rmse'][m].mean():.3f} ± {table['rmse'][m].std():.3f}", f"{table['rmse_window'][m].mean():.3f}",
+                    str(int(table["fallen"][m].sum())), str(int(table["invalid"][m].sum())), str(int(table["overflow"][m].sum())))
+    from rich.console import Console
+
+    Console().print(out)
+    if args.csv:
+        reproduce.write_table(Path(args.csv), table)
     return 0
 
 
@@ -212,6 +248,11 @@ def build_parser() -> argparse.ArgumentParser:
     ea.add_argument("--json", default=None, help="also write the results to this JSON file")
     ea.add_argument("--x64", action="store_true",
                     help="evaluate in float64: results do not depend on the batch (float32 ones do, chaotically)")
+    ea.add_argument("--experiment", default=None, choices=["base", "grid", "dynamic"],
+                    help="run one of the paper's tests instead (with the cerebellum; study.key=value sets it, "
+                         "e.g. study.grid_robots=15): base = nominal robot, grid = robots x frictions, "
+                         "dynamic = friction 1 -> 0 -> 0.5")
+    ea.add_argument("--csv", default=None, help="with --experiment: write the per-rollout table to this CSV")
     ea.set_defaults(fn=cmd_evaluate)
 
     rp = sub.add_parser("reproduce", help="the paper's whole protocol: evolutions, tests, statistics, figures, report")

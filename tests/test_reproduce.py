@@ -107,3 +107,12 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     assert "holds a different study" in capsys.readouterr().err
     saved = yaml.safe_load((out / "study.yaml").read_text())
     assert saved["scale"] == "quick" and saved["study"]["grid_robots"] == 3
+
+    # `mjx-fable evaluate --experiment` runs one test on one saved genome (the same program as the grid's).
+    csv = tmp_path / "grid.csv"
+    study_args = [a for a in TINY if a.startswith("study.")]
+    assert cli.main(["evaluate", str(out / "evolution" / "adapt_in_evo"), *study_args, "--experiment", "grid",
+                     "--csv", str(csv)]) == 0
+    one = reproduce.read_table(csv)
+    assert len(one) == 3 * 3 * 2 and set(one["ground"]) == {0.3, 0.5, 0.95}
+    assert cli.main(["evaluate", str(out / "evolution" / "adapt_in_evo"), "study.nope=1", "--experiment", "grid"]) == 2
