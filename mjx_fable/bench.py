@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import importlib.metadata
-import json
 import os
 import platform
 import statistics
@@ -40,7 +39,7 @@ import numpy as np
 
 # config before evolve: config builds EvolveConfig() at import, which imports evolve's registry.
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, genome, robot, rollout
+from mjx_fable import evolve, files, genome, robot, rollout
 
 SCHEMA = 1
 OPEN_LOOP_AMPLITUDE = 0.8  # N m, open-loop hip torque amplitude for mjx_step and native (limit 1.56)
@@ -446,10 +445,7 @@ def main(args) -> int:
 
     show = getattr(args, "show", None)
     if show is not None:
-        path = Path(show)
-        if not path.is_file():
-            raise FileNotFoundError(f"--show: no such file {path}")
-        doc = json.loads(path.read_text())
+        doc = files.read_json(Path(show), "bench results", keys=("meta", "results"))
         _print(doc, getattr(args, "markdown", False))
         return 0
     batches = _parse_batches(args.batches)
@@ -467,6 +463,7 @@ def main(args) -> int:
     gen_pop = int(getattr(args, "gen_population", 10))
     seed = int(getattr(args, "seed", 0))
     out = Path(args.out)
+    files.check_writable(out.parent)  # before compiling
     console = Console(stderr=True)
 
     overrides = list(getattr(args, "overrides", None) or ())
@@ -502,10 +499,7 @@ def main(args) -> int:
     }
 
     def save():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(json.dumps(doc, indent=2))
-        os.replace(tmp, out)
+        files.write_json(out, doc)
 
     m = doc["meta"]
     console.print(

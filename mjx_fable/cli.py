@@ -8,7 +8,6 @@ keys, bounds, files) are printed as one line naming the problem, with exit statu
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -16,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mjx_fable import config as config_lib
+from mjx_fable import files
 
 
 def _console():
@@ -134,6 +134,8 @@ def cmd_evaluate(args) -> int:
     if len(noise) == 1 and len(damping) > 1:
         noise = noise * len(damping)
     friction = _parse_floats(args.friction, "friction")
+    if args.json:
+        files.check_writable(Path(args.json).parent)  # before compiling
     res = experiments.evaluate_genome(
         cfg, genome_path, damping, noise, friction, repeats=args.repeats, run=args.run, seed=args.seed, x64=args.x64
     )
@@ -155,7 +157,7 @@ def cmd_evaluate(args) -> int:
 
     Console().print(table)
     if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=2))
+        files.write_json(args.json, res)
     return 0
 
 
@@ -173,6 +175,8 @@ def _evaluate_experiment(args, genome_path: Path, base) -> int:
     gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
     x, record = experiments.load_genome(genome_path, gspec, args.run)
     ctrl = experiments.Controller(cfg.name, cfg.name, int(record.get("run") or 0), cfg, np.asarray(x, np.float32))
+    if args.csv:
+        files.check_writable(Path(args.csv).parent)  # before compiling
     fn = {"base": experiments.base_comparison, "grid": experiments.robustness_grid,
           "dynamic": experiments.dynamic_friction}[args.experiment]
     table, _ = fn([ctrl], study, args.x64)
@@ -291,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         cache.enable(args.cache_dir)
     try:
         return args.fn(args)
-    except (config_lib.ConfigError, FileNotFoundError, FileExistsError) as e:
+    except (config_lib.ConfigError, files.FileError, FileNotFoundError, FileExistsError) as e:
         print(f"mjx-fable {args.command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -21,6 +21,7 @@ from typing import Any
 
 import yaml
 
+from mjx_fable import files
 from mjx_fable.cerebellum import CerebellumConfig
 from mjx_fable.genome import TABLE2_INITIAL
 from mjx_fable.robot import RobotConfig, check_cone_friction
@@ -311,14 +312,30 @@ ARMS_KEY = "arms"
 
 
 def _read_yaml(path: Path) -> dict:
-    if not path.is_file():
+    """A config file's mapping, its `format_version` (written by the tool's dumps) checked and removed."""
+    if not path.exists():
         raise ConfigError(f"config file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        text = files.read_text(path, "config file")
+    except files.FileError as e:
+        raise ConfigError(str(e)) from None
+    try:
+        data = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise ConfigError(f"config file {path}: not valid YAML: {e}") from None
+        where = getattr(e, "problem_mark", None)
+        at = f" at line {where.line + 1} column {where.column + 1}" if where is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(f"config file {path}: not valid YAML{at}: {problem}") from None
+    if data is None:
+        raise ConfigError(f"config file {path}: holds no settings (only comments or blank lines)")
     if not isinstance(data, dict):
-        raise ConfigError(f"config file {path}: expected a mapping at the top level")
+        raise ConfigError(f"config file {path}: expected a mapping at the top level, found {type(data).__name__}")
+    try:
+        files.check_version(data, path, "config file")
+    except files.FileError as e:
+        raise ConfigError(str(e)) from None
+    data = dict(data)
+    data.pop(files.VERSION_KEY, None)
     return data
 
 
@@ -389,7 +406,7 @@ def dump_sweep(sweep: SweepConfig) -> str:
         d = to_dict(cfg)
         d.pop("name")
         arms[name] = d
-    return yaml.safe_dump({"name": sweep.name, ARMS_KEY: arms}, sort_keys=False)
+    return _dump_versioned({"name": sweep.name, ARMS_KEY: arms})
 
 
 def to_dict(cfg) -> dict:
@@ -405,8 +422,13 @@ def to_dict(cfg) -> dict:
     return plain(cfg)
 
 
+def _dump_versioned(doc: dict) -> str:
+    return yaml.safe_dump({files.VERSION_KEY: files.FORMAT_VERSION, **doc}, sort_keys=False)
+
+
 def dump(cfg: ExperimentConfig) -> str:
-    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+    """The resolved config as YAML, with the format version (loads back to an equal config)."""
+    return _dump_versioned(to_dict(cfg))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -592,6 +614,7 @@ def load_study(path: str | Path | None = None, overrides: list[str] = (), scale:
 def dump_study(s: Study) -> str:
     """The resolved study as YAML (the sweep written out in full, plus `study` and `scale`)."""
     doc = yaml.safe_load(dump_sweep(s.sweep))
+    doc.pop(files.VERSION_KEY)
     doc["study"] = to_dict(s.study)
     doc["scale"] = s.scale
-    return yaml.safe_dump(doc, sort_keys=False)
+    return _dump_versioned(doc)

@@ -22,8 +22,7 @@ key and generation count, replaced atomically after every generation; `resume=Tr
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
+import sys
 import time
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -35,7 +34,7 @@ from evosax import algorithms as evosax_algorithms
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
-from mjx_fable import genome, pid, robot, rollout
+from mjx_fable import files, genome, pid, robot, rollout
 
 STRATEGIES = config_lib.STRATEGIES  # evosax class names usable in `evolve.strategy`
 INVALID_FITNESS = 1e6  # m of "negative distance"; worse than any walk
@@ -254,12 +253,6 @@ def _unflatten(template, arrays: dict[str, np.ndarray], source: Path):
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
 _GENERATION = "generations_done"
 
 
@@ -267,40 +260,50 @@ def _state_arrays(state: EvoState, prefix: str = "") -> dict[str, np.ndarray]:
     return {prefix + k: v for k, v in _flatten(state._replace(key=jax.random.key_data(state.key))).items()}
 
 
-def save_checkpoint(out: Path, state: EvoState | dict[str, EvoState], generation: int) -> None:
-    """One atomic file: the state's arrays by tree path and the number of generations done.
+CHECKPOINT_FILE = "checkpoint.npz"
 
-    `state` is one run's EvoState, or {arm name: EvoState} for a sweep (arrays prefixed "<arm>/").
+
+def has_checkpoint(out: Path) -> bool:
+    """Whether `out` holds a checkpoint (the newest or the kept previous one)."""
+    npz = Path(out) / CHECKPOINT_FILE
+    return npz.exists() or files.previous_path(npz).exists()
+
+
+def save_checkpoint(out: Path, state: EvoState | dict[str, EvoState], generation: int) -> None:
+    """One checksummed file: the state's arrays by tree path and the number of generations done.
+
+    `state` is one run's EvoState, or {arm name: EvoState} for a sweep (arrays prefixed "<arm>/"). The
+    file is verified after writing; the one it replaces stays as checkpoint.prev.npz (files.save_npz).
     """
     states = state if isinstance(state, dict) else {"": state}
     arrays = {}
     for name, st in states.items():
         arrays.update(_state_arrays(st, f"{name}/" if name else ""))
     arrays[_GENERATION] = np.asarray(generation)
-
-    def write(path):
-        with open(path, "wb") as f:
-            np.savez(f, **arrays)
-
-    _atomic_write(out / "checkpoint.npz", write)
+    files.save_npz(Path(out) / CHECKPOINT_FILE, arrays, keep_previous=True)
 
 
-def load_checkpoint(out: Path, template: EvoState | dict[str, EvoState]) -> tuple[EvoState | dict[str, EvoState], int]:
-    """Read `save_checkpoint`'s file into the structure of `template` (one EvoState or {arm: EvoState})."""
-    npz = out / "checkpoint.npz"
-    if not npz.is_file():
-        raise FileNotFoundError(f"--resume: no checkpoint in {out} (expected checkpoint.npz)")
-    with np.load(npz) as f:
-        arrays = dict(f)
+def _warn(message: str) -> None:
+    print(f"mjx-fable: warning: {message}", file=sys.stderr)
+
+
+def load_checkpoint(out: Path, template: EvoState | dict[str, EvoState],
+                    warn: Callable[[str], None] = _warn) -> tuple[EvoState | dict[str, EvoState], int]:
+    """Read `save_checkpoint`'s file into the structure of `template` (one EvoState or {arm: EvoState}).
+    An unreadable newest checkpoint falls back to the previous one (`warn` says so)."""
+    npz = Path(out) / CHECKPOINT_FILE
+    if not has_checkpoint(out):
+        raise FileNotFoundError(f"--resume: no checkpoint in {out} (expected {CHECKPOINT_FILE})")
+    arrays, used = files.load_npz(npz, "checkpoint", fallback=True, warn=warn)
     if _GENERATION not in arrays:
-        raise config_lib.ConfigError(f"checkpoint {npz}: no {_GENERATION} entry; not written by mjx-fable evolve")
+        raise config_lib.ConfigError(f"checkpoint {used}: no {_GENERATION} entry; not written by mjx-fable evolve")
     templates = template if isinstance(template, dict) else {"": template}
     states = {}
     for name, tpl in templates.items():
         prefix = f"{name}/" if name else ""
         tmpl = tpl._replace(key=jax.random.key_data(tpl.key))
         mine = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)} if prefix else arrays
-        state = _unflatten(tmpl, mine, npz)
+        state = _unflatten(tmpl, mine, used)
         states[name] = state._replace(key=jax.random.wrap_key_data(state.key))
     done = int(arrays[_GENERATION])
     return (states if isinstance(template, dict) else states[""]), done
@@ -363,7 +366,7 @@ def _check_resume(out: Path, saved_file: Path, resume: bool, same: Callable[[], 
                 f"--resume: the config differs from the one saved in {saved_file}; "
                 "resume with the same config (or without --config/overrides, which loads the saved one)"
             )
-    elif (out / "checkpoint.npz").exists():
+    elif has_checkpoint(out):
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
 
 
@@ -389,6 +392,7 @@ def _log_row(g: int, cfg: config_lib.ExperimentConfig, state: EvoState, log: Gen
 
 
 INDIVIDUALS_FILE = "individuals.jsonl"
+INDIVIDUALS_KEYS = ("generation", "x", "distance", "rmse", "rmse_window", "invalid", "fallen")
 
 
 def _individuals_row(g: int, log: GenLog) -> dict:
@@ -411,14 +415,12 @@ def load_individuals(folder: str | Path) -> dict[str, np.ndarray]:
     path = Path(folder) / INDIVIDUALS_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no individuals log (runs made before it existed keep only best_genome.json)")
-    rows = []
-    for i, line in enumerate(path.read_text().splitlines()):
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            raise config_lib.ConfigError(f"{path}: line {i + 1} is not JSON (cut off?)") from None
+    rows = files.read_jsonl(path, "individuals log", keys=INDIVIDUALS_KEYS)
     if not rows:
-        raise config_lib.ConfigError(f"{path}: holds no generation")
+        raise files.FileError(f"individuals log {path}: holds no generation")
+    shapes = {np.shape(row["x"])[:2] for row in rows}
+    if len(shapes) != 1 or any(np.ndim(row["x"]) != 3 for row in rows):
+        raise files.FileError(f"individuals log {path}: rows of different shapes {sorted(shapes)} (written by another config?)")
 
     def col(name, dtype):
         return np.asarray([[[np.nan if v is None else v for v in r] for r in row[name]] if dtype is np.float64
@@ -455,13 +457,22 @@ def top_individuals(folder: str | Path, run: int, k: int) -> tuple[np.ndarray, n
     return x[picked], d[picked], gen[picked]
 
 
-def _logged_before(line: str, start: int) -> bool:
-    """Whether a generations.jsonl line is a generation the checkpoint covers; a line cut off by a kill
-    in mid-write (not JSON) is not."""
-    try:
-        return json.loads(line)["generation"] < start
-    except (json.JSONDecodeError, KeyError, TypeError):
-        return False
+def _trim_log(path: Path, start: int, complete: bool = True) -> None:
+    """On resume: keep the log's lines of the generations the checkpoint covers (0 .. start-1), drop any
+    later ones and a line cut off by a kill in mid-write, atomically. A log that lacks a covered
+    generation (`complete`: every one must be there), or holds a damaged line before the end, is an error
+    (nothing is rewritten)."""
+    if not path.exists():
+        raise files.FileError(f"log {path}: missing, but the checkpoint covers {start} generation(s)")
+    rows = files.read_jsonl(path, "log", keys=("generation",), cut_last_ok=True)
+    kept = [r for r in rows if r["generation"] < start]
+    gens = [r["generation"] for r in kept]
+    if (gens != list(range(start))) if complete else (gens != sorted(set(gens))):
+        raise files.FileError(
+            f"log {path}: holds generations {[r['generation'] for r in kept]}, but the checkpoint covers 0..{start - 1}; "
+            "the log was edited or damaged (restore it, or start a fresh run)")
+    if len(kept) != len(rows) or path.read_bytes()[-1:] not in (b"\n", b""):
+        files.write_lines(path, kept)
 
 
 def _run_arms(
@@ -481,23 +492,23 @@ def _run_arms(
     # Every config problem surfaces here, before anything is written.
     problems = {a.name: build_problem(a.cfg) for a in arms}
     strategies = {a.name: make_strategy(a.cfg.evolve, problems[a.name].gspec.size) for a in arms}
+    for folder in dict.fromkeys([out, *(a.folder for a in arms)]):
+        files.check_writable(folder)  # before compiling: a folder that cannot be written fails now
     states = {a.name: init_state(problems[a.name], strategies[a.name], jax.random.key(a.cfg.evolve.seed)) for a in arms}
     generations = arms[0].cfg.evolve.generations
     start = 0
     if not resume:
         for a in arms:
-            a.folder.mkdir(parents=True, exist_ok=True)
-            (a.folder / "config.yaml").write_text(config_lib.dump(a.cfg))
-            (a.folder / "generations.jsonl").write_text("")  # a fresh run owns its log
-            (a.folder / INDIVIDUALS_FILE).write_text("")
+            files.atomic_write(a.folder / "config.yaml", config_lib.dump(a.cfg))
+            for log in ("generations.jsonl", INDIVIDUALS_FILE):  # a fresh run owns its logs
+                files.atomic_write(a.folder / log, "", kind=f"{files.kind_of(log)}-new")
         write_config()
     else:
         states, start = load_checkpoint(out, states)
-        for a in arms:  # drop log lines written after the checkpoint (a crash between log and checkpoint)
-            for log_path in (a.folder / "generations.jsonl", a.folder / INDIVIDUALS_FILE):
-                if log_path.exists():
-                    kept = [ln for ln in log_path.read_text().splitlines() if _logged_before(ln, start)]
-                    log_path.write_text("".join(ln + "\n" for ln in kept))
+        for a in arms:  # drop log lines written after the checkpoint (a kill between log and checkpoint)
+            _trim_log(a.folder / "generations.jsonl", start)
+            if (a.folder / INDIVIDUALS_FILE).exists():  # (runs begun before it existed log from their resume on)
+                _trim_log(a.folder / INDIVIDUALS_FILE, start, complete=False)
     fns = {a.name: generation_fn(problems[a.name], strategies[a.name]) for a in arms}
     generation = jax.jit(lambda sts: {name: fns[name](st) for name, st in sts.items()})
 
@@ -508,16 +519,18 @@ def _run_arms(
         logs = jax.device_get({name: lg for name, (_, lg) in outs.items()})
         wall = time.perf_counter() - tg
         rows = {}
-        for a in arms:
-            state, log = states[a.name], logs[a.name]
-            rows[a.name] = row = _log_row(g, a.cfg, state, log, wall)
-            with open(a.folder / "generations.jsonl", "a") as f:
-                f.write(json.dumps(row) + "\n")
-            with open(a.folder / INDIVIDUALS_FILE, "a") as f:
-                f.write(json.dumps(_individuals_row(g, log)) + "\n")
-            doc = _best_genome_doc(problems[a.name], state, g)
-            _atomic_write(a.folder / "best_genome.json", lambda p: p.write_text(json.dumps(doc, indent=2)))
-        save_checkpoint(out, states if arms[0].name else states[""], g + 1)
+        try:
+            for a in arms:
+                state, log = states[a.name], logs[a.name]
+                rows[a.name] = row = _log_row(g, a.cfg, state, log, wall)
+                files.append_line(a.folder / "generations.jsonl", row)
+                files.append_line(a.folder / INDIVIDUALS_FILE, _individuals_row(g, log))
+                files.write_json(a.folder / "best_genome.json", _best_genome_doc(problems[a.name], state, g))
+            save_checkpoint(out, states if arms[0].name else states[""], g + 1)
+        except files.FileError as e:
+            raise files.FileError(
+                f"{e}. Generation {g} is lost, the {g} before it are safe in {out / CHECKPOINT_FILE} (or its .prev); "
+                "make room and continue with --resume") from None
         if progress is not None:
             progress(g + 1, generations, rows)
 
@@ -564,4 +577,4 @@ def run_sweep(
     sweep_path = out / SWEEP_FILE
     _check_resume(out, sweep_path, resume, lambda: config_lib.load_sweep(sweep_path) == sweep)
     arms = [_Arm(name, cfg, out / name) for name, cfg in sweep.arms]
-    return _run_arms(arms, out, resume, lambda: sweep_path.write_text(config_lib.dump_sweep(sweep)), progress)
+    return _run_arms(arms, out, resume, lambda: files.atomic_write(sweep_path, config_lib.dump_sweep(sweep)), progress)

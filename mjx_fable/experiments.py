@@ -15,7 +15,6 @@ dtype and batch shape (tests/test_evolve.py).
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -26,7 +25,7 @@ import numpy as np
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, genome, robot, rollout
+from mjx_fable import evolve, files, genome, robot, rollout
 
 
 def _enable_x64(on: bool):
@@ -41,12 +40,11 @@ def load_genome(path: str | Path, gspec: genome.GenomeSpec, run: int | None = No
     """Read best_genome.json -> (physical vector in gspec order, the run's record)."""
     path = Path(path)
     try:
-        doc = json.loads(path.read_text())
-        runs = doc["runs"]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
-        raise config_lib.ConfigError(f"genome file {path}: not a best_genome.json ({e})") from None
-    if not isinstance(runs, list) or not runs:
-        raise config_lib.ConfigError(f"genome file {path}: holds no runs")
+        runs = files.read_json(path, "genome file", keys=("runs",))["runs"]
+    except files.FileError as e:
+        raise config_lib.ConfigError(str(e)) from None
+    if not isinstance(runs, list) or not runs or not all(isinstance(r, dict) and isinstance(r.get("params"), dict) for r in runs):
+        raise config_lib.ConfigError(f"genome file {path}: holds no runs with params (not a best_genome.json)")
     if run is None:
         run = int(np.argmax([r.get("distance_m") or 0.0 for r in runs]))
     if not 0 <= run < len(runs):
@@ -347,7 +345,9 @@ def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig
     table, _ = run_test(labelled, damping, noise, schedules, list(v.friction), study.select_repeats,
                         cfg.rollout.duration, (0.0, cfg.rollout.duration), study.seed, trace_every, max_batch, x64)
     table["candidate"] = np.asarray([int(lbl.rsplit("#", 1)[1]) for lbl in table["controller"]])
-    score = np.array([np.mean(table["distance"][table["candidate"] == i]) for i in range(len(candidates))])
+    # A candidate with any invalid (NaN or exploded) rollout ranks below every valid one.
+    score = np.array([-np.inf if table["invalid"][table["candidate"] == i].any()
+                      else np.mean(table["distance"][table["candidate"] == i]) for i in range(len(candidates))])
     best = {}
     for run in sorted({c.run for c in candidates}):
         mine = [i for i, c in enumerate(candidates) if c.run == run]

@@ -6,9 +6,9 @@ paper's come from `reproduce.PAPER` (Massi et al. 2019, Sect. 3 and Table 3).
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
+
+from mjx_fable import files
 
 ARMS = ("adapt_after_evo", "adapt_in_evo")
 
@@ -64,11 +64,11 @@ def render(ctx, paper: dict) -> str:
     lines += ["## Evolution", "", "| arm | run | best distance (fitness, whole run) | RMSE | RMSE after learning |",
               "|---|---:|---:|---:|---:|"]
     for arm in ARMS:
-        doc = json.loads((ctx.evolution / arm / "best_genome.json").read_text())
+        doc = files.read_json(ctx.evolution / arm / "best_genome.json", "genome file", keys=("runs",))
         for r in doc["runs"]:
             f = lambda v: "–" if v is None else f"{v:.3f}"  # noqa: E731
             lines.append(f"| {arm} | {r['run']} | {f(r['distance_m'])} | {f(r['rmse_rad'])} | {f(r.get('rmse_window_rad'))} |")
-    sel = json.loads((out / "select" / "winners.json").read_text())
+    sel = files.read_json(out / "select" / "winners.json", "selection", keys=("winners", "candidates"))
     lines += ["", "adapt-after-evo selection (the cerebellum added to the "
               f"{st.select_top} best individuals of each run, re-evaluated):", ""]
     lines += ["| run | candidate | generation | distance in evolution | with the cerebellum | chosen |", "|---:|---:|---:|---:|---:|---|"]
@@ -104,7 +104,7 @@ def render(ctx, paper: dict) -> str:
               "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     order_hits, order_total = 0, 0
     for run in range(n_runs):
-        anova = json.loads((out / "stats" / f"anova_run{run}.json").read_text())
+        anova = reproduce.read_anova(out, run)
         effects = {float(e["ground"]): e for e in anova["simple_effects"]}
         for mu in st.grid_frictions:
             pin = paper["grid"].get(float(mu))
@@ -125,7 +125,7 @@ def render(ctx, paper: dict) -> str:
               f"| paper | F({pi['ddof1']}, {pi['ddof2']}) = {pi['F']} | {pi['p']} | {pi['eps']} | {pi['np2']} | "
               f"{pm['chi2']} ({pm['dof']}), {pm['p']} | normal | 0 |"]
     for run in range(n_runs):
-        a = json.loads((out / "stats" / f"anova_run{run}.json").read_text())
+        a = reproduce.read_anova(out, run)
         inter = next((r for r in a["anova"] if "*" in str(r["source"])), None)
         sph = next(iter(v for k, v in a.get("sphericity", {}).items() if "*" in k), None) or \
             next(iter(a.get("sphericity", {}).values()), None)
@@ -146,7 +146,7 @@ def render(ctx, paper: dict) -> str:
     # Table 3: RMSE of the representative robot
     rep_path = out / "grid" / "representative.json"
     if rep_path.is_file():
-        rep = json.loads(rep_path.read_text())
+        rep = files.read_json(rep_path, "representative", keys=("robot", "rows"))
         lines += ["", f"### Table 3: tracking RMSE of the representative robot (robot {rep['robot']}: noise "
                   f"{100 * rep['noise_level']:.1f} %, damping {rep['hip_damping']:.3f}; paper: 2 %, 0.19)", "",
                   "| friction | paper after-evo | after-evo | paper in-evo | in-evo |", "|---:|---:|---:|---:|---:|"]

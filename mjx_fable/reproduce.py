@@ -22,7 +22,6 @@ the same batches, and the report says how often the paper's ordering holds acros
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import platform
 import time
@@ -32,7 +31,7 @@ from typing import Callable
 import numpy as np
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, experiments, genome
+from mjx_fable import evolve, experiments, files, genome
 
 STAGES = ("evolve", "select", "base", "dynamic", "grid", "stats", "figures", "report")
 STUDY_FILE = "study.yaml"
@@ -57,50 +56,64 @@ PAPER = {
 # Files
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+def _missing(path: Path) -> FileNotFoundError:
+    return FileNotFoundError(f"{path}: missing (its stage has not run; rerun with --redo)")
 
 
 def write_table(path: Path, table: dict[str, np.ndarray]) -> None:
-    """A long table as CSV (pandas), written atomically."""
+    """A long table as CSV (pandas), written atomically (plain CSV: its format version is stages.json's)."""
     import pandas as pd
 
-    _atomic_text(path, pd.DataFrame(table).to_csv(index=False))
+    files.atomic_write(path, pd.DataFrame(table).to_csv(index=False))
 
 
-def read_table(path: Path):
+TABLE_COLUMNS = ("controller", "arm", "run", "robot", "ground", "distance", "rmse")
+
+
+def read_table(path: Path, columns=TABLE_COLUMNS):
+    """A stage's table.csv as a DataFrame; a damaged or foreign file is a FileError naming it."""
     import pandas as pd
 
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing (its stage has not run; rerun with --redo)")
-    return pd.read_csv(path)
+        raise _missing(path)
+    files.read_text(path, "table")  # empty / binary / not UTF-8
+    try:
+        df = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError) as e:
+        raise files.FileError(f"table {path}: not a readable CSV ({str(e).splitlines()[0]})") from None
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise files.FileError(f"table {path}: lacks the column(s) {', '.join(missing)} (not a stage table, or cut off)")
+    return df
 
 
 def _save_traces(path: Path, traces: dict[str, dict[str, np.ndarray]]) -> None:
     """Named single-rollout traces -> one npz (keys "i.field") + the names in "names"."""
     names = list(traces)
     arrays = {f"{i}.{k}": v for i, name in enumerate(names) for k, v in traces[name].items()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, names=np.asarray(names), **arrays)
-    os.replace(tmp, path)
+    files.save_npz(path, {"names": np.asarray(names), **arrays})
 
 
 def load_traces(path: Path) -> dict[str, dict[str, np.ndarray]]:
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing (its stage has not run; rerun with --redo)")
-    with np.load(path) as z:
-        names = [str(n) for n in z["names"]]
-        out = {name: {} for name in names}
-        for key in z.files:
-            if key == "names":
-                continue
-            i, field = key.split(".", 1)
-            out[names[int(i)]][field] = z[key]
+        raise _missing(path)
+    z, _ = files.load_npz(path, "traces")
+    if "names" not in z:
+        raise files.FileError(f"traces {path}: no names entry (not written by mjx-fable reproduce)")
+    names = [str(n) for n in z["names"]]
+    out = {name: {} for name in names}
+    for key, value in z.items():
+        if key == "names":
+            continue
+        i, _, field = key.partition(".")
+        if not i.isdigit() or int(i) >= len(names) or not field:
+            raise files.FileError(f"traces {path}: unexpected entry {key!r}")
+        out[names[int(i)]][field] = value
     return out
+
+
+def read_anova(out: Path, run: int) -> dict:
+    return files.read_json(out / "stats" / f"anova_run{run}.json", "statistics", keys=("anova", "simple_effects"))
 
 
 def _pick(traces: dict[str, np.ndarray], row: int) -> dict[str, np.ndarray]:
@@ -146,7 +159,7 @@ class Context:
 
 
 def stage_evolve(ctx: Context) -> dict:
-    resume = (ctx.evolution / "checkpoint.npz").exists()
+    resume = evolve.has_checkpoint(ctx.evolution)
 
     def progress(done, total, rows):
         ctx.log(f"  evolution: generation {done}/{total}: " + ", ".join(
@@ -194,10 +207,10 @@ def stage_select(ctx: Context) -> dict:
         scored = float(np.mean(table["distance"][table["candidate"] == i]))
         winners.append({**origin[i], "candidate": i, "distance_with_cerebellum_m": scored,
                         "params": genome.as_dict(gspec, np.asarray(candidates[i].x, np.float64))})
-    candidates_doc = [{**o, "candidate": i, "distance_with_cerebellum_m":
-                       float(np.mean(table["distance"][table["candidate"] == i]))} for i, o in enumerate(origin)]
+    candidates_doc = [{**o, "candidate": i, "distance_with_cerebellum_m": float(np.mean(table["distance"][table["candidate"] == i])),
+                       "invalid_rollouts": int(np.sum(table["invalid"][table["candidate"] == i]))} for i, o in enumerate(origin)]
     doc = {"winners": winners, "candidates": candidates_doc}
-    _atomic_text(ctx.out / "select" / "winners.json", json.dumps(doc, indent=2))
+    files.write_json(ctx.out / "select" / "winners.json", doc)
     return {"winners": [{k: w[k] for k in ("run", "candidate", "generation", "distance_with_cerebellum_m")} for w in winners]}
 
 
@@ -206,7 +219,7 @@ def winners(ctx: Context) -> list[experiments.Controller]:
     path = ctx.out / "select" / "winners.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing (the select stage has not run)")
-    doc = json.loads(path.read_text())
+    doc = files.read_json(path, "selection", keys=("winners",))
     cfg = ctx.study.sweep.arm("adapt_after_evo")
     gspec = genome.genome_spec(evolve_pid=True)
     out = []
@@ -244,10 +257,10 @@ def _run_test_stage(ctx: Context, name: str, fn) -> dict:
         if name == "grid":
             rob, rows = experiments.representative(table)
             reps = {f"{c}|{g}": _pick(traces, r) for (c, g), r in rows.items()}
-            _atomic_text(ctx.out / name / "representative.json", json.dumps(
-                {"robot": rob, "hip_damping": float(table["hip_damping"][table["robot"] == rob][0]),
-                 "noise_level": float(table["noise_level"][table["robot"] == rob][0]),
-                 "rows": {f"{c}|{g}": r for (c, g), r in rows.items()}}, indent=2))
+            files.write_json(ctx.out / name / "representative.json", {
+                "robot": rob, "hip_damping": float(table["hip_damping"][table["robot"] == rob][0]),
+                "noise_level": float(table["noise_level"][table["robot"] == rob][0]),
+                "rows": {f"{c}|{g}": r for (c, g), r in rows.items()}})
         else:
             reps = _representatives_by_controller(table, traces)
         _save_traces(ctx.out / name / "traces.npz", reps)
@@ -275,15 +288,15 @@ def stage_stats(ctx: Context) -> dict:
         sub = grid[grid["run"] == run]
         res = stats.rm_anova(sub, dv="distance", subject="robot", within=("arm", "ground"))
         out[f"run{run}"] = res
-        _atomic_text(ctx.out / "stats" / f"anova_run{run}.json", json.dumps(res, indent=2))
-        _atomic_text(ctx.out / "stats" / f"anova_run{run}.md", stats.format_anova(res))
+        files.write_json(ctx.out / "stats" / f"anova_run{run}.json", res)
+        files.atomic_write(ctx.out / "stats" / f"anova_run{run}.md", stats.format_anova(res))
     return {k: {"interaction": next((r for r in v["anova"] if "*" in str(r["source"])), None)} for k, v in out.items()}
 
 
 def _fitness_curves(ctx: Context) -> dict[str, np.ndarray]:
     curves = {}
     for arm in config_lib.STUDY_ARMS:
-        rows = [json.loads(x) for x in (ctx.evolution / arm / "generations.jsonl").read_text().splitlines() if x.strip()]
+        rows = files.read_jsonl(ctx.evolution / arm / "generations.jsonl", "log", keys=("generation", "best_distance"))
         if ctx.n_runs > 1:
             per = np.asarray([r["best_distance_per_run"] for r in rows], np.float64)  # (G, S)
         else:
@@ -324,7 +337,7 @@ def stage_figures(ctx: Context) -> dict:
     table = read_table(ctx.out / "grid" / "table.csv")
     for run in range(ctx.n_runs):
         sub = table[table["run"] == run]
-        anova = json.loads((ctx.out / "stats" / f"anova_run{run}.json").read_text())
+        anova = read_anova(ctx.out, run)
         effects = [{"ground": e["ground"], "p": e["p"]} for e in anova["simple_effects"]]
         written += plots.grid_bars(sub, fig / f"fig6_grid_bars_run{run}", simple_effects=effects, controller="arm")
     return {"files": [str(Path(p).relative_to(ctx.out)) for p in written]}
@@ -334,7 +347,7 @@ def stage_report(ctx: Context) -> dict:
     from mjx_fable import report
 
     text = report.render(ctx, PAPER)
-    _atomic_text(ctx.out / "report.md", text)
+    files.atomic_write(ctx.out / "report.md", text)
     return {"file": "report.md"}
 
 
@@ -349,12 +362,17 @@ STAGE_FNS = {
 
 def load_stages(out: Path) -> dict:
     path = out / STAGES_FILE
-    if not path.is_file():
+    if not path.exists():
         return {}
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError:
-        raise config_lib.ConfigError(f"{path}: not JSON; delete it to rerun every stage") from None
+        doc = files.read_json(path, "stage record")
+    except files.FileError as e:
+        raise files.FileError(f"{e}; delete it to rerun every stage") from None
+    doc.pop(files.VERSION_KEY, None)
+    for name, rec in doc.items():
+        if name not in (*STAGES, "machine") or not isinstance(rec, dict):
+            raise files.FileError(f"stage record {path}: unexpected entry {name!r} (not written by mjx-fable reproduce)")
+    return doc
 
 
 def run(study: config_lib.Study, out: str | Path, redo: str | None = None, x64: bool = False,
@@ -375,17 +393,19 @@ def run(study: config_lib.Study, out: str | Path, redo: str | None = None, x64: 
                 "which loads the saved ones) or choose another --out"
             )
     else:
-        out.mkdir(parents=True, exist_ok=True)
-        _atomic_text(saved, config_lib.dump_study(study))
+        files.check_writable(out)
+        files.atomic_write(saved, config_lib.dump_study(study))
     stages = load_stages(out)
     if redo is not None:
-        for s in STAGES[STAGES.index(redo):]:
-            stages.pop(s, None)
         if redo == "evolve" and (out / "evolution").exists():
             raise config_lib.ConfigError(
                 f"--redo evolve: {out / 'evolution'} holds the evolution; delete that folder to evolve again "
                 "(it is never deleted for you)"
             )
+        for s in STAGES[STAGES.index(redo):]:
+            stages.pop(s, None)
+        # Recorded now: a run killed in the middle of the redo goes on redoing it when restarted.
+        files.write_json(out / STAGES_FILE, stages)
     ctx = Context(study=study, out=out, x64=x64, log=log)
     if "machine" not in stages:
         stages["machine"] = machine()
@@ -399,7 +419,7 @@ def run(study: config_lib.Study, out: str | Path, redo: str | None = None, x64: 
         wall = time.perf_counter() - t0
         stages[name] = {"done": True, "wall_s": round(wall, 2), "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
                         "machine": machine(), "summary": summary}
-        _atomic_text(out / STAGES_FILE, json.dumps(stages, indent=2))
+        files.write_json(out / STAGES_FILE, stages)
         log(f"{name}: done in {wall:.1f} s")
         if name == until:
             log(f"stopped after {name} (--until); rerun without it to go on")
@@ -408,6 +428,4 @@ def run(study: config_lib.Study, out: str | Path, redo: str | None = None, x64: 
 
 
 def _saved_scale(path: Path) -> str:
-    import yaml
-
-    return str((yaml.safe_load(path.read_text()) or {}).get("scale", "paper"))
+    return str(config_lib._read_yaml(Path(path)).get("scale", "paper"))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from jax.experimental import io_callback
 
+from _stubs import stub_problem
 from mjx_fable import cli, config, evolve, experiments, genome, rollout
 
 TINY = ["name=tiny", "rollout.duration=0.2", "evolve.generations=2", "evolve.population=4"]
@@ -203,26 +204,10 @@ def test_saved_best_genome_is_the_scored_vector_and_reevaluates_exactly(runs):
     assert float(jnp.mean(metrics.distance[0, i])) == saved["distance_m"] == rows[g]["best_distance"]
 
 
-def _stub_problem(problem, distance_fn):
-    """The problem with its evaluator replaced by `distance_fn(params, P, V) -> (distance, invalid)`."""
-
-    def evaluate(model, variants, params, key):
-        p, v = params.cpg.mu.shape[0], variants.hip_damping.shape[0]
-        distance, invalid = distance_fn(params, p, v)
-        zeros = jnp.zeros((p, v))
-        return rollout.Metrics(distance=distance, forward=distance, rmse=jnp.full((p, v), jnp.nan),
-                               rmse_legs=jnp.zeros((p, v, 4)), rmse_window=jnp.full((p, v), jnp.nan),
-                               share=jnp.zeros((p, v, 3)), share_window=jnp.zeros((p, v, 3)),
-                               n_rfs_max=jnp.zeros((p, v, 4), jnp.int32), n_overflow=jnp.zeros((p, v, 4), jnp.int32),
-                               mean_abs_torque=zeros, min_up=zeros + 1, fallen=zeros > 1, invalid=invalid), None
-
-    return problem._replace(evaluate=evaluate)
-
-
 def test_all_invalid_generation_keeps_the_strategy_and_the_cli_prints_nan(monkeypatch, tmp_path, capsys):
     cfg = config.load(None, TINY)
-    all_bad = _stub_problem(evolve.build_problem(cfg),
-                            lambda params, p, v: (jnp.zeros((p, v)), jnp.ones((p, v), bool)))
+    all_bad = stub_problem(evolve.build_problem(cfg),
+                           lambda params, p, v, key: (jnp.zeros((p, v)), jnp.ones((p, v), bool)))
     strategy = evolve.make_strategy(cfg.evolve, all_bad.gspec.size)
     state = evolve.init_state(all_bad, strategy, jax.random.key(0))
     new, log = evolve.make_generation(all_bad, strategy)(state)
@@ -250,13 +235,13 @@ def test_best_so_far_is_the_running_maximum(monkeypatch, tmp_path):
         calls.append(len(calls))
         return np.float32(len(calls))
 
-    def distance(params, p, v):
+    def distance(params, p, v, key):
         gen = io_callback(count, jax.ShapeDtypeStruct((), jnp.float32), params.cpg.omega[0, 0])
         return gen + 0.01 * params.cpg.omega[:, :1] * jnp.ones((p, v)), jnp.zeros((p, v), bool)
 
     cfg = config.load(None, [*TINY, "evolve.generations=4"])
     real = evolve.build_problem
-    monkeypatch.setattr(evolve, "build_problem", lambda c: _stub_problem(real(c), distance))
+    monkeypatch.setattr(evolve, "build_problem", lambda c: stub_problem(real(c), distance))
     out = tmp_path / "climb"
     evolve.run(cfg, out)
     rows = [json.loads(x) for x in (out / "generations.jsonl").read_text().splitlines()]

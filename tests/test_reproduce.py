@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from mjx_fable import cli, config, reproduce
+from mjx_fable import cli, config, files, reproduce
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -58,7 +58,15 @@ def test_bad_scale_and_stage_are_named(tmp_path):
         reproduce.run(config.load_study(), tmp_path, redo="nope")
 
 
-def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path, capsys):
+class Killed(BaseException):
+    """SIGKILL, in-process (see test_faults.py)."""
+
+
+def _kill():
+    raise Killed
+
+
+def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path, capsys, monkeypatch):
     out = tmp_path / "study"
     args = ["reproduce", "--scale", "quick", "--out", str(out), *TINY]
     assert cli.main(args + ["--until", "base"]) == 0
@@ -102,6 +110,20 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
         assert after[s] == stages[s], s
     assert after["stats"]["finished"] >= stages["stats"]["finished"]
     assert (out / "report.md").stat().st_mtime_ns > before[out / "report.md"]
+    # A kill in the middle of a redo (while writing the statistics) leaves the redo recorded as
+    # unfinished; the next run finishes it, with the same results.
+    anova_before = (out / "stats" / "anova_run0.json").read_bytes()
+    monkeypatch.setattr(files, "_kill", _kill)
+    monkeypatch.setenv(files.FAULT_ENV, "anova_run0:partial")
+    files._fault_counts.clear()
+    with pytest.raises(Killed):
+        cli.main(["reproduce", "--out", str(out), "--redo", "stats"])
+    monkeypatch.delenv(files.FAULT_ENV)
+    assert not {"stats", "figures", "report"} & set(json.loads((out / "stages.json").read_text()))
+    assert cli.main(["reproduce", "--out", str(out)]) == 0
+    assert all(json.loads((out / "stages.json").read_text())[s]["done"] for s in reproduce.STAGES)
+    assert (out / "stats" / "anova_run0.json").read_bytes() == anova_before
+    assert not list(out.rglob("*.tmp"))
     # The folder holds this study: a different one is refused, naming the file.
     assert cli.main(args + ["study.grid_robots=4"]) == 2
     assert "holds a different study" in capsys.readouterr().err

@@ -1,0 +1,422 @@
+"""Every file mjx_fable writes and reads back goes through here: atomic, versioned, checked.
+
+Writing
+  - `atomic_write`: the bytes go to `<name>.tmp`, are flushed and fsynced, then `os.replace`d onto the
+    name (and the folder fsynced), so a kill at any moment leaves the old file or the new one, never part
+    of one. A failed write (full disk, no permission) removes the temporary file, leaves the old file as
+    it was and raises `FileError` naming the file.
+  - `append_line`: one JSON line appended, flushed and fsynced (the logs). A kill in mid-line leaves a cut
+    last line, which the readers of a resumed run drop (`read_jsonl(..., cut_last_ok=True)`).
+  - `save_npz`: arrays with the format version and a SHA-256 of every array's name, dtype, shape and
+    bytes; the written file is read back and verified before it replaces the old one, and with
+    `keep_previous` the old one is kept as `<stem>.prev.npz` (checkpoints: one bad file never loses the
+    run; `load_npz(..., fallback=True)` falls back to it and says so).
+  - `check_writable(folder)`: create the folder and a probe file before anything expensive (compiling).
+
+Reading
+  A missing, empty, truncated, binary, wrong-kind, newer-format or pickled file raises `FileError` with
+  one line naming the file and the problem; the CLI prints it and exits with status 2. Nothing is
+  overwritten on the way.
+
+Versions
+  Every JSON document, JSON-lines row, YAML file and npz the tool writes carries `format_version`
+  (`FORMAT_VERSION`). A file of a newer format is refused; a file without the key is format 0 (written
+  before versions existed) and is read when its structure checks pass. CSV tables stay plain for
+  spreadsheets: they are covered by the version of the `stages.json` that lists them.
+
+Fault injection (tests)
+  `MJX_FABLE_FAULT=point[@n][,point[@n]...]` kills the process (SIGKILL) the n-th time (default first)
+  execution reaches `point`. Points: `<kind>:partial` (half the bytes written, then killed),
+  `<kind>:written` (temporary file complete, not yet in place), `<kind>:previous` (old checkpoint moved to
+  .prev, new one not yet in place), `<kind>:replaced` / `<kind>:appended` (the write is done); `<kind>` is
+  the file's name without suffix (checkpoint, generations, individuals, best_genome, stages, ...).
+"""
+
+from __future__ import annotations
+
+import collections
+import errno
+import hashlib
+import io
+import json
+import os
+import signal
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+FORMAT_VERSION = 1
+VERSION_KEY = "format_version"
+_CHECKSUM = "__sha256__"
+_NPZ_VERSION = "__format_version__"
+FAULT_ENV = "MJX_FABLE_FAULT"
+
+
+class FileError(ValueError):
+    """A file the tool reads or writes is unusable; the message names the file and the problem."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault hooks
+
+
+_fault_counts: collections.Counter = collections.Counter()
+
+
+def _kill() -> None:  # replaced by in-process tests
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _armed(point: str) -> bool:
+    spec = os.environ.get(FAULT_ENV, "")
+    if not spec:
+        return False
+    _fault_counts[point] += 1
+    for item in spec.split(","):
+        name, _, nth = item.strip().partition("@")
+        if name == point and _fault_counts[point] == int(nth or 1):
+            return True
+    return False
+
+
+def fault(point: str) -> None:
+    """The test hook at `point` (module docstring); nothing unless MJX_FABLE_FAULT names it."""
+    if _armed(point):
+        _kill()
+
+
+def kind_of(path: Path) -> str:
+    name = Path(path).name
+    return name.split(".", 1)[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+
+_open = open  # replaced by tests that fill the disk
+
+
+def _why(e: OSError) -> str:
+    return e.strerror or type(e).__name__
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _write_tmp(path: Path, data: bytes, kind: str) -> Path:
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with _open(tmp, "wb") as f:
+            if _armed(f"{kind}:partial"):
+                f.write(data[: len(data) // 2])
+                f.flush()
+                os.fsync(f.fileno())
+                _kill()
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        hint = "; the disk is full" if e.errno == errno.ENOSPC else ""
+        raise FileError(f"cannot write {path}: {_why(e)}{hint} (the previous version, if any, is unchanged)") from None
+    return tmp
+
+
+def atomic_write(path: str | Path, data: bytes | str, verify: Callable[[Path], None] | None = None,
+                 kind: str | None = None) -> None:
+    """Write `data` to `path` all or nothing (module docstring); `verify(tmp)` may check the written
+    file before it takes the name; `kind` names its fault points (default: the file's stem)."""
+    path = Path(path)
+    kind = kind or kind_of(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise FileError(f"cannot create folder {path.parent}: {_why(e)}") from None
+    tmp = _write_tmp(path, data.encode() if isinstance(data, str) else data, kind)
+    if verify is not None:
+        verify(tmp)
+    fault(f"{kind}:written")
+    try:
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise FileError(f"cannot write {path}: {_why(e)}") from None
+    _fsync_dir(path.parent)
+    fault(f"{kind}:replaced")
+
+
+def _strict(v):
+    """Strict JSON: NaN and infinities become null (the readers turn null back into NaN)."""
+    if isinstance(v, float):
+        return v if np.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _strict(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_strict(x) for x in v]
+    return v
+
+
+def versioned(doc: dict) -> dict:
+    """`doc` with the format version as its first key, in strict JSON (non-finite numbers as null)."""
+    return _strict({VERSION_KEY: FORMAT_VERSION, **{k: v for k, v in doc.items() if k != VERSION_KEY}})
+
+
+def write_json(path: str | Path, doc: dict, indent: int | None = 2) -> None:
+    atomic_write(path, json.dumps(versioned(doc), indent=indent, allow_nan=False) + "\n")
+
+
+def append_line(path: str | Path, row: dict) -> None:
+    """Append one versioned JSON line, flushed to disk."""
+    path = Path(path)
+    kind = kind_of(path)
+    line = json.dumps(versioned(row), allow_nan=False) + "\n"
+    try:
+        with _open(path, "a") as f:
+            if _armed(f"{kind}:partial"):
+                f.write(line[: len(line) // 2])
+                f.flush()
+                os.fsync(f.fileno())
+                _kill()
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        hint = "; the disk is full" if e.errno == errno.ENOSPC else ""
+        raise FileError(f"cannot append to {path}: {_why(e)}{hint}") from None
+    fault(f"{kind}:appended")
+
+
+def write_lines(path: str | Path, rows: Iterable[dict]) -> None:
+    """Replace a JSON-lines file atomically with these rows (e.g. a log trimmed on resume)."""
+    atomic_write(path, "".join(json.dumps(versioned(r), allow_nan=False) + "\n" for r in rows))
+
+
+def check_writable(folder: str | Path) -> Path:
+    """Create `folder` if needed and prove a file can be written in it; FileError otherwise."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise FileError(f"output folder {folder} cannot be created: {_why(e)}") from None
+    probe = folder / f".mjx_fable_write_probe_{os.getpid()}"
+    try:
+        with _open(probe, "wb") as f:
+            f.write(b"ok")
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        raise FileError(f"output folder {folder} is not writable: {_why(e)}") from None
+    finally:
+        probe.unlink(missing_ok=True)
+    return folder
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+
+
+def read_bytes(path: str | Path, what: str) -> bytes:
+    path = Path(path)
+    if not path.exists():
+        raise FileError(f"{what} {path}: not found")
+    if not path.is_file():
+        raise FileError(f"{what} {path}: not a file")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise FileError(f"{what} {path}: cannot be read ({_why(e)})") from None
+    if not data.strip():
+        raise FileError(f"{what} {path}: is empty")
+    return data
+
+
+def read_text(path: str | Path, what: str) -> str:
+    data = read_bytes(path, what)
+    if b"\x00" in data:
+        raise FileError(f"{what} {path}: is binary, not text")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise FileError(f"{what} {path}: is not UTF-8 text (byte {e.start})") from None
+
+
+def check_version(doc: Any, path: Path, what: str) -> int:
+    """The document's format version (0 when absent); FileError for a newer or malformed one."""
+    if not isinstance(doc, dict) or VERSION_KEY not in doc:
+        return 0
+    v = doc[VERSION_KEY]
+    if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+        raise FileError(f"{what} {path}: {VERSION_KEY} {v!r} is not a version number")
+    if v > FORMAT_VERSION:
+        raise FileError(f"{what} {path}: written in format {v} by a newer mjx_fable; this one reads formats up to "
+                        f"{FORMAT_VERSION} (upgrade mjx_fable)")
+    return v
+
+
+def read_json(path: str | Path, what: str, keys: Iterable[str] = ()) -> dict:
+    """A JSON object the tool wrote, checked: parseable, a mapping, a known format, holding `keys`."""
+    path = Path(path)
+    text = read_text(path, what)
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        cut = " (cut off?)" if e.pos >= len(text.rstrip()) - 1 else ""
+        raise FileError(f"{what} {path}: not JSON at line {e.lineno} column {e.colno}{cut}") from None
+    if not isinstance(doc, dict):
+        raise FileError(f"{what} {path}: expected a JSON object, found {type(doc).__name__}")
+    check_version(doc, path, what)
+    missing = [k for k in keys if k not in doc]
+    if missing:
+        raise FileError(f"{what} {path}: lacks {', '.join(missing)} (not written by mjx_fable, or another kind of file)")
+    return doc
+
+
+def read_jsonl(path: str | Path, what: str, keys: Iterable[str] = (), cut_last_ok: bool = False) -> list[dict]:
+    """The rows of a JSON-lines log, checked like read_json per row. With `cut_last_ok` an unparseable
+    last line (a kill in mid-write) is dropped; anywhere else it is an error naming the line."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileError(f"{what} {path}: not found")
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise FileError(f"{what} {path}: cannot be read ({_why(e)})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise FileError(f"{what} {path}: is not UTF-8 text (byte {e.start})") from None
+    lines = text.split("\n")
+    complete = text.endswith("\n") or not text
+    rows, keys = [], tuple(keys)
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        last = i == len(lines) - 1 or (i == len(lines) - 2 and not lines[-1])
+        try:
+            row = json.loads(line)
+            if not isinstance(row, dict):
+                raise ValueError
+        except ValueError:
+            if cut_last_ok and last:
+                break
+            cut = " (cut off: the run was interrupted while writing it)" if last and not complete else ""
+            raise FileError(f"{what} {path}: line {i + 1} is not a JSON object{cut}") from None
+        check_version(row, path, what)
+        missing = [k for k in keys if k not in row]
+        if missing:
+            raise FileError(f"{what} {path}: line {i + 1} lacks {', '.join(missing)}")
+        rows.append(row)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# npz: checksummed, versioned, no pickle
+
+
+def _digest(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    for k, v in arrays.items():
+        if v.dtype == object:
+            raise TypeError(f"array {k}: object arrays are never written (they would need pickle)")
+    payload = {**arrays, _NPZ_VERSION: np.asarray(FORMAT_VERSION)}
+    payload[_CHECKSUM] = np.asarray(_digest(payload))
+    buf = io.BytesIO()
+    np.savez(buf, **payload)
+    return buf.getvalue()
+
+
+def previous_path(path: Path) -> Path:
+    return path.with_name(path.name[: -len(".npz")] + ".prev.npz") if path.name.endswith(".npz") else path.with_name(path.name + ".prev")
+
+
+def save_npz(path: str | Path, arrays: dict[str, np.ndarray], keep_previous: bool = False) -> None:
+    """Write arrays (module docstring); verified before it replaces the old file, which with
+    `keep_previous` stays as `previous_path(path)`."""
+    path = Path(path)
+    kind = kind_of(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise FileError(f"cannot create folder {path.parent}: {_why(e)}") from None
+    tmp = _write_tmp(path, _npz_bytes(arrays), kind)
+    try:
+        _read_npz(tmp, "written file")
+    except FileError as e:
+        tmp.unlink(missing_ok=True)
+        raise FileError(f"cannot write {path}: the written file does not read back ({e}); "
+                        "the previous version is unchanged") from None
+    fault(f"{kind}:written")
+    try:
+        if keep_previous and path.is_file():
+            os.replace(path, previous_path(path))
+            fault(f"{kind}:previous")
+        os.replace(tmp, path)
+    except OSError as e:
+        raise FileError(f"cannot write {path}: {_why(e)}") from None
+    _fsync_dir(path.parent)
+    fault(f"{kind}:replaced")
+
+
+def _read_npz(path: Path, what: str) -> dict[str, np.ndarray]:
+    data = read_bytes(path, what)
+    if not data.startswith(b"PK"):
+        raise FileError(f"{what} {path}: not an npz archive (garbage or another kind of file)")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except ValueError as e:
+        if "pickle" in str(e).lower() or "object" in str(e).lower():
+            raise FileError(f"{what} {path}: holds pickled (object) data, which mjx_fable never writes "
+                            "and will not load") from None
+        raise FileError(f"{what} {path}: unreadable npz ({e})") from None
+    except Exception as e:  # zipfile.BadZipFile, EOFError, OSError, zlib.error: truncated or damaged
+        raise FileError(f"{what} {path}: truncated or damaged ({type(e).__name__}: {e})") from None
+    version = int(arrays.pop(_NPZ_VERSION)) if _NPZ_VERSION in arrays else 0
+    if version > FORMAT_VERSION:
+        raise FileError(f"{what} {path}: written in format {version} by a newer mjx_fable; this one reads formats up "
+                        f"to {FORMAT_VERSION} (upgrade mjx_fable)")
+    if _CHECKSUM in arrays:
+        stored = str(arrays.pop(_CHECKSUM))
+        if _digest({**arrays, _NPZ_VERSION: np.asarray(version)}) != stored:
+            raise FileError(f"{what} {path}: checksum mismatch (the file was damaged after it was written)")
+    elif version > 0:
+        raise FileError(f"{what} {path}: format {version} without its checksum (damaged)")
+    return arrays
+
+
+def load_npz(path: str | Path, what: str, fallback: bool = False,
+             warn: Callable[[str], None] | None = None) -> tuple[dict[str, np.ndarray], Path]:
+    """(arrays, the file they came from). With `fallback`, an unreadable or missing file falls back to
+    `previous_path(path)`, and `warn` is told why."""
+    path = Path(path)
+    try:
+        return _read_npz(path, what), path
+    except FileError as e:
+        prev = previous_path(path)
+        if not fallback or not prev.is_file():
+            raise
+        arrays = _read_npz(prev, what)
+        if warn is not None:
+            warn(f"{e}; using the previous one, {prev}")
+        return arrays, prev
