@@ -12,6 +12,7 @@ import contextlib
 import importlib.metadata
 import io
 import os
+import sys
 
 # jaxlib 0.10.2's XLA:CPU hands some reductions to YNNPACK and miscompiles a vmapped matrix-vector
 # product followed by a reduction once the batch is large enough (jax-ml/jax#39103; seen here as wrong
@@ -25,6 +26,12 @@ except importlib.metadata.PackageNotFoundError:
     _jaxlib = None
 if _jaxlib == "0.10.2" and _YNN_OFF not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _YNN_OFF).strip()
+
+# Headless rendering (mjx_fable.render): MuJoCo picks its GL backend from MUJOCO_GL when it is first
+# imported. On Linux without a display the default (GLFW) cannot open a context, EGL can (Mesa on a
+# CPU machine, the NVIDIA driver on a GPU one), so it is the default there; a value already set wins.
+if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 # mujoco-mjx prints "Failed to import warp" on import when its optional Warp backend is absent;
 # the JAX backend used here does not need it, so keep that line out of users' output.

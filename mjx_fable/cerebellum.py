@@ -30,7 +30,6 @@ Pure functions over a typed state, vmapped over the four legs (never a Python lo
     state, out = cerebellum.step(spec, state, theta_ref, q_meas, u_fb)
 """
 
-from __future__ import annotations
 
 import dataclasses
 from typing import NamedTuple

@@ -1,4 +1,4 @@
-"""Command line: `mjx-fable evolve | evaluate | reproduce | bench`.
+"""Command line: `mjx-fable evolve | evaluate | reproduce | render | bench`.
 
 Every command runs with no arguments on the embedded default config (the paper's adapt-after-evo
 protocol); `--config FILE` and `section.key=value` overrides change it. Errors in the input (config
@@ -216,6 +216,65 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def cmd_render(args) -> int:
+    """`mjx-fable render SOURCE`: a video of a gait. SOURCE is a run folder or best_genome.json (the genome
+    is evaluated now, with the trace the video replays) or a traces.npz of `reproduce` (replayed)."""
+    from mjx_fable import experiments, genome, render, reproduce
+
+    console = _console()
+    source = Path(args.source)
+    size = render.parse_size(args.size)
+    out = Path(args.out)
+    if out.suffix.lower() not in render.VIDEO_SUFFIXES:
+        raise config_lib.ConfigError(f"--out: {out} must end in {' or '.join(render.VIDEO_SUFFIXES)}")
+    files.check_writable(out.parent)
+    if source.suffix == ".npz":
+        traces = reproduce.load_traces(source)
+        if args.trace is None and len(traces) != 1:
+            raise config_lib.ConfigError(f"--trace: {source} holds {len(traces)} traces; pick one of {sorted(traces)}")
+        name = args.trace if args.trace is not None else next(iter(traces))
+        if name not in traces:
+            raise config_lib.ConfigError(f"--trace: {name!r} not in {source}; it holds {sorted(traces)}")
+        trace = traces[name]
+        study_file = source.parent.parent / reproduce.STUDY_FILE
+        cfg = (config_lib.load_study(study_file, scale=reproduce._saved_scale(study_file)).sweep.arms[0][1]
+               if study_file.is_file() else config_lib.load(args.config, args.overrides))
+        t = np.asarray(trace.get("t", []))
+        if t.size < 2:
+            raise config_lib.ConfigError(f"--trace: {name!r} in {source} has fewer than 2 records")
+        fps = 1.0 / float(t[1] - t[0])
+        title = name
+    else:
+        genome_path = source / "best_genome.json" if source.is_dir() else source
+        if not genome_path.is_file():
+            raise config_lib.ConfigError(f"genome file not found: {genome_path}")
+        saved = genome_path.parent / "config.yaml"
+        base = args.config if args.config is not None else (saved if saved.is_file() else None)
+        cfg0 = config_lib.load(base, args.overrides)
+        dt = cfg0.robot.control_period
+        steps = int(round(args.seconds / dt))
+        if steps < 2 or abs(steps * dt - args.seconds) > 1e-9 * max(1.0, args.seconds):
+            raise config_lib.ConfigError(f"--seconds: must be a whole number (>= 2) of control periods ({dt:g} s), got {args.seconds:g}")
+        k = render.trace_every_for(args.fps, dt, steps)
+        extra = [f"rollout.duration={args.seconds!r}", f"rollout.trace_every={k}", "rollout.window_start=0.0",
+                 "rollout.window_end=null", "rollout.rmse_window_start=null"]
+        if args.controller:
+            extra.append(f"rollout.controller={args.controller}")
+        cfg = config_lib.load(base, [*args.overrides, *extra])
+        x, record = experiments.load_genome(genome_path, genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid), args.run)
+        schedule = render.parse_friction(args.friction)
+        console.print(f"[bold]mjx-fable render[/] {genome_path} (run {record.get('run')}, {cfg.rollout.controller}): "
+                      f"{args.seconds:g} s, damping {args.damping:g}, noise {args.noise:g}, friction {args.friction} -> {out}")
+        trace, metrics = render.genome_trace(cfg, x, damping=args.damping, noise=args.noise, schedule=schedule, seed=args.seed)
+        fps = render.frame_rate(dt, k)
+        title = f"{genome_path.parent.name} ({cfg.rollout.controller})"
+        console.print(f"rollout: distance {metrics['distance']:.3f} m, rmse {metrics['rmse']:.3f} rad"
+                      + (", invalid (the video stops at the blow-up)" if metrics["invalid"] else ""))
+    info = render.render_trace(render.render_model(cfg.robot), trace, out, fps, title, size)
+    console.print(f"wrote {info['file']}: {info['frames']} frames at {info['fps']:g} fps ({info['seconds']:.1f} s)")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from mjx_fable import bench
 
@@ -269,6 +328,23 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--x64", action="store_true", help="run the tests after evolution in float64")
     rp.add_argument("overrides", nargs="*", help="overrides: study.grid_robots=30, evolve.n_runs=8, arms.adapt_in_evo.evolve.seed=1")
     rp.set_defaults(fn=cmd_reproduce)
+
+    rd = sub.add_parser("render", help="a video of a gait (a saved genome evaluated now, or a reproduce trace replayed)")
+    rd.add_argument("source", help="run folder or best_genome.json (evaluated), or a reproduce traces.npz (replayed)")
+    common(rd)
+    rd.add_argument("--trace", default=None, help="with a traces.npz: the trace to replay (its names are listed if omitted)")
+    rd.add_argument("--controller", default=None, choices=["pid", "pid+cerebellum"],
+                    help="controller of the evaluated rollout (default: the run's own)")
+    rd.add_argument("--damping", type=float, default=0.15, help="hip damping (N m s/rad)")
+    rd.add_argument("--noise", type=float, default=0.0, help="encoder noise (fraction)")
+    rd.add_argument("--friction", default="1.0", help="a coefficient, or a schedule t:mu,... (e.g. 0:1,50:0,100:0.5)")
+    rd.add_argument("--seconds", type=float, default=10.0, help="length of the evaluated rollout and the video")
+    rd.add_argument("--fps", type=float, default=25.0, help="frames per second (one per trace record, real time)")
+    rd.add_argument("--size", default="640x480", help="WIDTHxHEIGHT in pixels")
+    rd.add_argument("--run", type=int, default=None, help="which run of a multi-run file (default: the best)")
+    rd.add_argument("--seed", type=int, default=0, help="encoder-noise key")
+    rd.add_argument("--out", default="gait.mp4", help="output video: .mp4 or .gif")
+    rd.set_defaults(fn=cmd_render)
 
     be = sub.add_parser("bench", help="throughput benchmark: rollout vs bare mjx.step vs native MuJoCo")
     be.add_argument("--batches", default="1,10,64,256", help="batch sizes, comma-separated")

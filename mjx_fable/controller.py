@@ -14,7 +14,6 @@ does `evolve`. Registered by name in `CONTROLLERS` (the config's ``rollout.contr
 - ``pid+cerebellum``: u_fb from the PID, then the four ULMs (cerebellum.py) add u_lwpr + u_pl.
 """
 
-from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple
 

@@ -19,7 +19,6 @@ generation), `best_genome.json` (readable physical parameters), `checkpoint.npz`
 key and generation count, replaced atomically after every generation; `resume=True` continues from it).
 """
 
-from __future__ import annotations
 
 import dataclasses
 import sys

@@ -12,7 +12,6 @@ A saved best genome re-evaluates to its logged distance bit for bit only with th
 dtype and batch shape (tests/test_evolve.py).
 """
 
-from __future__ import annotations
 
 import dataclasses
 import os

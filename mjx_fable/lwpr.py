@@ -25,7 +25,6 @@ read at trace time only; ``replay`` is the offline entry point and jits internal
 One output dimension per model (the library's sub-models are independent; stack models for more).
 """
 
-from __future__ import annotations
 
 import dataclasses
 import math

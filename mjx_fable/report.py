@@ -185,4 +185,10 @@ def render(ctx, paper: dict) -> str:
               f"| grid, per run and friction | {order_hits} / {order_total} |",
               f"| dynamic friction | {sum(better(dyn, r) for r in range(n_runs))} / {n_runs} |",
               "", "Figures: `figures/` (PNG + the CSV behind each). Tables: `*/table.csv` (one row per rollout).", ""]
+    videos = stages.get("videos", {}).get("summary", {})
+    if videos.get("files"):
+        lines += ["## Videos", "", "Each winner's representative rollout, replayed from its trace:", ""]
+        lines += [f"- [{f}]({f})" for f in videos["files"]] + [""]
+    elif videos.get("skipped"):
+        lines += ["## Videos", "", f"Not rendered: {videos['skipped']}", ""]
     return "\n".join(lines)

@@ -11,6 +11,8 @@ when it is done, so a rerun skips it (`--redo STAGE` runs that stage and every l
     grid      the robustness grid: 15 robots x 3 frictions x 10 repetitions x 2 controllers (grid/)
     stats     two-way repeated-measures ANOVA controller x ground on the grid, per run (stats/)
     figures   Figures 5-10 as PNG + CSV (figures/)
+    videos    each winner's representative base and dynamic-friction rollout as MP4, replayed from
+              its trace (videos/; skipped, with the reason, where no GL backend exists)
     report    report.md: the paper's numbers beside the ones measured here, wall time per stage, machine
 
 A killed run resumes: the evolution from its checkpoint, every later stage from its start (each is
@@ -33,7 +35,8 @@ import numpy as np
 from mjx_fable import config as config_lib
 from mjx_fable import evolve, experiments, files, genome
 
-STAGES = ("evolve", "select", "base", "dynamic", "grid", "stats", "figures", "report")
+STAGES = ("evolve", "select", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
+VIDEO_SIZE = (480, 352)  # px; every frame of a 60-120 s trace is rendered, so smaller than render's default
 STUDY_FILE = "study.yaml"
 STAGES_FILE = "stages.json"
 
@@ -343,6 +346,32 @@ def stage_figures(ctx: Context) -> dict:
     return {"files": [str(Path(p).relative_to(ctx.out)) for p in written]}
 
 
+def stage_videos(ctx: Context) -> dict:
+    """A video of each winner's representative rollout on the nominal robot (base) and under the friction
+    change (dynamic), replayed from the saved traces (mjx_fable.render). Without a GL backend the stage
+    records why and the study goes on (the report says so)."""
+    from mjx_fable import render
+
+    st = ctx.study.study
+    if not st.trace_every:
+        return {"skipped": "study.trace_every is 0: no traces to replay"}
+    written = []
+    for stage in ("base", "dynamic"):
+        for label, trace in load_traces(ctx.out / stage / "traces.npz").items():
+            cfg = ctx.study.sweep.arm(label.split("/", 1)[0])
+            fps = render.frame_rate(cfg.robot.control_period, st.trace_every)
+            name = f"{stage}_{label.replace('/', '_')}.mp4"
+            try:
+                info = render.render_trace(render.render_model(cfg.robot), trace, ctx.out / "videos" / name, fps,
+                                           f"{label} ({stage})", VIDEO_SIZE)
+            except render.RenderError as e:
+                ctx.log(f"  videos: skipped ({e})")
+                return {"skipped": str(e), "files": written}
+            written.append(str(Path(info["file"]).relative_to(ctx.out)))
+            ctx.log(f"  videos: {written[-1]} ({info['frames']} frames at {fps:g} fps)")
+    return {"files": written}
+
+
 def stage_report(ctx: Context) -> dict:
     from mjx_fable import report
 
@@ -353,7 +382,8 @@ def stage_report(ctx: Context) -> dict:
 
 STAGE_FNS = {
     "evolve": stage_evolve, "select": stage_select, "base": stage_base, "grid": stage_grid,
-    "dynamic": stage_dynamic, "stats": stage_stats, "figures": stage_figures, "report": stage_report,
+    "dynamic": stage_dynamic, "stats": stage_stats, "figures": stage_figures, "videos": stage_videos,
+    "report": stage_report,
 }
 
 

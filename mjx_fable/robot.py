@@ -10,7 +10,6 @@ Batching follows mujoco_playground's domain randomisation: `batch_model` returns
 `mjx.Model` **and** its `in_axes` tree, where only `dof_damping` and `geom_friction` carry a batch axis.
 """
 
-from __future__ import annotations
 
 import dataclasses
 import math
@@ -166,6 +165,12 @@ def _set_leg_inertial(body, kind: str) -> None:
 
 def load_model(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -> mujoco.MjModel:
     """Compile the Fable MJCF with the physics options of `cfg` (native MuJoCo, float64)."""
+    return load_spec(cfg, path).compile()
+
+
+def load_spec(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -> mujoco.MjSpec:
+    """The Fable MJCF as an MjSpec with the physics options of `cfg`, not yet compiled (load_model
+    compiles it; mjx_fable.render adds a floor texture first, which changes nothing else)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"robot model not found: {path}")
@@ -190,7 +195,7 @@ def load_model(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) 
     qpos[2] = height
     key.qpos = qpos
     spec.body("torso").pos = [0.0, 0.0, height]
-    return spec.compile()
+    return spec
 
 
 class RobotIndex(NamedTuple):

@@ -21,7 +21,6 @@ i in {fb, lwpr, pl} is sum |u_i| / sum_j |u_j|, sums over the four legs and the 
 (the whole run, the RMSE window, or one trace record's block of `trace_every` steps).
 """
 
-from __future__ import annotations
 
 import dataclasses
 from typing import Any, NamedTuple
@@ -135,6 +134,7 @@ class Trace(NamedTuple):
     com_vz: jax.Array  # (N,) m/s, torso vertical speed
     friction: jax.Array  # (N,) ground friction in force (as written into MJX, i.e. floored)
     xy: jax.Array  # (N, 2) m, torso position in the plane
+    qpos: jax.Array  # (N, nq) the whole generalised position after the step (replayed by mjx_fable.render)
 
 
 class _Acc(NamedTuple):
@@ -329,7 +329,7 @@ def rollout(
             invalid=a.invalid | bad,
         )
         record = Trace(t + dt, theta_ref, q_after, torque, out.u_fb, out.u_lwpr, out.u_pl,
-                       _share(acc.abs_u_block), out.n_rfs, d.qpos[2], d.qvel[2], friction, xy)
+                       _share(acc.abs_u_block), out.n_rfs, d.qpos[2], d.qvel[2], friction, xy, d.qpos)
         return _Carry(d, cpg_state, ctrl_state, acc, k1), record
 
     if spec.cfg.trace_every:

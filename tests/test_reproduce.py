@@ -81,7 +81,8 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     for f in ("study.yaml", "report.md", "select/table.csv", "select/winners.json", "base/table.csv",
               "base/traces.npz", "grid/table.csv", "grid/traces.npz", "grid/representative.json",
               "dynamic/table.csv", "dynamic/traces.npz", "stats/anova_run0.json", "stats/anova_run0.md",
-              "evolution/adapt_after_evo/individuals.jsonl", "evolution/adapt_in_evo/best_genome.json"):
+              "evolution/adapt_after_evo/individuals.jsonl", "evolution/adapt_in_evo/best_genome.json",
+              "videos/base_adapt_in_evo.mp4", "videos/dynamic_adapt_after_evo.mp4"):
         assert (out / f).is_file(), f
     for fig in ("fitness", "fig5_tracking_error", "fig5_contribution_ratios", "fig5_limit_cycle", "fig5_com_phase",
                 "fig6_grid_bars_run0", "fig10_friction_response", "grid_mu0.3_limit_cycle"):
@@ -94,7 +95,8 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     chosen = winners["winners"][0]
     assert chosen["distance_with_cerebellum_m"] == max(c["distance_with_cerebellum_m"] for c in winners["candidates"])
     report = (out / "report.md").read_text()
-    for text in ("1.72 ± 0.20", "F(1.412, 19.767) = 4.288", "0.056", "6.18 ± 2.25", "Wall time per stage"):
+    for text in ("1.72 ± 0.20", "F(1.412, 19.767) = 4.288", "0.056", "6.18 ± 2.25", "Wall time per stage",
+                 "[videos/base_adapt_after_evo.mp4](videos/base_adapt_after_evo.mp4)"):
         assert text in report, text
     anova = json.loads((out / "stats" / "anova_run0.json").read_text())
     assert anova["n_subjects"] == 3 and len(anova["simple_effects"]) == 3
@@ -119,7 +121,7 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     with pytest.raises(Killed):
         cli.main(["reproduce", "--out", str(out), "--redo", "stats"])
     monkeypatch.delenv(files.FAULT_ENV)
-    assert not {"stats", "figures", "report"} & set(json.loads((out / "stages.json").read_text()))
+    assert not {"stats", "figures", "videos", "report"} & set(json.loads((out / "stages.json").read_text()))
     assert cli.main(["reproduce", "--out", str(out)]) == 0
     assert all(json.loads((out / "stages.json").read_text())[s]["done"] for s in reproduce.STAGES)
     assert (out / "stats" / "anova_run0.json").read_bytes() == anova_before

@@ -1,0 +1,229 @@
+"""Videos of a gait: MuJoCo's offscreen `Renderer` replaying a rollout's decimated `qpos` trace.
+
+The frames are the evaluated rollout itself (`rollout.Trace.qpos`, recorded every `trace_every` control
+steps), not a re-simulation: the video shows exactly what was scored, at one frame per trace record,
+so a trace every k control periods of dt plays in real time at 1 / (k dt) frames per second. Each
+frame is set by `mj_kinematics` from the recorded positions; a camera tracks the torso; the overlay
+(PIL) gives the time, the distance from the start and the ground friction in force.
+
+Headless: `MUJOCO_GL=egl` (set by `mjx_fable` on Linux without a display, unless already set) renders
+through EGL on the GPU machine and through Mesa's EGL on a CPU machine; `osmesa` also works where Mesa's
+OSMesa is installed. Without any GL backend `RenderError` says so instead of a crash. Files are written
+with imageio: `.gif` through Pillow, `.mp4` (H.264) through imageio-ffmpeg's bundled ffmpeg.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from mjx_fable import config as config_lib
+from mjx_fable import files
+
+VIDEO_SUFFIXES = (".mp4", ".gif")
+DEFAULT_SIZE = (640, 480)  # width, height: multiples of 16, as H.264 encoders want
+
+
+class RenderError(config_lib.ConfigError):
+    """Rendering cannot happen here (no GL backend, bad size, bad trace); the message says why (the CLI
+    prints it on one line, exit status 2, like every input error)."""
+
+
+def frame_rate(control_period: float, trace_every: int) -> float:
+    """Frames per second of a real-time replay of a trace recorded every `trace_every` control periods."""
+    return 1.0 / (control_period * trace_every)
+
+
+def trace_every_for(fps: float, control_period: float, steps: int) -> int:
+    """The trace decimation that plays at `fps` in real time, checked to divide the rollout's steps."""
+    if not fps > 0:
+        raise RenderError(f"--fps: must be > 0, got {fps}")
+    k = max(1, int(round(1.0 / (fps * control_period))))
+    if abs(frame_rate(control_period, k) - fps) > 1e-6 * fps:
+        rates = sorted({round(frame_rate(control_period, j), 3) for j in range(1, 11)}, reverse=True)
+        raise RenderError(f"--fps: {fps:g} is not 1 / (k x {control_period:g} s) for a whole k; try one of {rates}")
+    if steps % k:
+        raise RenderError(f"--seconds: {steps} control steps are not a multiple of the {k} steps per frame at {fps:g} fps")
+    return k
+
+
+def render_model(robot_cfg) -> mujoco.MjModel:
+    """The robot of `robot_cfg` with a 20 cm checker floor, so that the walk is visible under a camera
+    that follows the torso. Only the floor's look changes: bodies, joints and qpos layout are the
+    simulated model's (checked by the caller's nq)."""
+    from mjx_fable import robot
+
+    spec = robot.load_spec(robot_cfg)
+    spec.add_texture(name="floor_grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                     rgb1=[0.55, 0.62, 0.70], rgb2=[0.45, 0.52, 0.60], width=256, height=256,
+                     mark=mujoco.mjtMark.mjMARK_EDGE, markrgb=[0.85, 0.88, 0.92])
+    mat = spec.add_material(name="floor_grid", texrepeat=[5.0, 5.0], texuniform=True, reflectance=0.05)
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor_grid"
+    floor = spec.geom("floor")
+    floor.material = "floor_grid"
+    floor.rgba = [1.0, 1.0, 1.0, 1.0]
+    return spec.compile()
+
+
+def _renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
+    if width % 2 or height % 2 or width < 16 or height < 16:
+        raise RenderError(f"--size: width and height must be even and >= 16, got {width}x{height}")
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+    try:
+        return mujoco.Renderer(model, height, width)
+    except Exception as e:  # no display, no EGL/OSMesa library, no device: MuJoCo raises several kinds
+        gl = os.environ.get("MUJOCO_GL", "(unset)")
+        raise RenderError(
+            f"no OpenGL backend for rendering (MUJOCO_GL={gl}): {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}. "
+            "Headless machines need MUJOCO_GL=egl with libEGL (Mesa or the NVIDIA driver) or MUJOCO_GL=osmesa "
+            "with libOSMesa; set it before Python starts"
+        ) from None
+
+
+def _camera(model: mujoco.MjModel) -> mujoco.MjvCamera:
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    cam.trackbodyid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "torso")
+    cam.distance = 0.75
+    cam.elevation = -20.0
+    cam.azimuth = 135.0
+    return cam
+
+
+def _overlay(img: np.ndarray, lines: list[str]) -> np.ndarray:
+    from PIL import Image, ImageDraw, ImageFont
+
+    im = Image.fromarray(img)
+    draw = ImageDraw.Draw(im)
+    size = max(11, img.shape[0] // 30)
+    try:
+        font = ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1: a fixed bitmap font
+        font = ImageFont.load_default()
+    pad = size // 3
+    width = max(draw.textlength(t, font=font) for t in lines)
+    draw.rectangle([0, 0, int(width) + 3 * pad, len(lines) * (size + pad) + 2 * pad], fill=(0, 0, 0))
+    for i, text in enumerate(lines):
+        draw.text((pad * 1.5, pad + i * (size + pad)), text, fill=(255, 255, 255), font=font)
+    return np.asarray(im)
+
+
+def frames(model: mujoco.MjModel, trace: dict, title: str = "", size: tuple[int, int] = DEFAULT_SIZE) -> np.ndarray:
+    """RGB frames (N, height, width, 3) uint8 of one rollout's trace: a mapping with `qpos` (N, nq), and
+    optionally `t` (N,) s, `xy` (N, 2) m and `friction` (N,) for the overlay."""
+    qpos = np.asarray(trace.get("qpos") if hasattr(trace, "get") else None)
+    if qpos is None or qpos.ndim != 2 or qpos.shape[1] != model.nq or qpos.shape[0] == 0:
+        shape = None if qpos is None else qpos.shape
+        raise RenderError(f"trace: needs qpos of shape (N > 0, {model.nq}), got {shape} (a trace written before "
+                          "qpos was recorded cannot be replayed; evaluate again)")
+    if not np.all(np.isfinite(qpos)):
+        bad = int(np.argmax(~np.all(np.isfinite(qpos), axis=1)))
+        qpos = qpos[:bad]  # an exploded rollout: the frames up to the blow-up
+        if not len(qpos):
+            raise RenderError("trace: qpos is not finite from the first record on (an invalid rollout)")
+    n = len(qpos)
+    t = np.asarray(trace.get("t", np.arange(1, n + 1)))[:n]
+    xy = np.asarray(trace.get("xy", qpos[:, :2]))[:n]
+    mu = trace.get("friction")
+    mu = None if mu is None else np.asarray(mu)[:n]
+    width, height = size
+    renderer = _renderer(model, width, height)
+    data = mujoco.MjData(model)
+    cam = _camera(model)
+    out = np.empty((n, height, width, 3), np.uint8)
+    try:
+        for i in range(n):
+            data.qpos[:] = qpos[i]
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_camlight(model, data)
+            renderer.update_scene(data, cam)
+            lines = ([title] if title else []) + [
+                f"t {t[i]:6.2f} s   distance {np.linalg.norm(xy[i] - xy[0]):5.2f} m"
+                + ("" if mu is None else f"   friction {mu[i]:.2f}")
+            ]
+            out[i] = _overlay(renderer.render(), lines)
+    finally:
+        renderer.close()
+    return out
+
+
+def write_video(path: str | Path, video: np.ndarray, fps: float) -> Path:
+    """Write frames as .mp4 (H.264, yuv420p) or .gif, atomically (a temporary file renamed)."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise RenderError(f"--out: {path} must end in {' or '.join(VIDEO_SUFFIXES)}")
+    files.check_writable(path.parent)
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    try:
+        with warnings.catch_warnings():
+            # imageio-ffmpeg starts ffmpeg with subprocess, which execs at once in the child: JAX's
+            # warning about forking a multithreaded process does not apply to it.
+            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+            if path.suffix.lower() == ".gif":
+                imageio.mimsave(tmp, list(video), duration=1000.0 / fps, loop=0)  # Pillow: duration in ms
+            else:
+                with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
+                                        pixelformat="yuv420p", macro_block_size=16, quality=7) as w:
+                    for f in video:
+                        w.append_data(f)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def render_trace(model: mujoco.MjModel, trace: dict, out: str | Path, fps: float, title: str = "",
+                 size: tuple[int, int] = DEFAULT_SIZE) -> dict:
+    """frames + write_video; returns {file, frames, fps, seconds}."""
+    video = frames(model, trace, title, size)
+    path = write_video(out, video, fps)
+    return {"file": str(path), "frames": int(len(video)), "fps": fps, "seconds": len(video) / fps}
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise RenderError(f"--size: expected WIDTHxHEIGHT, e.g. 640x480, got {text!r}") from None
+    return w, h
+
+
+def parse_friction(text: str) -> tuple[tuple[float, float], ...]:
+    """`0.5` (constant) or `0:1,50:0,100:0.5` (time s : coefficient, ...) -> a friction schedule."""
+    try:
+        if ":" not in text:
+            return ((0.0, float(text)),)
+        return tuple((float(t), float(mu)) for t, mu in (item.split(":") for item in text.split(",") if item.strip()))
+    except ValueError:
+        raise RenderError(f"--friction: expected a coefficient or t:mu,t:mu,..., got {text!r}") from None
+
+
+def genome_trace(cfg, x: np.ndarray, *, damping: float, noise: float, schedule, seed: int = 0):
+    """One rollout of genome `x` (physical, in cfg's genome layout) under `cfg` (whose rollout section
+    sets duration and trace_every) on one robot and friction schedule: (trace dict, metrics dict)."""
+    import jax
+
+    from mjx_fable import evolve, genome, robot, rollout
+    from mujoco import mjx
+
+    try:
+        variant = robot.make_variant(damping, noise, schedule)
+        robot.check_cone_friction(cfg.robot.cone, [mu for _, mu in schedule], "--friction")
+    except ValueError as e:
+        raise config_lib.ConfigError(str(e)) from None
+    gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
+    m = robot.load_model(cfg.robot)
+    spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
+    params = jax.tree.map(lambda a: a[None], evolve.physical_to_params(cfg, gspec, np.asarray(x, np.float32)))
+    variants = robot.stack_variants([variant])
+    metrics, trace = rollout.make_evaluate_flat(spec)(mjx.put_model(m), variants, params, jax.random.key(seed)[None])
+    trace = {k: np.asarray(v)[0] for k, v in trace._asdict().items()}
+    metrics = {k: np.asarray(v)[0].tolist() for k, v in metrics._asdict().items()}
+    return trace, metrics
