@@ -37,7 +37,11 @@ class ConfigError(ValueError):
 # xNES is left out: evosax 0.3.2's xNES starts with both std = std_init and B = std_init * I (an
 # effective initial step of std_init**2) and updates B by an elementwise exponential, which keeps B
 # diagonal forever, so it is neither xNES nor correctly scaled (docs/decisions.md).
-STRATEGIES = {"CMA_ES": "CMA_ES", "Sep_CMA_ES": "Sep_CMA_ES", "SNES": "SNES"}
+# evosax class names usable in `evolve.strategy`. Open_ES steps its mean with optax's Adam at
+# evolve.learning_rate; RandomSearch draws every generation uniformly over the whole genome box (the
+# baseline that learns nothing). xNES is left out: evosax 0.3.2 squares its initial step size.
+STRATEGIES = {"CMA_ES": "CMA_ES", "Sep_CMA_ES": "Sep_CMA_ES", "SNES": "SNES", "Open_ES": "Open_ES",
+              "RandomSearch": "RandomSearch"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,8 +132,13 @@ class EvolveConfig:
     # "quantile" (the fitness_quantile-quantile over the variants: a robust, worst-case-leaning score).
     fitness: str = "mean"
     fitness_quantile: float = 0.25
+    learning_rate: float = 0.05  # Open_ES only: optax Adam's step on the mean (normalised search space)
 
     def __post_init__(self):
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ConfigError(f"evolve.learning_rate: must be > 0, got {self.learning_rate}")
+        if self.strategy == "Open_ES" and self.population % 2:
+            raise ConfigError(f"evolve.population: Open_ES samples antithetic pairs, so it must be even, got {self.population}")
         if self.fitness not in ("mean", "quantile"):
             raise ConfigError(f"evolve.fitness: must be mean or quantile, got {self.fitness!r}")
         if not 0.0 <= self.fitness_quantile <= 1.0:

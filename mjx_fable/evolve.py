@@ -29,6 +29,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from evosax import algorithms as evosax_algorithms
 from mujoco import mjx
 
@@ -115,8 +116,22 @@ def _fitness(metrics: rollout.Metrics, cfg: config_lib.EvolveConfig = config_lib
 
 
 def make_strategy(cfg: config_lib.EvolveConfig, n_dims: int):
-    cls = getattr(evosax_algorithms, STRATEGIES[cfg.strategy])
-    return cls(population_size=cfg.population, solution=jnp.zeros(n_dims))
+    name = STRATEGIES[cfg.strategy]
+    cls = getattr(evosax_algorithms, name)
+    kwargs = {}
+    if name == "Open_ES":
+        kwargs["optimizer"] = optax.adam(cfg.learning_rate)
+        kwargs["std_schedule"] = optax.constant_schedule(cfg.sigma_init)  # (evosax ignores std_init here)
+    elif name == "RandomSearch":
+        # Uniform over the normalised box [0, 1]^n, i.e. over every parameter's bounds.
+        kwargs["sampling_fn"] = lambda key: jax.random.uniform(key, (n_dims,))
+    return cls(population_size=cfg.population, solution=jnp.zeros(n_dims), **kwargs)
+
+
+def strategy_params(strategy, cfg: config_lib.EvolveConfig):
+    """The strategy's default parameters with the initial step size sigma_init (where it has one)."""
+    params = strategy.default_params
+    return params.replace(std_init=cfg.sigma_init) if hasattr(params, "std_init") else params
 
 
 class EvoState(NamedTuple):
@@ -146,7 +161,7 @@ class GenLog(NamedTuple):
 def init_state(problem: Problem, strategy, key: jax.Array) -> EvoState:
     cfg = problem.cfg.evolve
     n = problem.gspec.size
-    params = strategy.default_params.replace(std_init=cfg.sigma_init)
+    params = strategy_params(strategy, cfg)
     mean = jnp.asarray(initial_mean(problem.cfg, problem.gspec))
     k_init, key = jax.random.split(key)
     init_keys = jax.random.split(k_init, cfg.n_runs)
@@ -174,7 +189,7 @@ def generation_fn(problem: Problem, strategy):
     """
     cfg = problem.cfg.evolve
     s, p = cfg.n_runs, cfg.population
-    params = strategy.default_params.replace(std_init=cfg.sigma_init)
+    params = strategy_params(strategy, cfg)
 
     def generation(state: EvoState):
         key, k_ask, k_eval, k_tell = jax.random.split(state.key, 4)
@@ -211,7 +226,8 @@ def generation_fn(problem: Problem, strategy):
             best_rmse=jnp.where(better, rmse[jnp.arange(s), i], state.best_rmse),
             best_rmse_window=jnp.where(better, rmse_window[jnp.arange(s), i], state.best_rmse_window),
         )
-        std = jnp.mean(jnp.reshape(strat.std, (s, -1)), axis=1)
+        # Step size (mean over dimensions); a strategy without one (random search) logs NaN (null).
+        std = jnp.mean(jnp.reshape(strat.std, (s, -1)), axis=1) if hasattr(strat, "std") else jnp.full((s,), jnp.nan)
         return new, GenLog(
             distance=distance, rmse=rmse, rmse_window=rmse_window,
             n_rfs_max=jnp.max(metrics.n_rfs_max, axis=(-2, -1)), overflow=jnp.sum(metrics.n_overflow, axis=(-2, -1)),

@@ -133,6 +133,8 @@ def test_invalid_rollouts_rank_worst():
         (["pid.kp=2.0"], "pid: the starting gains must lie in Table 2's bounds"),
         (["rollout.coupling=60"], "rollout.coupling"),
         (["evolve.strategy=xNES"], "evolve.strategy"),
+        (["evolve.strategy=Open_ES", "evolve.population=5"], "Open_ES samples antithetic pairs"),
+        (["evolve.learning_rate=0"], "evolve.learning_rate: must be > 0"),
         (["robot.cone=pyramidal", "variants.friction=[0.05]"], "variants.friction: friction 0.05 <= 0.05 with robot.cone=pyramidal"),
     ],
 )
@@ -250,7 +252,7 @@ def test_best_so_far_is_the_running_maximum(monkeypatch, tmp_path):
     assert [r["best_so_far"] for r in rows] == pytest.approx(list(np.maximum.accumulate(best)), rel=1e-6)
 
 
-@pytest.mark.parametrize("strategy", sorted(config.STRATEGIES))
+@pytest.mark.parametrize("strategy", sorted(set(config.STRATEGIES) - {"RandomSearch"}))
 def test_first_generation_spread_equals_sigma_init(strategy):
     # Each registered strategy samples N(mean, sigma_init^2 I) first: the spread of a large first
     # population around the initial mean is sigma_init (3 % is ~8 standard errors at 2000 x 17 samples).
@@ -259,11 +261,26 @@ def test_first_generation_spread_equals_sigma_init(strategy):
     problem = evolve.build_problem(cfg)
     strat = evolve.make_strategy(cfg.evolve, problem.gspec.size)
     state = evolve.init_state(problem, strat, jax.random.key(1))
-    params = strat.default_params.replace(std_init=cfg.evolve.sigma_init)
+    params = evolve.strategy_params(strat, cfg.evolve)
     st0 = jax.tree.map(lambda a: a[0], state.strategy)
     z, _ = strat.ask(jax.random.key(2), st0, params)
     spread = float(jnp.std(z - evolve.initial_mean(cfg, problem.gspec)))
     assert spread == pytest.approx(sigma, rel=0.03), (strategy, spread)
+
+
+def test_random_search_draws_uniformly_over_the_genome_bounds():
+    # The baseline: every generation uniform over the normalised box, i.e. over every parameter's
+    # Table 1/2 bounds, whatever sigma_init says (std of U[0, 1] = 1/sqrt(12); 3 % as above).
+    cfg = config.load(None, ["evolve.strategy=RandomSearch", "evolve.population=2000"])
+    problem = evolve.build_problem(cfg)
+    strat = evolve.make_strategy(cfg.evolve, problem.gspec.size)
+    state = evolve.init_state(problem, strat, jax.random.key(1))
+    z, _ = strat.ask(jax.random.key(2), jax.tree.map(lambda a: a[0], state.strategy), evolve.strategy_params(strat, cfg.evolve))
+    z = np.asarray(z)
+    assert z.min() >= 0.0 and z.max() <= 1.0
+    assert float(z.std()) == pytest.approx(1 / np.sqrt(12), rel=0.03) and float(z.mean()) == pytest.approx(0.5, abs=0.01)
+    x = np.asarray(jax.vmap(lambda zi: genome.to_physical(problem.gspec, zi))(z))
+    assert np.all(x >= np.asarray(problem.gspec.lower)) and np.all(x <= np.asarray(problem.gspec.upper))
 
 
 def test_float64_evaluation_does_not_depend_on_the_batch(runs):
@@ -386,3 +403,23 @@ def test_robust_fitness_options():
                      ("variants.random_robots=-1", "random_robots"), ("variants.random_noise=[0.2,0.1]", "random_noise")):
         with pytest.raises(config.ConfigError, match=key):
             config.load(overrides=[bad])
+
+
+def test_every_strategy_runs_as_an_arm_of_one_sweep_and_resumes(monkeypatch, tmp_path):
+    # All registered strategies side by side (the strategies notebook's comparison), on the bowl stub:
+    # every arm logs, checkpoints and resumes; random search logs no step size.
+    from _stubs import use_bowl
+
+    use_bowl(monkeypatch)
+    path = tmp_path / "strategies.yaml"
+    arms = {name: {"evolve": {"strategy": name}} for name in sorted(config.STRATEGIES)}
+    path.write_text(json.dumps({"name": "strategies", "rollout": {"duration": 0.2},
+                                "evolve": {"generations": 3, "population": 4, "n_runs": 2}, "arms": arms}))
+    out = tmp_path / "sweep"
+    assert cli.main(["evolve", "--config", str(path), "--out", str(out), "evolve.generations=2"]) == 0
+    assert cli.main(["evolve", "--config", str(path), "--out", str(out), "--resume", "evolve.generations=2"]) == 0
+    for name in config.STRATEGIES:
+        rows = [json.loads(x) for x in (out / name / "generations.jsonl").read_text().splitlines()]
+        assert [r["generation"] for r in rows] == [0, 1], name
+        assert (rows[0]["std"] is None) == (name == "RandomSearch"), name
+        assert len(rows[0]["best_distance_per_run"]) == 2
