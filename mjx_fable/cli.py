@@ -114,16 +114,28 @@ def _parse_floats(text: str, name: str) -> list[float]:
         raise config_lib.ConfigError(f"--{name}: expected comma-separated numbers, got {text!r}") from None
 
 
+def _genome_file(source: Path) -> Path:
+    """The best_genome.json a command reads from a run folder or a file; a sweep folder or a reproduce
+    folder names the arm folders that hold one."""
+    path = source / "best_genome.json" if source.is_dir() else source
+    if path.is_file():
+        return path
+    hint = ""
+    for folder in (source, source / "evolution"):
+        if source.is_dir() and (folder / "sweep.yaml").is_file():
+            arms = sorted(p.name for p in folder.iterdir() if (p / "best_genome.json").is_file())
+            hint = f" ({source} is a {'reproduce' if folder != source else 'sweep'} folder; its arms: " + \
+                ", ".join(str(folder / a) for a in arms) + ")"
+            break
+    raise config_lib.ConfigError(f"genome file not found: {path}{hint}")
+
+
 def cmd_evaluate(args) -> int:
     from rich.table import Table
 
     from mjx_fable import experiments
 
-    genome_path = Path(args.genome)
-    if genome_path.is_dir():
-        genome_path = genome_path / "best_genome.json"
-    if not genome_path.is_file():
-        raise config_lib.ConfigError(f"genome file not found: {genome_path}")
+    genome_path = _genome_file(Path(args.genome))
     saved = genome_path.parent / "config.yaml"
     base = args.config if args.config is not None else (saved if saved.is_file() else None)
     if args.experiment is not None:
@@ -245,9 +257,7 @@ def cmd_render(args) -> int:
         fps = 1.0 / float(t[1] - t[0])
         title = name
     else:
-        genome_path = source / "best_genome.json" if source.is_dir() else source
-        if not genome_path.is_file():
-            raise config_lib.ConfigError(f"genome file not found: {genome_path}")
+        genome_path = _genome_file(source)
         saved = genome_path.parent / "config.yaml"
         base = args.config if args.config is not None else (saved if saved.is_file() else None)
         cfg0 = config_lib.load(base, args.overrides)

@@ -343,6 +343,12 @@ def test_folders_that_are_not_runs_are_named(tmp_path, capsys):
     assert f"genome file not found: {empty / 'best_genome.json'}" in capsys.readouterr().err
     assert cli.main(["evolve", "--out", str(empty), "--resume"]) == 2
     assert "nothing to resume" in capsys.readouterr().err
+    sweep = tmp_path / "sweep"
+    (sweep / "arm_a").mkdir(parents=True)
+    (sweep / "sweep.yaml").write_text("name: s\n")
+    (sweep / "arm_a" / "best_genome.json").write_text("{}")
+    assert cli.main(["evaluate", str(sweep)]) == 2
+    assert f"is a sweep folder; its arms: {sweep / 'arm_a'}" in capsys.readouterr().err
     (empty / "config.yaml").write_text(config.dump(config.load(None, STUB)))
     assert cli.main(["evolve", "--out", str(empty), "--resume"]) == 2
     assert f"no checkpoint in {empty}" in capsys.readouterr().err
