@@ -133,6 +133,9 @@ class EvolveConfig:
     fitness: str = "mean"
     fitness_quantile: float = 0.25
     learning_rate: float = 0.05  # Open_ES only: optax Adam's step on the mean (normalised search space)
+    # Split each generation's population over all of jax.devices() (jax.sharding); population must be a
+    # multiple of the device count.
+    shard: bool = False
 
     def __post_init__(self):
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -458,7 +461,8 @@ class StudyConfig:
     one robot under the friction schedule ((t0 = 0, mu0), (t1, mu1), ...). *_window: the distance window.
     trace_every: control steps between trace records of every post-evolution rollout (the figures).
     max_batch: rollouts per jitted call (0: as many as fit in memory, experiments.auto_batch). seed: the
-    encoder-noise keys of the tests.
+    encoder-noise keys of the tests. shard: split every call's batch over all of `jax.devices()`
+    (jax.sharding; a chunk is then max_batch or auto_batch per device).
     """
 
     select_top: int = 3
@@ -483,6 +487,7 @@ class StudyConfig:
     dynamic_window: Window = (50.0, 120.0)
     trace_every: int = 10
     max_batch: int = 0
+    shard: bool = False
     seed: int = 0
 
     def __post_init__(self):

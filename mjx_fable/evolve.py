@@ -190,17 +190,35 @@ def generation_fn(problem: Problem, strategy):
     cfg = problem.cfg.evolve
     s, p = cfg.n_runs, cfg.population
     params = strategy_params(strategy, cfg)
+    population_sharding = replicated = None
+    if cfg.shard:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        n_dev = jax.device_count()
+        if p % n_dev:
+            raise config_lib.ConfigError(
+                f"evolve.population: with evolve.shard it must be a multiple of the {n_dev} devices, got {p}")
+        mesh = Mesh(np.asarray(jax.devices()), ("batch",))
+        population_sharding = NamedSharding(mesh, PartitionSpec(None, "batch"))
+        replicated = NamedSharding(mesh, PartitionSpec())
 
     def generation(state: EvoState):
         key, k_ask, k_eval, k_tell = jax.random.split(state.key, 4)
         z, strat = jax.vmap(lambda k, st: strategy.ask(k, st, params))(jax.random.split(k_ask, s), state.strategy)
         x = jax.vmap(jax.vmap(lambda zi: genome.to_physical(problem.gspec, zi)))(z)  # (S, P, n), as scored
         params_sp = jax.vmap(lambda xx: physical_population_to_params(problem, xx))(x)  # leading (S, P)
+        if cfg.shard:
+            # Only the evaluation is split over the devices (population axis); what the strategy sees
+            # (z, the metrics) is pinned replicated, so ask and tell compute exactly as on one device.
+            z, x = jax.lax.with_sharding_constraint((z, x), replicated)
+            params_sp = jax.lax.with_sharding_constraint(params_sp, population_sharding)
         # One evaluation key per run: individuals of a run share noise draws (common random numbers),
         # independent runs do not.
         metrics, _ = jax.vmap(problem.evaluate, in_axes=(None, None, 0, 0))(
             problem.model, problem.variants, params_sp, jax.random.split(k_eval, s)
         )
+        if cfg.shard:
+            metrics = jax.lax.with_sharding_constraint(metrics, replicated)
         fitness, distance, invalid = _fitness(metrics, cfg)
         rmse = jnp.mean(metrics.rmse, axis=-1)
         rmse_window = jnp.mean(metrics.rmse_window, axis=-1)

@@ -217,26 +217,45 @@ def _flat_evaluator(spec: rollout.RolloutSpec, cache_key):
     return _EVALUATORS[cache_key]
 
 
+def batch_shardings():
+    """(split, replicated): NamedShardings over a 1-D mesh of all `jax.devices()` that split a leading
+    batch axis, or replicate."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.asarray(jax.devices()), ("batch",))
+    return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+
+
 def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: robot.Variant,
                       params: rollout.Params, keys: jax.Array, max_batch: int = 0,
-                      progress: Callable[[int, int], None] | None = None, cache_key=None):
+                      progress: Callable[[int, int], None] | None = None, cache_key=None, shard: bool = False):
     """Run B rollouts (leading axis B of variants, params, keys) in chunks of `max_batch` (0: auto_batch)
     of one jitted program; the last chunk is padded with copies of its last rollout, so every call has
     the same shape and compiles once. Returns numpy (Metrics, Trace | None) with leading axis B.
+
+    shard: each chunk is split over all of `jax.devices()` (the chunk then is max_batch or auto_batch
+    per device, rounded to a multiple of the device count); the program is the same, XLA partitions it.
 
     In float64 the results do not depend on the chunking (tested at 1e-8); in float32 a walking robot's
     rollout depends on the batch it is computed in at the rounding level, amplified by the chaos of
     contacts (module docstring), so a different chunk size gives statistically equal, not equal, results.
     """
     n = int(keys.shape[0])
-    chunk = int(max_batch) if max_batch else auto_batch(spec, n)
-    chunk = max(1, min(chunk, n))
+    n_dev = jax.device_count() if shard else 1
+    chunk = int(max_batch) if max_batch else auto_batch(spec, -(-n // n_dev))
+    chunk = max(1, min(chunk, -(-n // n_dev))) * n_dev  # per device, times the devices
     fn = _flat_evaluator(spec, cache_key)
+    if shard:
+        split, replicated = batch_shardings()
+        model = jax.device_put(model, replicated)
     outs = []
     for start in range(0, n, chunk):
         idx = np.minimum(np.arange(start, start + chunk), n - 1)
         take = lambda a: a[idx]  # noqa: E731
-        m, tr = fn(model, jax.tree.map(take, variants), jax.tree.map(take, params), keys[idx])
+        args = (jax.tree.map(take, variants), jax.tree.map(take, params), keys[idx])
+        if shard:
+            args = jax.device_put(args, split)
+        m, tr = fn(model, *args)
         outs.append(jax.device_get((m, tr)))
         if progress is not None:
             progress(min(start + chunk, n), n)
@@ -255,7 +274,7 @@ def robot_population(n: int, seed: int, damping_range=(0.08, 0.25), noise_range=
 def run_test(controllers: list[Controller], damping, noise, schedules: list[tuple[tuple[float, float], ...]],
              ground_labels: list, repeats: int, duration: float, window: tuple[float, float], seed: int,
              trace_every: int = 0, max_batch: int = 0, x64: bool = False,
-             progress: Callable[[int, int], None] | None = None) -> tuple[dict[str, np.ndarray], dict | None]:
+             progress: Callable[[int, int], None] | None = None, shard: bool = False) -> tuple[dict[str, np.ndarray], dict | None]:
     """Every controller on every robot x ground x repetition, with the cerebellum, as one batch.
 
     Robots are (damping[r], noise[r]); a ground is a friction schedule ((0, mu0), (t1, mu1), ...), all
@@ -295,7 +314,8 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
         variants = jax.tree.map(lambda a: a[rf_i], base)
         flat_params = jax.tree.map(lambda a: a[c_i], params)
         metrics, trace = evaluate_rollouts(spec, mjx.put_model(m), variants, flat_params, base_keys[rfn],
-                                           max_batch, progress, cache_key=(cfg.robot, cfg.rollout, cfg.cerebellum, x64))
+                                           max_batch, progress, cache_key=(cfg.robot, cfg.rollout, cfg.cerebellum, x64),
+                                           shard=shard)
     r_i, f_i, n_i = rf_i // n_f, rf_i % n_f, rfn % n_n
     table = {
         "controller": np.asarray([controllers[i].label for i in c_i]),
@@ -342,7 +362,8 @@ def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig
     trace_every = study.trace_every if study.trace_every and steps % study.trace_every == 0 else 0
     damping, noise = v.robots()
     table, _ = run_test(labelled, damping, noise, schedules, list(v.friction), study.select_repeats,
-                        cfg.rollout.duration, (0.0, cfg.rollout.duration), study.seed, trace_every, max_batch, x64)
+                        cfg.rollout.duration, (0.0, cfg.rollout.duration), study.seed, trace_every, max_batch, x64,
+                        shard=study.shard)
     table["candidate"] = np.asarray([int(lbl.rsplit("#", 1)[1]) for lbl in table["controller"]])
     # A candidate with any invalid (NaN or exploded) rollout ranks below every valid one.
     score = np.array([-np.inf if table["invalid"][table["candidate"] == i].any()
@@ -359,7 +380,7 @@ def base_comparison(controllers: list[Controller], study: config_lib.StudyConfig
     friction 1), study.base_repeats times, distance in study.base_window."""
     return run_test(controllers, [robot.NOMINAL_DAMPING], [study.base_noise], [((0.0, 1.0),)], [1.0],
                     study.base_repeats, study.base_duration, study.base_window, study.seed + 1,
-                    study.trace_every, study.max_batch, x64)
+                    study.trace_every, study.max_batch, x64, shard=study.shard)
 
 
 def robustness_grid(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
@@ -369,7 +390,7 @@ def robustness_grid(controllers: list[Controller], study: config_lib.StudyConfig
     schedules = [((0.0, float(mu)),) for mu in study.grid_frictions]
     return run_test(controllers, damping, noise, schedules, [float(mu) for mu in study.grid_frictions],
                     study.grid_repeats, study.grid_duration, study.grid_window, study.seed + 2,
-                    study.trace_every, study.max_batch, x64, progress)
+                    study.trace_every, study.max_batch, x64, progress, shard=study.shard)
 
 
 def dynamic_friction(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False):
@@ -378,7 +399,7 @@ def dynamic_friction(controllers: list[Controller], study: config_lib.StudyConfi
     label = " -> ".join(f"{mu:g}" for _, mu in sched)
     return run_test(controllers, [study.dynamic_damping], [study.dynamic_noise], [sched], [label],
                     study.dynamic_repeats, study.dynamic_duration, study.dynamic_window, study.seed + 3,
-                    study.trace_every, study.max_batch, x64)
+                    study.trace_every, study.max_batch, x64, shard=study.shard)
 
 
 def representative(table: dict[str, np.ndarray]) -> tuple[int, dict[tuple[str, object], int]]:

@@ -1,0 +1,37 @@
+"""Run by tests/test_sharding.py in a process with 4 CPU devices
+(XLA_FLAGS=--xla_force_host_platform_device_count=4, set before jax starts): sharded and single-device
+results of a test batch (float64, real physics) and of an evolution (bowl stub), as JSON on stdout."""
+
+import json
+import sys
+
+import jax
+import numpy as np
+
+from _stubs import use_bowl
+from mjx_fable import config, evolve, experiments, genome
+
+assert jax.device_count() == 4, jax.devices()
+cfg = config.load(overrides=["evolve.evolve_pid=false", "rollout.controller=pid+cerebellum", "cerebellum.max_rfs=8"])
+x = np.asarray(genome.genome_spec(evolve_pid=False).initial, np.float32)
+ctrls = [experiments.Controller("a", "adapt_in_evo", 0, cfg, x)]
+args = dict(damping=[0.15, 0.22, 0.1], noise=[0.0, 0.05, 0.02], schedules=[((0.0, 1.0),), ((0.0, 0.3),)],
+            ground_labels=[1.0, 0.3], repeats=1, duration=0.2, window=(0.1, 0.2), seed=5, x64=True)
+one, _ = experiments.run_test(ctrls, **args)  # 6 rollouts: padded to 8 when sharded over 4 devices
+sharded, _ = experiments.run_test(ctrls, shard=True, **args)
+out = {"grid": {k: [np.asarray(one[k], np.float64).tolist(), np.asarray(sharded[k], np.float64).tolist()]
+                for k in ("distance", "rmse", "rmse_window")}}
+
+use_bowl()
+runs = {}
+for shard in (False, True):
+    folder = sys.argv[1] + f"/shard_{shard}"
+    res = evolve.run(config.load(None, ["rollout.duration=0.2", "evolve.generations=3", "evolve.population=8",
+                                        "evolve.n_runs=2", f"evolve.shard={str(shard).lower()}"]), folder)
+    runs[str(shard)] = [json.loads(line)["best_distance_per_run"] for line in open(folder + "/generations.jsonl")]
+out["evolve"] = runs
+try:
+    evolve.run(config.load(None, ["rollout.duration=0.2", "evolve.population=6", "evolve.shard=true"]), sys.argv[1] + "/bad")
+except config.ConfigError as e:
+    out["error"] = str(e)
+print("RESULT " + json.dumps(out))
