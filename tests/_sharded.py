@@ -9,7 +9,9 @@ import jax
 import numpy as np
 
 from _stubs import use_bowl
-from mjx_fable import config, evolve, experiments, genome
+from mjx_fable import cache, config, evolve, experiments, genome
+
+cache.enable()  # as the suite's conftest: reruns load compiled programs
 
 assert jax.device_count() == 4, jax.devices()
 cfg = config.load(overrides=["evolve.evolve_pid=false", "rollout.controller=pid+cerebellum", "cerebellum.max_rfs=8"])

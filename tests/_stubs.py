@@ -47,5 +47,5 @@ def use_bowl(monkeypatch=None):
 
 
 if __name__ == "__main__":
-    use_bowl()
+    use_bowl()  # (cli.main enables the compilation cache itself)
     sys.exit(cli.main(sys.argv[1:]))

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from mjx_fable import config, evolve, experiments, genome, robot
+from mjx_fable import config, evolve, experiments, files, genome, robot
 
 DT = 0.01
 
@@ -117,7 +117,7 @@ def test_top_individuals_are_best_first_unique_and_valid(tmp_path):
     with pytest.raises(config.ConfigError, match="run 1"):
         evolve.top_individuals(tmp_path, 1, 3)
     (tmp_path / evolve.INDIVIDUALS_FILE).write_text('{"generation": 0, "x"\n')
-    with pytest.raises(config.ConfigError, match="line 1"):
+    with pytest.raises(files.FileError, match="line 1"):
         evolve.load_individuals(tmp_path)
     with pytest.raises(FileNotFoundError, match="individuals"):
         evolve.load_individuals(tmp_path / "nowhere")

@@ -133,13 +133,26 @@ def test_window_distance_uses_the_window(setup):
     v = jax.tree.map(lambda a: a[1], s["variants"])
     p = jax.tree.map(lambda a: a[0], s["params"])
     m = robot.apply_variant(s["mx"], spec.index, v)
-    met, trace = jax.jit(lambda k: rollout.rollout(spec, m, v, p, k))(jax.random.split(s["key"], 2)[1])
+    key = jax.random.split(s["key"], 2)[1]
+    met, trace = jax.jit(lambda k: rollout.rollout(spec, m, v, p, k))(key)
     assert trace is None  # no trace asked for: nothing per step is kept
-    # The window's displacement is the torso's xy after step 30 minus after step 10 (same noise draws
-    # as the traced evaluation of this individual and variant, so its trace is the reference).
-    xy = np.asarray(s["trace"].xy[0, 1])  # records after steps 2, 4, ..., 40
+    # The window's displacement is the torso's xy after step 30 minus after step 10, read from the
+    # trace of the same rollout (same individual, variant and noise key) evaluated with a trace. The
+    # two are different XLA programs, so in float32 their rounding differs and the contacts amplify it
+    # (1.7 % seen over 0.4 s); in float64 they agree to rounding, so the check is exact in substance.
+    from mjx_fable.experiments import _enable_x64
+
+    with _enable_x64(True):
+        to64 = lambda t: jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, t)  # noqa: E731
+        m64, v64, p64 = to64(m), to64(v), to64(p)
+        traced = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, window_start=0.1, window_end=0.3,
+                                                            trace_every=TRACE_EVERY), robot.load_model(rc))
+        met64, _ = jax.jit(lambda k: rollout.rollout(rollout.make_spec(rc, cfg, robot.load_model(rc)), m64, v64, p64, k))(key)
+        _, tr64 = jax.jit(lambda k: rollout.rollout(traced, m64, v64, p64, k))(key)
+    xy = np.asarray(tr64.xy)  # records after steps 1, 2, ..., 40
     expected = np.linalg.norm(xy[30 // TRACE_EVERY - 1] - xy[10 // TRACE_EVERY - 1])
-    np.testing.assert_allclose(met.distance, expected, atol=1e-5)
+    np.testing.assert_allclose(float(met64.distance), expected, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(float(met.distance), expected, rtol=0.05)  # float32: the same walk, roughly
     with pytest.raises(ValueError, match="window_start"):
         rollout.RolloutConfig(duration=1.0, window_start=2.0)
     with pytest.raises(ValueError, match="trace_every"):
