@@ -29,9 +29,14 @@ if _jaxlib == "0.10.2" and _YNN_OFF not in os.environ.get("XLA_FLAGS", ""):
 
 # Headless rendering (mjx_fable.render): MuJoCo picks its GL backend from MUJOCO_GL when it is first
 # imported. On Linux without a display the default (GLFW) cannot open a context, EGL can (Mesa on a
-# CPU machine, the NVIDIA driver on a GPU one), so it is the default there; a value already set wins.
-if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-    os.environ.setdefault("MUJOCO_GL", "egl")
+# CPU machine, the NVIDIA driver on a GPU one), so it is the default there when libEGL exists; a value
+# already set wins. Without libEGL nothing is set, and only rendering fails (with a message).
+if (sys.platform.startswith("linux") and "MUJOCO_GL" not in os.environ
+        and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))):
+    import ctypes.util
+
+    if ctypes.util.find_library("EGL"):
+        os.environ["MUJOCO_GL"] = "egl"
 
 # mujoco-mjx prints "Failed to import warp" on import when its optional Warp backend is absent;
 # the JAX backend used here does not need it, so keep that line out of users' output.

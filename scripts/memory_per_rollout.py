@@ -30,7 +30,7 @@ from mjx_fable import config, experiments, robot, rollout
 
 def measure(controller: str, k: int, trace_every: int, seconds: float, batches: tuple[int, int]) -> dict:
     over = [f"rollout.controller={controller}", f"rollout.duration={seconds}", f"rollout.trace_every={trace_every}",
-            f"cerebellum.max_rfs={k}", "evolve.evolve_pid=false"]
+            "evolve.evolve_pid=false"] + ([f"cerebellum.max_rfs={k}"] if k else [])
     cfg = config.load(None, over)
     m = robot.load_model(cfg.robot)
     spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
