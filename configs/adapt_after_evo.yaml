@@ -60,3 +60,5 @@ evolve:
   seed: 0
   fitness: mean
   fitness_quantile: 0.25
+  learning_rate: 0.05  # Open_ES only (optax Adam on the mean)
+  shard: false         # true: split the population over all devices

@@ -281,15 +281,16 @@ def grid_bars(table, stem, simple_effects=None, dv="distance", controller="contr
         ax.plot([x0[i] - half, x0[i] - half, x0[i] + half, x0[i] + half], [y - pad / 3, y, y, y - pad / 3],
                 color="black", lw=0.8)
         ax.text(x0[i], y, stars(p), ha="center", va="bottom", fontsize="medium")
-        ax.text(x0[i], y + 1.2 * pad, _p_text(p), ha="center", va="bottom", fontsize="x-small")
+        ax.text(x0[i], y + 1.8 * pad, _p_text(p), ha="center", va="bottom", fontsize="x-small")
     if effects:
-        ax.set_ylim(top=max(ax.get_ylim()[1], top + 3.5 * pad))
+        ax.set_ylim(top=max(ax.get_ylim()[1], top + 6 * pad))
     numeric = pd.api.types.is_numeric_dtype(df[ground])
     ax.set_xticks(x0, [f"{g:g}" if numeric else str(g) for g in grounds])
     ax.set_xlabel("ground friction coefficient (–)" if numeric else str(ground))
     default_label = "distance covered D (m)" if dv == "distance" else str(dv)
     ax.set_ylabel(default_label if ylabel is None else ylabel)
-    ax.legend(loc="upper left", fontsize="small")
+    # Above the axes, so that it never covers a bar, an error bar or a p-value.
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(controllers), fontsize="small", frameon=False)
     return _save(fig, [out], stem)
 
 

@@ -67,6 +67,7 @@ def main() -> None:
     p.add_argument("--trace-every", type=int, default=10)
     p.add_argument("--batches", default="64,256")
     p.add_argument("--card-bytes", type=float, default=None)
+    p.add_argument("--skip-pid", action="store_true", help="measure the cerebellum rows only")
     p.add_argument("--out", default="mem.json")
     a = p.parse_args()
     dev = jax.devices()[0]
@@ -79,7 +80,7 @@ def main() -> None:
     doc = {"device": getattr(dev, "device_kind", str(dev)), "backend": jax.default_backend(), "jax": jax.__version__,
            "platform": platform.platform(), "card_bytes": card, "card_bytes_from": "device" if limit and not a.card_bytes else "assumed",
            "rows": []}
-    cases = [("pid", 0)] + [("pid+cerebellum", int(k)) for k in a.ks.split(",")]
+    cases = ([] if a.skip_pid else [("pid", 0)]) + [("pid+cerebellum", int(k)) for k in a.ks.split(",")]
     for controller, k in cases:
         for trace_every in (0, a.trace_every):
             row = measure(controller, k, trace_every, a.seconds, batches)
