@@ -115,18 +115,31 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def _write_durably(f, data, kind: str) -> None:
+    """Write `data` (bytes or str) to the open file `f` and fsync it; the `<kind>:partial` fault point
+    writes half of it first and kills the process."""
+    if _armed(f"{kind}:partial"):
+        f.write(data[: len(data) // 2])
+        f.flush()
+        os.fsync(f.fileno())
+        _kill()
+    f.write(data)
+    f.flush()
+    os.fsync(f.fileno())
+
+
+def _make_parent(path: Path) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise FileError(f"cannot create folder {path.parent}: {_why(e)}") from None
+
+
 def _write_tmp(path: Path, data: bytes, kind: str) -> Path:
     tmp = path.with_name(path.name + ".tmp")
     try:
         with _open(tmp, "wb") as f:
-            if _armed(f"{kind}:partial"):
-                f.write(data[: len(data) // 2])
-                f.flush()
-                os.fsync(f.fileno())
-                _kill()
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+            _write_durably(f, data, kind)
     except OSError as e:
         tmp.unlink(missing_ok=True)
         hint = "; the disk is full" if e.errno == errno.ENOSPC else ""
@@ -134,19 +147,13 @@ def _write_tmp(path: Path, data: bytes, kind: str) -> Path:
     return tmp
 
 
-def atomic_write(path: str | Path, data: bytes | str, verify: Callable[[Path], None] | None = None,
-                 kind: str | None = None) -> None:
-    """Write `data` to `path` all or nothing (module docstring); `verify(tmp)` may check the written
-    file before it takes the name; `kind` names its fault points (default: the file's stem)."""
+def atomic_write(path: str | Path, data: bytes | str, kind: str | None = None) -> None:
+    """Write `data` to `path` all or nothing (module docstring); `kind` names its fault points
+    (default: the file's stem)."""
     path = Path(path)
     kind = kind or kind_of(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise FileError(f"cannot create folder {path.parent}: {_why(e)}") from None
+    _make_parent(path)
     tmp = _write_tmp(path, data.encode() if isinstance(data, str) else data, kind)
-    if verify is not None:
-        verify(tmp)
     fault(f"{kind}:written")
     try:
         os.replace(tmp, path)
@@ -184,14 +191,7 @@ def append_line(path: str | Path, row: dict) -> None:
     line = json.dumps(versioned(row), allow_nan=False) + "\n"
     try:
         with _open(path, "a") as f:
-            if _armed(f"{kind}:partial"):
-                f.write(line[: len(line) // 2])
-                f.flush()
-                os.fsync(f.fileno())
-                _kill()
-            f.write(line)
-            f.flush()
-            os.fsync(f.fileno())
+            _write_durably(f, line, kind)
     except OSError as e:
         hint = "; the disk is full" if e.errno == errno.ENOSPC else ""
         raise FileError(f"cannot append to {path}: {_why(e)}{hint}") from None
@@ -355,10 +355,7 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray], keep_previous: boo
     `keep_previous` stays as `previous_path(path)`."""
     path = Path(path)
     kind = kind_of(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise FileError(f"cannot create folder {path.parent}: {_why(e)}") from None
+    _make_parent(path)
     tmp = _write_tmp(path, _npz_bytes(arrays), kind)
     try:
         _read_npz(tmp, "written file")
