@@ -444,3 +444,20 @@ def test_the_same_config_and_seed_give_bit_identical_runs(tmp_path):
     for name in ("a", "b"):
         assert cli.main(["evolve", "--out", str(tmp_path / name), *tiny]) == 0
     assert content(tmp_path / "a") == content(tmp_path / "b")
+
+
+def test_a_selection_candidate_with_an_invalid_rollout_ranks_below_every_valid_one(monkeypatch):
+    # Candidate 0 has the higher mean distance but one invalid (NaN or exploded) rollout, whose distance
+    # counts as 0: a plain mean would still choose it; the rule must choose candidate 1.
+    cfg = config.load()
+    x = np.zeros(17, np.float32)
+    cands = [experiments.Controller("after", "adapt_after_evo", 0, cfg, x) for _ in range(2)]
+
+    def fake_run_test(labelled, *args, **kwargs):
+        table = {"controller": np.asarray([c.label for c in labelled for _ in range(2)]),
+                 "distance": np.asarray([3.0, 0.0, 1.0, 1.0]), "invalid": np.asarray([False, True, False, False])}
+        return table, None
+
+    monkeypatch.setattr(experiments, "run_test", fake_run_test)
+    _, best = experiments.select_after_evo(cands, config.StudyConfig())
+    assert best == {0: 1}
