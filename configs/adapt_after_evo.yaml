@@ -14,6 +14,9 @@ robot:
   hip_frictionloss: 0.1
   leg_inertial: sdf
   hip_convention: nrp
+  foot: box
+  torso_contact: true
+  backend: auto  # auto: native MuJoCo on a CPU, MJX on a GPU (mjx | native | auto)
 rollout:
   duration: 120.0
   window_start: 0.0

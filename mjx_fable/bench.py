@@ -455,6 +455,9 @@ def main(args) -> int:
     repeats = int(getattr(args, "repeats", 3))
     if repeats < 1:
         raise config_lib.ConfigError(f"--repeats: must be >= 1, got {repeats}")
+    part = getattr(args, "part", "throughput") or "throughput"
+    if part != "throughput":
+        return _main_other(args, part, batches, steps, repeats)
     skip = {x.strip() for x in (getattr(args, "skip", "") or "").split(",") if x.strip()}
     unknown = skip - {"rollout", "mjx_step", "native", "generation"}
     if unknown:
@@ -466,7 +469,9 @@ def main(args) -> int:
     files.check_writable(out.parent)  # before compiling
     console = Console(stderr=True)
 
-    overrides = list(getattr(args, "overrides", None) or ())
+    # The rollout is MJX's unless an override names another backend: this part compares it with bare
+    # mjx.step and with native MuJoCo open loop (--part backends compares the two backends).
+    overrides = ["robot.backend=mjx", *(getattr(args, "overrides", None) or ())]
     s = make_setup(steps, overrides)
     rc = s.cfg.robot
     doc = {
@@ -484,6 +489,7 @@ def main(args) -> int:
             "cone": rc.cone,
             "iterations": rc.iterations,
             "ls_iterations": rc.ls_iterations,
+            "backend": rc.backend,
             "robot": config_lib.to_dict(rc),
             "overrides": overrides,
             "variants": 1,
@@ -545,6 +551,48 @@ def main(args) -> int:
         console.print(f"  generation (population {gen_pop}) took {time.perf_counter() - t0:.1f} s")
 
     _print(doc, getattr(args, "markdown", False))
+    console.print(f"wrote {out}")
+    return 0
+
+
+PARTS = ("throughput", "settings", "warm-start", "backends")
+
+
+def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -> int:
+    """`--part settings | warm-start | backends` (mjx_fable.bench_settings)."""
+    from rich.console import Console
+
+    from mjx_fable import bench_settings
+
+    if part not in PARTS:
+        raise config_lib.ConfigError(f"--part: must be one of {list(PARTS)}, got {part!r}")
+    out = Path(args.out)
+    files.check_writable(out.parent)
+    console = Console(stderr=True)
+    overrides = list(getattr(args, "overrides", None) or ())
+    seed = int(getattr(args, "seed", 0))
+    if part == "settings":
+        only = getattr(args, "settings", None)
+        idx = None
+        if only:
+            try:
+                idx = [int(x) for x in only.split(",") if x.strip()]
+            except ValueError:
+                raise config_lib.ConfigError(f"--settings: expected comma-separated indices, got {only!r}") from None
+            bad = [i for i in idx if not 0 <= i < len(bench_settings.SETTINGS)]
+            if bad:
+                raise config_lib.ConfigError(f"--settings: indices must lie in [0, {len(bench_settings.SETTINGS)}), got {bad}")
+        controller = getattr(args, "controller", None) or "pid+cerebellum"
+        doc = bench_settings.run_settings(out, steps, batches[0], batches[1:], repeats, controller, idx, seed, console)
+        print(bench_settings.settings_markdown(doc))
+    elif part == "warm-start":
+        pop = int(getattr(args, "gen_population", 10)) or 10
+        doc = bench_settings.run_warm_start(out, steps, pop, overrides, console)
+        print(bench_settings.warm_start_markdown(doc))
+    else:
+        gen = int(getattr(args, "gen_population", 10)) > 1
+        doc = bench_settings.run_backends(out, steps, batches, repeats, overrides, seed, console, gen)
+        print(bench_settings.backends_markdown(doc))
     console.print(f"wrote {out}")
     return 0
 

@@ -119,21 +119,80 @@ def inputs(theta_ref: jax.Array, q_meas: jax.Array) -> jax.Array:
     return jnp.concatenate([theta_ref[:, None], jnp.broadcast_to(q_meas, (N_LEGS, N_LEGS))], axis=1)
 
 
-def ulm_step(spec: CerebellumSpec, state: ULMState, x: jax.Array, u_fb: jax.Array):
-    """One leg: x shape (5,) rad, u_fb shape () N m -> (state, (u_lwpr, u_pl, u_t)), in the module's order."""
+class Hyper(NamedTuple):
+    """Per-rollout cerebellum hyper-parameters as arrays (`rollout.Params.cerebellum`), so that one
+    vmapped call can run an ablation grid over them; None (the default) uses the config's values.
+
+    beta: () the Purkinje rate of Eq. 9. lwpr: the LWPR's creation parameters (w_gen, init_D,
+    init_alpha, and a field capacity <= cerebellum.max_rfs), lwpr.Hyper.
+    """
+
+    beta: jax.Array
+    lwpr: lwpr.Hyper
+
+
+def hyper(spec: CerebellumSpec, beta=None, w_gen=None, init_D=None, init_alpha=None, capacity=None,
+          dtype=jnp.float32) -> Hyper:
+    """Hyper-parameters for one rollout (scalars) or a batch (arrays broadcast to one shape S; every leaf
+    then has leading shape S, ready for vmap). A value left None is the spec's (the config's). Concrete
+    values are checked, and a bad one is named: beta >= 0, w_gen in (0, 1), init_D > 0, init_alpha > 0,
+    capacity an integer in [1, cerebellum.max_rfs] (the slots are the program's shape)."""
+    import numpy as np
+
+    cfg = spec.lwpr
+    d0 = np.asarray(cfg.init_D)
+    a0 = np.asarray(cfg.init_alpha)
+    if not (np.allclose(d0, d0[0, 0] * np.eye(cfg.n_in)) and np.allclose(a0, a0.flat[0])):
+        raise ValueError("cerebellum.hyper: the config's init_D / init_alpha are not scalar multiples; "
+                         "give init_D and init_alpha explicitly")
+    vals = {
+        "beta": spec.beta if beta is None else beta,
+        "w_gen": cfg.w_gen if w_gen is None else w_gen,
+        "init_D": float(d0[0, 0]) if init_D is None else init_D,
+        "init_alpha": float(a0.flat[0]) if init_alpha is None else init_alpha,
+        "capacity": cfg.max_rfs if capacity is None else capacity,
+    }
+    arrs = dict(zip(vals, np.broadcast_arrays(*[np.asarray(v, np.float64) for v in vals.values()])))
+    checks = {
+        "beta": (arrs["beta"] >= 0, ">= 0"),
+        "w_gen": ((arrs["w_gen"] > 0) & (arrs["w_gen"] < 1), "in (0, 1)"),
+        "init_D": (arrs["init_D"] > 0, "> 0"),
+        "init_alpha": (arrs["init_alpha"] > 0, "> 0"),
+        "capacity": ((arrs["capacity"] >= 1) & (arrs["capacity"] <= cfg.max_rfs)
+                     & (arrs["capacity"] == np.round(arrs["capacity"])), f"an integer in [1, max_rfs={cfg.max_rfs}]"),
+    }
+    for name, (ok, what) in checks.items():
+        if not np.all(ok):
+            raise ValueError(f"cerebellum.{name}: must be {what}, got {arrs[name][~ok].ravel()[:3].tolist()}")
+    shape = arrs["beta"].shape
+    flat = {k: jnp.asarray(v.reshape(-1)) for k, v in arrs.items()}
+
+    def one(b, w, d, a, c):
+        return Hyper(jnp.asarray(b, dtype), lwpr.hyper_from(cfg, w, d, a, c.astype(jnp.int32), dtype))
+
+    out = jax.vmap(one)(flat["beta"], flat["w_gen"], flat["init_D"], flat["init_alpha"], flat["capacity"])
+    return jax.tree.map(lambda a: a.reshape(shape + a.shape[1:]), out)
+
+
+def ulm_step(spec: CerebellumSpec, state: ULMState, x: jax.Array, u_fb: jax.Array, hyper: Hyper | None = None):
+    """One leg: x shape (5,) rad, u_fb shape () N m -> (state, (u_lwpr, u_pl, u_t)), in the module's order.
+    `hyper` (per-rollout arrays) replaces the spec's beta and LWPR creation parameters."""
+    beta = spec.beta if hyper is None else hyper.beta
     u_lwpr, p = lwpr.predict(spec.lwpr, state.lwpr, x)  # 1.
     u_pl = jnp.sum(state.r * p)  # 2. Eq. 8
-    r = state.r + spec.beta * u_fb * p  # Eq. 9
+    r = state.r + beta * u_fb * p  # Eq. 9
     u_t = jnp.clip(u_fb + u_lwpr + u_pl, -spec.motor_limit, spec.motor_limit)  # 3. Eq. 10
-    model, _, _, origin = lwpr.update_with_origin(spec.lwpr, state.lwpr, x, u_t)  # 4.
+    model, _, _, origin = lwpr.update_with_origin(spec.lwpr, state.lwpr, x, u_t,
+                                                  None if hyper is None else hyper.lwpr)  # 4.
     r = jnp.where(origin >= 0, r[jnp.maximum(origin, 0)], 0.0)
     return ULMState(lwpr=model, r=r), (u_lwpr, u_pl, u_t)
 
 
 def step(spec: CerebellumSpec, state: ULMState, theta_ref: jax.Array, q_meas: jax.Array,
-         u_fb: jax.Array) -> tuple[ULMState, Output]:
-    """All four legs at once (vmap). theta_ref, q_meas: shape (4,) rad; u_fb: shape (4,) N m."""
-    state, (u_lwpr, u_pl, u_t) = jax.vmap(lambda s, x, u: ulm_step(spec, s, x, u))(
+         u_fb: jax.Array, hyper: Hyper | None = None) -> tuple[ULMState, Output]:
+    """All four legs at once (vmap). theta_ref, q_meas: shape (4,) rad; u_fb: shape (4,) N m; `hyper`
+    (the same for the four legs) replaces the config's hyper-parameters."""
+    state, (u_lwpr, u_pl, u_t) = jax.vmap(lambda s, x, u: ulm_step(spec, s, x, u, hyper))(
         state, inputs(theta_ref, q_meas), u_fb)
     return state, Output(u_lwpr=u_lwpr, u_pl=u_pl, u_t=u_t, n_rfs=state.lwpr.n_rfs,
                          n_overflow=state.lwpr.n_overflow)

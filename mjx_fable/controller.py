@@ -3,9 +3,10 @@
 A controller is a pair of pure functions over its own state, built once from the config::
 
     state = ctrl.init(dtype)                                          # fresh at every rollout
-    state, out = ctrl.step(pid_params, state, theta_ref, q_meas, dt)  # one control step
+    state, out = ctrl.step(pid_params, state, theta_ref, q_meas, dt, hyper)  # one control step
 
-theta_ref and q_meas have shape (4,) (rad), dt is the control period (s); ``out`` is a
+theta_ref and q_meas have shape (4,) (rad), dt is the control period (s); ``hyper`` is
+a `cerebellum.Hyper` of per-rollout arrays or None (the config's values; ignored by ``pid``); ``out`` is a
 `ControlOutput`. The rollout only reads ``out``; it never learns which controller runs, and neither
 does `evolve`. Registered by name in `CONTROLLERS` (the config's ``rollout.controller``):
 
@@ -36,7 +37,7 @@ class ControlOutput(NamedTuple):
 
 
 class Controller(NamedTuple):
-    """A controller: `init(dtype) -> state`, `step(pid_params, state, theta_ref, q_meas, dt)`."""
+    """A controller: `init(dtype) -> state`, `step(pid_params, state, theta_ref, q_meas, dt, hyper=None)`."""
 
     name: str
     init: Callable[[Any], Any]
@@ -47,7 +48,7 @@ def _pid_only() -> Controller:
     def init(dtype):
         return pid.init(cerebellum.N_LEGS, dtype)
 
-    def step(pid_params, state, theta_ref, q_meas, dt):
+    def step(pid_params, state, theta_ref, q_meas, dt, hyper=None):
         state, u_fb = pid.step(pid_params, state, theta_ref - q_meas, dt)
         zeros = jnp.zeros_like(u_fb)
         none = jnp.zeros(u_fb.shape, jnp.int32)
@@ -68,9 +69,9 @@ def _pid_cerebellum(cfg: cerebellum.CerebellumConfig) -> Controller:
     def init(dtype):
         return PIDCerebellumState(pid.init(cerebellum.N_LEGS, dtype), cerebellum.init(spec, dtype))
 
-    def step(pid_params, state, theta_ref, q_meas, dt):
+    def step(pid_params, state, theta_ref, q_meas, dt, hyper=None):
         pid_state, u_fb = pid.step(pid_params, state.pid, theta_ref - q_meas, dt)
-        cb_state, out = cerebellum.step(spec, state.cerebellum, theta_ref, q_meas, u_fb)
+        cb_state, out = cerebellum.step(spec, state.cerebellum, theta_ref, q_meas, u_fb, hyper)
         return PIDCerebellumState(pid_state, cb_state), ControlOutput(
             out.u_t, u_fb, out.u_lwpr, out.u_pl, out.n_rfs, out.n_overflow)
 

@@ -58,6 +58,8 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
         spec = rollout.make_spec(cfg.robot, dataclasses.replace(cfg.rollout, trace_every=0), m, cfg.cerebellum)
     except ValueError as e:
         raise config_lib.ConfigError(str(e)) from None
+    if cfg.evolve.shard:
+        spec = _sharded_backend(spec, "evolve.shard")
     mx = mjx.put_model(m)
     v = cfg.variants
     damping, noise = v.robots()
@@ -71,6 +73,15 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
         variants=variants,
         evaluate=rollout.make_evaluate(spec, in_axes),
     )
+
+
+def _sharded_backend(spec: rollout.RolloutSpec, key: str) -> rollout.RolloutSpec:
+    """A sharded run steps its physics in MJX (what jax.sharding splits): auto resolves to it, and an
+    explicit robot.backend=native is refused."""
+    if spec.backend == "native":
+        raise config_lib.ConfigError(f"{key}=true needs robot.backend mjx or auto (the native backend runs on "
+                                     "the host's cores, not on the sharded devices)")
+    return spec.with_backend(0, sharded=True)
 
 
 def physical_to_params(cfg: config_lib.ExperimentConfig, gspec: genome.GenomeSpec, x: jax.Array) -> rollout.Params:

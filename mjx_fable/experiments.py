@@ -244,7 +244,9 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     n_dev = jax.device_count() if shard else 1
     chunk = int(max_batch) if max_batch else auto_batch(spec, -(-n // n_dev))
     chunk = max(1, min(chunk, -(-n // n_dev))) * n_dev  # per device, times the devices
-    fn = _flat_evaluator(spec, cache_key)
+    if shard:
+        spec = evolve._sharded_backend(spec, "study.shard")
+    fn = _flat_evaluator(spec, None if cache_key is None else (cache_key, spec.backend))
     if shard:
         split, replicated = batch_shardings()
         model = jax.device_put(model, replicated)

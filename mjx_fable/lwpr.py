@@ -238,6 +238,43 @@ def _init_matrices(config: LWPRConfig, dtype):
             jnp.asarray(np.asarray(config.init_alpha), dtype))
 
 
+class Hyper(NamedTuple):
+    """The creation hyper-parameters of ``update`` as arrays, so that a batch of models can differ in
+    them under one ``vmap`` (an ablation grid). ``update(..., hyper=None)`` reads them from the config,
+    which is the library's behaviour; `hyper_from` builds them from scalars.
+
+    w_gen: () create a field where no activation exceeds this. init_D, init_M, init_alpha: (N, N) the
+    distance metric of a fresh field, its upper Cholesky factor (init_D = MᵀM) and the learning rates
+    of M. capacity: () int32, fields allowed (<= max_rfs; the slots beyond it stay empty, and an update
+    that wants a field there counts as overflow, as at max_rfs).
+    """
+
+    w_gen: jax.Array
+    init_D: jax.Array
+    init_M: jax.Array
+    init_alpha: jax.Array
+    capacity: jax.Array
+
+
+def config_hyper(config: LWPRConfig, dtype=jnp.float32) -> Hyper:
+    """The config's own hyper-parameters as arrays (what ``update`` uses when given none)."""
+    d, m, alpha = _init_matrices(config, dtype)
+    return Hyper(jnp.asarray(config.w_gen, dtype), d, m, alpha, jnp.asarray(config.max_rfs, jnp.int32))
+
+
+def hyper_from(config: LWPRConfig, w_gen, init_D, init_alpha, capacity=None, dtype=jnp.float32) -> Hyper:
+    """Hyper-parameters from (traceable) scalars: init_D times the identity, init_alpha in every element,
+    as the library's scalar setters do; capacity defaults to max_rfs. Values are not checked here (they
+    may be traced): w_gen in (0, 1), init_D > 0, init_alpha > 0 and 1 <= capacity <= max_rfs are the
+    caller's to keep (mjx_fable.cerebellum.hyper checks concrete ones)."""
+    n = config.n_in
+    eye = jnp.eye(n, dtype=dtype)
+    init_D = jnp.asarray(init_D, dtype)
+    cap = config.max_rfs if capacity is None else capacity
+    return Hyper(jnp.asarray(w_gen, dtype), init_D * eye, jnp.sqrt(init_D) * eye,
+                 jnp.full((n, n), init_alpha, dtype), jnp.asarray(cap, jnp.int32))
+
+
 def _check_dtype(dtype):
     dtype = jnp.dtype(dtype)
     if not jnp.issubdtype(dtype, jnp.floating):
@@ -451,16 +488,16 @@ def _normalise(config: LWPRConfig, x, dtype):
     return jnp.asarray(x, dtype) / jnp.asarray(config.norm_in, dtype)
 
 
-def update(config: LWPRConfig, state: LWPRState, x, y):
+def update(config: LWPRConfig, state: LWPRState, x, y, hyper: Hyper | None = None):
     """Train on one sample (``lwpr_update``, §3): returns ``(state, y_fit, w_max)``.
 
     See ``update_with_origin`` for the arguments; this drops its slot map.
     """
-    state, y_fit, w_max, _ = update_with_origin(config, state, x, y)
+    state, y_fit, w_max, _ = update_with_origin(config, state, x, y, hyper)
     return state, y_fit, w_max
 
 
-def update_with_origin(config: LWPRConfig, state: LWPRState, x, y):
+def update_with_origin(config: LWPRConfig, state: LWPRState, x, y, hyper: Hyper | None = None):
     """``update`` that also says where every field went: ``(state, y_fit, w_max, origin)``.
 
     Creation fills slot ``n_rfs``; pruning moves the last field into the victim's slot. Per-slot
@@ -470,6 +507,7 @@ def update_with_origin(config: LWPRConfig, state: LWPRState, x, y):
 
     Args:
       x: input, shape (N,). y: target, shape ().
+      hyper: creation hyper-parameters as arrays (`Hyper`); None reads them from the config.
     Returns:
       state: the updated model (RF updates, then creation or pruning, §3.9).
       y_fit: the library's return value: activation-weighted mean of the *post-update* local
@@ -504,12 +542,17 @@ def update_with_origin(config: LWPRConfig, state: LWPRState, x, y):
     y_fit = _safe_div(jnp.sum(jnp.where(contributes, w * yp_rf, 0.0)), sum_w)
 
     # §3.9 creation (w_max <= w_gen) at the end, from the post-update best RF as template if trusted.
-    create = w_max <= config.w_gen
-    full = state.n_rfs >= k
+    if hyper is None:
+        w_gen, capacity = config.w_gen, k
+        init_d, init_m, init_alpha = _init_matrices(config, dtype)
+    else:
+        w_gen, capacity = hyper.w_gen, jnp.minimum(hyper.capacity, k)
+        init_d, init_m, init_alpha = hyper.init_D, hyper.init_M, hyper.init_alpha
+    create = w_max <= w_gen
+    full = state.n_rfs >= capacity
     do_create = create & ~full
     best = jax.tree.map(lambda a: a[i_max], rfs)
-    template = (w_max > 0.1 * config.w_gen) & best.trustworthy
-    init_d, init_m, init_alpha = _init_matrices(config, dtype)
+    template = (w_max > 0.1 * w_gen) & best.trustworthy
     fresh = _fresh_rf(config, xn, yn,
                       jnp.where(template, best.D, init_d), jnp.where(template, best.M, init_m),
                       jnp.where(template, best.alpha, init_alpha),

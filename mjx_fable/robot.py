@@ -33,6 +33,8 @@ MOTOR_LIMIT = 1.56  # N m, effort limit of a Fable module
 MIN_FRICTION = 1e-4  # floor on the friction written into MJX (0 itself gives NaN there)
 
 HIP_CONVENTIONS = ("nrp", "uniform")
+FEET_SHAPES = ("box", "sphere")
+BACKENDS = ("auto", "mjx", "native")
 LEG_INERTIALS = ("offset", "sdf")
 LEG_MASS = 0.1  # kg, the top (leg) link of a Fable module (SDF)
 # The SDF's leg link: centre of mass on the hip axis, inertia 2.45e-4 kg m^2 about that axis (its izz; the
@@ -69,7 +71,14 @@ class RobotConfig:
     NRP model's: centre of mass on the hip axis, 2.45e-4 kg m^2 about it) or "offset" (centre of mass
     3 cm below the hip, 1.37e-4 kg m^2 about it); see `_set_leg_inertial`. hip_convention: what a positive hip angle means —
     "nrp" (the NRP model the paper used: left feet swing forward, right feet backward) or "uniform"
-    (every foot forward); see `hip_axis`. Hip damping and ground friction are per-robot quantities:
+    (every foot forward); see `hip_axis`. foot: the contact shape of a foot — "box" (the SDF's 1 cm cube;
+    MJX makes up to 4 contacts per foot) or "sphere" (radius FOOT_HALF at the same centre, so the
+    standing height is the same; one contact per foot, the point foot of docs/physics.md's GPU table).
+    backend: who steps the physics — "mjx" (MJX, on the JAX device: a GPU pays at large batches),
+    "native" (C MuJoCo on the host's cores through one callback per control step, mjx_fable.native) or
+    "auto" (`resolve_backend`: native on a CPU, MJX on an accelerator). It changes nothing in the model.
+    torso_contact: whether the torso box collides with the floor (off, a flipped robot sinks through
+    it; the fall is still detected from the torso's orientation). Hip damping and ground friction are per-robot quantities:
     they live in `Variant` (the MJCF's 0.15 N m s/rad and friction 1 are the nominal robot).
     """
 
@@ -84,6 +93,9 @@ class RobotConfig:
     hip_frictionloss: float = 0.1
     leg_inertial: str = "sdf"
     hip_convention: str = "nrp"
+    foot: str = "box"
+    torso_contact: bool = True
+    backend: str = "auto"
 
     def __post_init__(self):
         _check(0.0 < self.timestep <= 0.01, "timestep", f"must lie in (0, 0.01] s, got {self.timestep}")
@@ -110,11 +122,27 @@ class RobotConfig:
             "hip_convention",
             f"must be one of {list(HIP_CONVENTIONS)}, got {self.hip_convention!r}",
         )
+        _check(self.backend in BACKENDS, "backend", f"must be one of {list(BACKENDS)}, got {self.backend!r}")
+        _check(self.foot in FEET_SHAPES, "foot", f"must be one of {list(FEET_SHAPES)}, got {self.foot!r}")
 
     @property
     def substeps(self) -> int:
         """Physics steps per control step."""
         return int(round(self.control_period / self.timestep))
+
+
+def resolve_backend(backend: str, batch: int = 1, sharded: bool = False) -> str:
+    """The physics backend a run of `batch` rollouts uses: `backend` itself unless it is "auto".
+
+    auto: on a CPU, native MuJoCo (8-30x faster than MJX there at every batch, BENCHMARKS.md); on an
+    accelerator, MJX; sharded runs (evolve.shard / study.shard) always MJX, the backend jax.sharding
+    splits. `batch` is kept for a per-batch rule on accelerators (BENCHMARKS.md, "Backends").
+    """
+    if backend != "auto":
+        return backend
+    if sharded:
+        return "mjx"
+    return "native" if jax.default_backend() == "cpu" else "mjx"
 
 
 def _module_quat(leg: str, fixed_joint_deg: float) -> np.ndarray:
@@ -188,6 +216,15 @@ def load_spec(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -
         joint.axis = hip_axis(leg, cfg.hip_convention)
         joint.armature = cfg.armature
         joint.frictionloss = cfg.hip_frictionloss
+    for name in FEET:
+        if cfg.foot == "sphere":
+            geom = spec.geom(name)
+            geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
+            geom.size = [FOOT_HALF, 0.0, 0.0]
+    if not cfg.torso_contact:
+        torso = spec.geom("torso")
+        torso.contype = 0
+        torso.conaffinity = 0
     # Standing height: the feet just touch the floor for the chosen joint-1 angle.
     height = LEG_LENGTH * math.sin(math.radians(cfg.fixed_joint_deg)) + FOOT_HALF
     key = spec.keys[0]

@@ -11,6 +11,7 @@ Per control step k (period dt_c, `substeps` physics steps of `timestep` each):
     torque    = controller(theta_ref, q_meas)                        (controller.py: `pid` is
                 clip(u_fb, +-1.56 N m); `pid+cerebellum` is Eq. 10, clip(u_fb + u_lwpr + u_pl))
     physics   = substeps x mjx.step with ctrl = torque, friction from the variant's schedule
+                (robot.backend: native -> the same substeps in native MuJoCo, mjx_fable.native)
 
 The controller is chosen by name (`RolloutConfig.controller`) and reached only through
 `controller.Controller`; its state is created afresh in every rollout, so a cerebellum learns from
@@ -31,7 +32,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import cerebellum, controller, cpg, pid, robot
+from mjx_fable import cerebellum, controller, cpg, native, pid, robot
 
 # Any velocity component (m/s or rad/s, free joint included) above this, or a non-finite state,
 # marks a rollout as exploded.
@@ -94,10 +95,12 @@ class RolloutConfig:
 
 
 class Params(NamedTuple):
-    """What an individual brings: the CPG and the PID gains (a batchable pytree)."""
+    """What an individual brings: the CPG and the PID gains (a batchable pytree), and optionally its
+    own cerebellum hyper-parameters (`cerebellum.hyper`; None: the config's), for ablation grids."""
 
     cpg: cpg.CPGParams
     pid: pid.PIDParams
+    cerebellum: Any = None  # cerebellum.Hyper | None
 
 
 class Metrics(NamedTuple):
@@ -153,7 +156,7 @@ class _Acc(NamedTuple):
 
 
 class _Carry(NamedTuple):
-    data: mjx.Data
+    data: Any  # mjx.Data (backend mjx) or native.NativeState (backend native): both have qpos, qvel
     cpg: cpg.CPGState
     ctrl: Any  # the controller's own state (controller.Controller.init)
     acc: _Acc
@@ -169,6 +172,13 @@ class RolloutSpec:
     index: robot.RobotIndex
     data0: mjx.Data
     controller: controller.Controller
+    backend: str = "mjx"  # "mjx", "native" or "auto" (resolved per batch by `with_backend`)
+    stepper: Any = None  # native.Stepper when the backend may be native
+
+    def with_backend(self, batch: int, sharded: bool = False) -> "RolloutSpec":
+        """This spec with "auto" resolved for a call of `batch` rollouts (robot.resolve_backend)."""
+        resolved = robot.resolve_backend(self.backend, batch, sharded)
+        return self if resolved == self.backend else dataclasses.replace(self, backend=resolved)
 
     @property
     def n_steps(self) -> int:
@@ -218,8 +228,11 @@ def make_spec(
         # give the scan carry the step's own dtypes from the start.
         out = jax.eval_shape(mjx.step, mjx.put_model(m), data0)
         data0 = jax.tree.map(lambda a, o: jnp.asarray(a, o.dtype), data0, out)
+    backend = robot_cfg.backend
+    stepper = native.Stepper(m, index, robot_cfg.substeps) if backend in ("native", "auto") else None
     return RolloutSpec(robot_cfg=robot_cfg, cfg=cfg, index=index, data0=data0,
-                       controller=controller.make(cfg.controller, cerebellum_cfg))
+                       controller=controller.make(cfg.controller, cerebellum_cfg),
+                       backend=backend, stepper=stepper)
 
 
 def _share(abs_u: jax.Array) -> jax.Array:
@@ -254,6 +267,8 @@ def rollout(
       last step of each block), or is None when no trace was asked for (trace_every = 0), in which case
       nothing per step is stored at all.
     """
+    spec = spec.with_backend(1)  # a no-op when the evaluator resolved it for its batch
+    native_physics = spec.backend == "native"
     idx = spec.index
     dt = spec.robot_cfg.control_period
     n_sub = spec.robot_cfg.substeps
@@ -265,7 +280,7 @@ def rollout(
     high = jnp.asarray(idx.joint_high, dtype)
     scheduled = variant.n_segments > 1
 
-    data0 = spec.data0
+    data0 = native.initial_state(spec.stepper, dtype) if native_physics else spec.data0
     zeros3 = jnp.zeros(3, dtype)
     carry0 = _Carry(
         data=data0,
@@ -295,14 +310,17 @@ def rollout(
         q = c.data.qpos[idx.hip_qpos]
         eps = jax.random.normal(jax.random.fold_in(key, c.k), (4,))  # N(0, 1), fresh every step
         q_meas = q + variant.noise_level * jnp.abs(q) * eps
-        ctrl_state, out = ctrl.step(params.pid, c.ctrl, theta_ref, q_meas, dt)
+        ctrl_state, out = ctrl.step(params.pid, c.ctrl, theta_ref, q_meas, dt, params.cerebellum)
         torque = out.torque
 
         # The segment in force during this step: looked up at the step's midpoint, so a switch time
         # that is a multiple of dt applies from that step on despite float rounding of k * dt.
         friction = robot.floor_friction(robot.friction_at(variant, t + 0.5 * dt))
-        m = robot.set_friction(model, idx, friction) if scheduled else model
-        d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), c.data.replace(ctrl=torque), None, length=n_sub)
+        if native_physics:
+            d = native.step(spec.stepper, c.data, torque, variant.hip_damping, friction)
+        else:
+            m = robot.set_friction(model, idx, friction) if scheduled else model
+            d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), c.data.replace(ctrl=torque), None, length=n_sub)
 
         k1 = c.k + 1
         xy = d.qpos[:2]
@@ -380,9 +398,10 @@ def make_evaluate(spec: RolloutSpec, in_axes: mjx.Model):
 
     def evaluate(model, variants, params, key):
         n_var = variants.hip_damping.shape[0]
+        s = spec.with_backend(n_var * jax.tree.leaves(params)[0].shape[0])
         keys = jax.random.split(key, n_var)
         over_variants = jax.vmap(
-            lambda m, v, p, k: rollout(spec, m, v, p, k), in_axes=(in_axes, 0, None, 0)
+            lambda m, v, p, k: rollout(s, m, v, p, k), in_axes=(in_axes, 0, None, 0)
         )
         over_pop = jax.vmap(over_variants, in_axes=(None, None, 0, None))
         return over_pop(model, variants, params, keys)
@@ -402,8 +421,10 @@ def make_evaluate_flat(spec: RolloutSpec):
     """
 
     def evaluate(model, variants, params, keys):
+        s = spec.with_backend(keys.shape[0])
+
         def one(v, p, k):
-            return rollout(spec, robot.apply_variant(model, spec.index, v), v, p, k)
+            return rollout(s, robot.apply_variant(model, s.index, v), v, p, k)
 
         return jax.vmap(one)(variants, params, keys)
 

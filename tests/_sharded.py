@@ -14,7 +14,10 @@ from mjx_fable import cache, config, evolve, experiments, genome
 cache.enable()  # as the suite's conftest: reruns load compiled programs
 
 assert jax.device_count() == 4, jax.devices()
-cfg = config.load(overrides=["evolve.evolve_pid=false", "rollout.controller=pid+cerebellum", "cerebellum.max_rfs=8"])
+# robot.backend=mjx on both sides: a sharded run steps MJX (auto resolves to it), and the single-device
+# reference must step the same physics (auto would pick native MuJoCo on a CPU).
+cfg = config.load(overrides=["evolve.evolve_pid=false", "rollout.controller=pid+cerebellum", "cerebellum.max_rfs=8",
+                             "robot.backend=mjx"])
 x = np.asarray(genome.genome_spec(evolve_pid=False).initial, np.float32)
 ctrls = [experiments.Controller("a", "adapt_in_evo", 0, cfg, x)]
 args = dict(damping=[0.15, 0.22, 0.1], noise=[0.0, 0.05, 0.02], schedules=[((0.0, 1.0),), ((0.0, 0.3),)],
@@ -29,11 +32,17 @@ runs = {}
 for shard in (False, True):
     folder = sys.argv[1] + f"/shard_{shard}"
     res = evolve.run(config.load(None, ["rollout.duration=0.2", "evolve.generations=3", "evolve.population=8",
-                                        "evolve.n_runs=2", f"evolve.shard={str(shard).lower()}"]), folder)
+                                        "evolve.n_runs=2", f"evolve.shard={str(shard).lower()}",
+                                        "robot.backend=mjx"]), folder)
     runs[str(shard)] = [json.loads(line)["best_distance_per_run"] for line in open(folder + "/generations.jsonl")]
 out["evolve"] = runs
 try:
     evolve.run(config.load(None, ["rollout.duration=0.2", "evolve.population=6", "evolve.shard=true"]), sys.argv[1] + "/bad")
 except config.ConfigError as e:
     out["error"] = str(e)
+try:
+    evolve.run(config.load(None, ["rollout.duration=0.2", "evolve.population=8", "evolve.shard=true",
+                                  "robot.backend=native"]), sys.argv[1] + "/bad_native")
+except config.ConfigError as e:
+    out["error_native"] = str(e)
 print("RESULT " + json.dumps(out))

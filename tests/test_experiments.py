@@ -11,6 +11,7 @@ import pytest
 from mjx_fable import config, evolve, experiments, files, genome, robot
 
 DT = 0.01
+CHUNK_ATOL = 1e-6
 
 
 def _controllers(max_rfs=8):
@@ -49,10 +50,12 @@ def test_chunked_equals_unchunked_in_float64_shapes_and_determinism():
     assert whole["robot"].tolist()[:8] == [0, 0, 0, 0, 1, 1, 1, 1]
     assert whole["ground"].tolist()[:4] == [1.0, 1.0, 0.3, 0.3] and whole["repeat"].tolist()[:2] == [0, 1]
     assert whole["friction"].tolist()[:4] == [1.0, 1.0, 0.3, 0.3]
-    # Float64: only rounding-level layout differences (~1e-12), amplified by contacts over 0.2 s.
+    # Float64: only rounding-level layout differences (~1e-12), amplified by contacts over 0.2 s. On the
+    # native backend (the CPU's default) MuJoCo's solver also stops at its tolerance (1e-8), so inputs
+    # that differ in the last bit can end a step ~1e-8 apart (measured 1.8e-8 on q): 1e-6 covers both.
     for k in ("distance", "rmse", "rmse_window", "share_lwpr"):
-        np.testing.assert_allclose(chunked[k], whole[k], rtol=0, atol=1e-8, err_msg=k)
-    np.testing.assert_allclose(tr_c["q"], tr["q"], rtol=0, atol=1e-8)
+        np.testing.assert_allclose(chunked[k], whole[k], rtol=0, atol=CHUNK_ATOL, err_msg=k)
+    np.testing.assert_allclose(tr_c["q"], tr["q"], rtol=0, atol=CHUNK_ATOL)
     for k in whole:  # the same call again: the same numbers
         np.testing.assert_array_equal(again[k], whole[k], err_msg=k)
     # Noise-free robot 0: its repetitions are identical; the noisy robot 1's are not.

@@ -11,7 +11,7 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 
 def test_the_gallery_is_there():
-    assert {p.stem for p in NOTEBOOKS} >= {"quickstart", "strategies"}
+    assert {p.stem for p in NOTEBOOKS} >= {"quickstart", "strategies", "ablation"}
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -19,8 +19,11 @@ SATURATING_KP = 50.0  # N m/rad: 0.1 rad of error already asks for 5 N m, over 3
 SWITCH = 0.27  # s; k * dt rounds below 0.27 in float32 at k = 27, the step it must apply from
 
 
-def _setup(x64: bool):
-    rc = robot.RobotConfig()
+BACKENDS = ("mjx", "native")  # every test below runs on both physics backends
+
+
+def _setup(x64: bool, backend: str):
+    rc = robot.RobotConfig(backend=backend)
     m = robot.load_model(rc)
     spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=TRACE_EVERY), m)
     mx = mjx.put_model(m)
@@ -48,14 +51,15 @@ def _setup(x64: bool):
                 evaluate=evaluate, key=key, metrics=metrics, trace=trace)
 
 
-@pytest.fixture(scope="module")
-def setup():
-    return _setup(x64=False)
+@pytest.fixture(scope="module", params=BACKENDS)
+def setup(request):
+    return _setup(x64=False, backend=request.param)
 
 
-def test_vmap_equals_loop_of_single_rollouts():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_vmap_equals_loop_of_single_rollouts(backend):
     with jax.enable_x64(True):
-        s = _setup(x64=True)
+        s = _setup(x64=True, backend=backend)
         assert s["metrics"].rmse.dtype == jnp.float64
         _compare_with_single_rollouts(s)
 
@@ -126,7 +130,7 @@ def test_variants_change_outcome_and_noise_is_common(setup):
 
 def test_window_distance_uses_the_window(setup):
     s = setup
-    rc = robot.RobotConfig()
+    rc = s["spec"].robot_cfg
     cfg = rollout.RolloutConfig(duration=DURATION, window_start=0.1, window_end=0.3)
     spec = rollout.make_spec(rc, cfg, robot.load_model(rc))
     assert spec.window == (10, 30) and spec.n_steps == 40
@@ -214,9 +218,10 @@ def test_encoder_noise_never_reaches_the_true_state(setup):
     np.testing.assert_array_equal(tr.q[:, 0], tr.q[:, 1])
     np.testing.assert_array_equal(tr.xy[:, 0], tr.xy[:, 1])
     np.testing.assert_array_equal(tr.com_z[:, 0], tr.com_z[:, 1])
-    # Unpowered, the hips only settle (~2e-5 rad in 0.4 s), but the noise (0.5 |q| eps) would still move them by
-    # ~1e-5 rad, far above the bit-equality asserted: the check is not vacuous as long as q is not exactly 0.
-    assert float(jnp.max(jnp.abs(tr.q))) > 1e-6
+    # Unpowered, the hips only settle (~2e-5 rad in 0.4 s under MJX, ~1e-15 under native MuJoCo), but the
+    # noise (0.5 |q| eps) would still move them by about half that, which the bit-equality asserted sees:
+    # the check is not vacuous as long as q is not exactly 0.
+    assert float(jnp.max(jnp.abs(tr.q))) > 0.0
 
 
 def test_pid_controller_carries_no_cerebellum(setup):

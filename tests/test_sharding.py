@@ -24,3 +24,4 @@ def test_sharded_equals_single_device_on_four_cpu_devices(tmp_path):
         np.testing.assert_allclose(sharded, one, rtol=0, atol=1e-8, err_msg=k)
     assert res["evolve"]["True"] == res["evolve"]["False"]
     assert "evolve.population: with evolve.shard it must be a multiple of the 4 devices, got 6" in res["error"]
+    assert "evolve.shard=true needs robot.backend mjx or auto" in res["error_native"]

@@ -1,0 +1,205 @@
+"""Native MuJoCo physics behind the same rollout: `robot.backend: native`.
+
+The controller (CPG, encoder noise, PID, cerebellum, metrics, traces) stays the JAX code of
+mjx_fable.rollout, inside the same jitted `lax.scan`. Only the physics substeps of a control step go to
+native MuJoCo (C, float64): one `jax.pure_callback` per control step hands the whole batch's torques to
+`mujoco.rollout.Rollout`, which steps every robot `substeps` times on a thread pool and returns the new
+states. With `vmap_method="broadcast_all"` the callback sees the batch as leading axes, so a vmapped
+generation costs one callback per control step, not one per robot.
+
+The state that crosses the callback is MuJoCo's float64 full-physics state (time, qpos, qvel, act, ...),
+carried in the scan as its raw bits (`uint32`, two per double): the JAX program may run in float32, but
+the physics state is never rounded. The controller reads qpos and qvel as the rollout's dtype.
+
+What stays the same as under MJX: per-robot hip damping and ground friction (floored at
+robot.MIN_FRICTION, as written into MJX) are written into the native model of each rollout (one model
+per distinct (damping, friction) pair, cached); friction schedules switch at the same control step. What
+differs: the physics itself (float64 C MuJoCo instead of MJX's solver in float32, docs/physics.md), and
+the solver is warm-started from zero at every control step (mujoco.rollout resets the warm start per
+call; measured effect on a 0.8 s open-loop run: 6e-7 rad). A rollout's result does not depend on the
+batch it sits in, the thread count or the order (each rollout is stepped alone on one thread).
+
+A blow-up: native MuJoCo resets an unstable simulation to the model's qpos0 (a warning, no NaN), skips
+a NaN damping and zeroes a non-finite control. mujoco.rollout stops a rollout at the first instability
+warning and repeats its last state, so the state's clock falls behind: the callback checks the clock and
+its inputs, and gives such rollouts a NaN state, so the rollout's `invalid` flag fires as under MJX.
+"""
+
+
+import copy
+import os
+import threading
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mjx_fable import robot
+
+STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
+MAX_CACHED_MODELS = 4096  # distinct (damping, friction) models kept; the cache is cleared beyond it
+
+
+class NativeState(NamedTuple):
+    """The scan carry's physics state under `robot.backend: native`."""
+
+    bits: jax.Array  # (2 * nstate,) uint32: MuJoCo's float64 full-physics state, bit for bit
+    qpos: jax.Array  # (nq,) the rollout's dtype
+    qvel: jax.Array  # (nv,)
+
+
+def default_threads() -> int:
+    """Threads of the native pool: `MJX_FABLE_NATIVE_THREADS`, else every core this process may use."""
+    env = os.environ.get("MJX_FABLE_NATIVE_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+class Stepper:
+    """Steps a batch of native robots `substeps` physics steps; the host side of the callback.
+
+    Holds the compiled MjModel, per-(damping, friction) model copies, one MjData per thread and the
+    thread pool. Hashed by identity (it is static in the rollout spec); a lock makes concurrent
+    callbacks from two running programs safe.
+    """
+
+    def __init__(self, m: mujoco.MjModel, index: robot.RobotIndex, substeps: int, threads: int | None = None):
+        self.m = m
+        self.index = index
+        self.substeps = int(substeps)
+        self.threads = default_threads() if threads is None else max(1, int(threads))
+        self.nstate = mujoco.mj_stateSize(m, STATE_SPEC)
+        self._models: dict[tuple[float, float], mujoco.MjModel] = {}
+        self._pool = None
+        self._datas: list[mujoco.MjData] = []
+        self._lock = threading.Lock()
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        mujoco.mj_forward(m, d)
+        self.x0 = np.empty(self.nstate)
+        mujoco.mj_getState(m, d, self.x0, STATE_SPEC)
+
+    def _ensure_pool(self, batch: int):
+        from mujoco import rollout as mj_rollout
+
+        n = max(1, min(self.threads, batch))
+        if self._pool is None or len(self._datas) < n:
+            if self._pool is not None:
+                self._pool.close()
+            self._pool = mj_rollout.Rollout(nthread=n if n > 1 else 0)
+            self._datas = [mujoco.MjData(self.m) for _ in range(n)]
+
+    def model_for(self, damping: float, friction: float) -> mujoco.MjModel:
+        """The native model with this hip damping and ground friction (cached per pair)."""
+        key = (float(damping), float(friction))
+        m = self._models.get(key)
+        if m is None:
+            if len(self._models) >= MAX_CACHED_MODELS:
+                self._models.clear()
+            m = _copy_model(self.m)
+            m.dof_damping[self.index.hip_dof] = key[0]
+            m.geom_friction[self.index.friction_geoms, 0] = key[1]
+            self._models[key] = m
+        return m
+
+    def step(self, bits: np.ndarray, ctrl: np.ndarray, damping: np.ndarray, friction: np.ndarray):
+        """bits (..., 2 nstate) uint32, ctrl (..., nu), damping (...), friction (...) -> (bits, qpos, qvel)."""
+        batch_shape = ctrl.shape[:-1]
+        b = int(np.prod(batch_shape, dtype=np.int64))
+        x = np.ascontiguousarray(bits, dtype=np.uint32).reshape(b, 2 * self.nstate).view(np.float64)
+        u = np.ascontiguousarray(ctrl, dtype=np.float64).reshape(b, 1, -1)
+        u = np.broadcast_to(u, (b, self.substeps, u.shape[-1]))
+        damp = np.asarray(damping, np.float64).reshape(b)
+        mu = np.asarray(friction, np.float64).reshape(b)
+        with self._lock:
+            self._ensure_pool(b)
+            pairs = {}
+            models = []
+            for dv, fv in zip(damp.tolist(), mu.tolist()):
+                m = pairs.get((dv, fv))
+                if m is None:
+                    m = pairs[(dv, fv)] = self.model_for(dv, fv)
+                models.append(m)
+            state = np.empty((b, self.substeps, self.nstate))
+            self._pool.rollout(models, self._datas, x, np.ascontiguousarray(u), nstep=self.substeps,
+                               state=state, skip_checks=True)
+        new = np.ascontiguousarray(state[:, -1])
+        m = self.m
+        # mujoco.rollout stops a rollout at MuJoCo's first instability warning (after which MuJoCo resets
+        # it) and repeats its last state to the end of the call, so its clock falls behind.
+        dt = m.opt.timestep
+        reset = np.abs(new[:, 0] - (x[:, 0] + self.substeps * dt)) > 0.5 * dt
+        # What MJX would turn into NaN, native MuJoCo hides: it skips a NaN damping, zeroes a bad control
+        # and resets an unstable robot to qpos0. Such rollouts get NaN positions (the rollout's `invalid`),
+        # and a NaN state, so they stay invalid.
+        bad = reset | ~np.isfinite(damp) | ~np.isfinite(mu) | ~np.all(np.isfinite(u[:, 0]), axis=1) \
+            | ~np.all(np.isfinite(x), axis=1)
+        new[bad] = np.nan
+        qpos = new[:, 1:1 + m.nq].copy()
+        qvel = new[:, 1 + m.nq:1 + m.nq + m.nv].copy()
+        out_bits = new.view(np.uint32).reshape(batch_shape + (2 * self.nstate,))
+        return out_bits, qpos.reshape(batch_shape + (m.nq,)), qvel.reshape(batch_shape + (m.nv,))
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown
+            pass
+
+
+def _copy_model(m: mujoco.MjModel) -> mujoco.MjModel:
+    return copy.copy(m)  # MjModel's copy is a full mj_copyModel
+
+
+def initial_state(stepper: Stepper, dtype) -> NativeState:
+    """The standing keyframe as the scan's first physics state."""
+    x0 = stepper.x0
+    m = stepper.m
+    return NativeState(
+        bits=jnp.asarray(x0.view(np.uint32)),
+        qpos=jnp.asarray(x0[1:1 + m.nq], dtype),
+        qvel=jnp.asarray(x0[1 + m.nq:1 + m.nq + m.nv], dtype),
+    )
+
+
+def step(stepper: Stepper, state: NativeState, torque: jax.Array, damping: jax.Array, friction: jax.Array) -> NativeState:
+    """`substeps` native physics steps with `torque` held (pure from JAX's side; one callback per batch)."""
+    dtype = state.qpos.dtype
+    # Float64 results cross the callback as raw bits: JAX canonicalises a callback's float64 outputs to
+    # float32 on the thread that runs it, where a jax.enable_x64 context of the caller does not reach.
+    wide = dtype == jnp.float64
+
+    def spec(shape):
+        return jax.ShapeDtypeStruct(shape + (2,), jnp.uint32) if wide else jax.ShapeDtypeStruct(shape, dtype)
+
+    shapes = (jax.ShapeDtypeStruct(state.bits.shape, jnp.uint32), spec(state.qpos.shape), spec(state.qvel.shape))
+
+    def host(bits, ctrl, damp, mu):
+        b, q, v = stepper.step(bits, ctrl, damp, mu)
+        if wide:
+            return b, _bits(q), _bits(v)
+        return b, q.astype(dtype), v.astype(dtype)
+
+    bits, qpos, qvel = jax.pure_callback(host, shapes, state.bits, torque, damping, friction,
+                                         vmap_method="broadcast_all")
+    if wide:
+        qpos = jax.lax.bitcast_convert_type(qpos, jnp.float64)
+        qvel = jax.lax.bitcast_convert_type(qvel, jnp.float64)
+    return NativeState(bits, qpos, qvel)
+
+
+def _bits(x: np.ndarray) -> np.ndarray:
+    """float64 (...,) -> uint32 (..., 2), the same bytes."""
+    x = np.ascontiguousarray(x, np.float64)
+    return x.view(np.uint32).reshape(x.shape + (2,))
