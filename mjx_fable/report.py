@@ -10,6 +10,8 @@ import numpy as np
 
 from mjx_fable import files
 
+SIMULATING = ("evolve", "select", "base", "dynamic", "grid")  # the stages that step physics
+
 ARMS = ("adapt_after_evo", "adapt_in_evo")
 
 
@@ -48,17 +50,25 @@ def render(ctx, paper: dict) -> str:
         "",
         "## Wall time per stage",
         "",
-        "| stage | wall s | finished | device |",
-        "|---|---:|---|---|",
+        "| stage | wall s | finished | device | physics |",
+        "|---|---:|---|---|---|",
     ]
+    arm = ctx.study.sweep.arms[0][1]
+    backend = arm.robot.backend
     for name in reproduce.STAGES:
         s = stages.get(name)
         if s and s.get("done"):
-            lines.append(f"| {name} | {s['wall_s']:.1f} | {s['finished']} | {s['machine'].get('device', '?')} |")
+            mach = s["machine"]
+            physics = backend if backend != "auto" else mach.get("physics_auto", "?")
+            if backend == "auto" and (st.shard if name != "evolve" else arm.evolve.shard):
+                physics = "mjx"  # a sharded run steps MJX
+            if name not in SIMULATING:
+                physics = ""
+            lines.append(f"| {name} | {s['wall_s']:.1f} | {s['finished']} | {mach.get('device', '?')} | {physics} |")
         elif name == "report":
-            lines.append("| report | (this file) | | |")
+            lines.append("| report | (this file) | | | |")
     total = sum(s["wall_s"] for k, s in stages.items() if k != "machine" and s.get("done"))
-    lines += [f"| **total** | **{total:.1f}** | | |", ""]
+    lines += [f"| **total** | **{total:.1f}** | | | |", ""]
 
     # Evolution
     lines += ["## Evolution", "", "| arm | run | best distance (fitness, whole run) | RMSE | RMSE after learning |",

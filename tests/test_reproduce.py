@@ -98,6 +98,9 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     for text in ("1.72 ± 0.20", "F(1.412, 19.767) = 4.288", "0.056", "6.18 ± 2.25", "Wall time per stage",
                  "[videos/base_adapt_after_evo.mp4](videos/base_adapt_after_evo.mp4)"):
         assert text in report, text
+    # Every simulating stage names the physics it stepped: auto is native MuJoCo on this CPU.
+    evolve_row = next(line for line in report.splitlines() if line.startswith("| evolve |"))
+    assert evolve_row.rstrip().endswith("| native |"), evolve_row
     anova = json.loads((out / "stats" / "anova_run0.json").read_text())
     assert anova["n_subjects"] == 3 and len(anova["simple_effects"]) == 3
 
