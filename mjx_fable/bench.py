@@ -445,8 +445,15 @@ def main(args) -> int:
 
     show = getattr(args, "show", None)
     if show is not None:
-        doc = files.read_json(Path(show), "bench results", keys=("meta", "results"))
-        _print(doc, getattr(args, "markdown", False))
+        doc = files.read_json(Path(show), "bench results", keys=("meta",))
+        from mjx_fable import bench_settings
+
+        other = {"settings": bench_settings.settings_markdown, "backends": bench_settings.backends_markdown,
+                 "warm-start": bench_settings.warm_start_markdown}
+        if doc.get("part") in other:
+            print(other[doc["part"]](doc))
+        else:
+            _print(doc, getattr(args, "markdown", False))
         return 0
     batches = _parse_batches(args.batches)
     steps = int(args.steps)
@@ -456,6 +463,19 @@ def main(args) -> int:
     if repeats < 1:
         raise config_lib.ConfigError(f"--repeats: must be >= 1, got {repeats}")
     part = getattr(args, "part", "throughput") or "throughput"
+    if part == "all":
+        # Every part, one after the other, each into its own JSON next to --out (bench_<part>.json).
+        import copy
+
+        out = Path(args.out)
+        for name in PARTS:
+            sub = copy.copy(args)
+            sub.part = name
+            sub.out = str(out.with_name(f"{out.stem}_{name}{out.suffix or '.json'}"))
+            if name == "settings":
+                sub.batches = ",".join(str(b) for b in [max(batches), 1, 10])
+            main(sub)
+        return 0
     if part != "throughput":
         return _main_other(args, part, batches, steps, repeats)
     skip = {x.strip() for x in (getattr(args, "skip", "") or "").split(",") if x.strip()}

@@ -19,6 +19,7 @@ folder; the first compiles (cold), the second finds the executable on disk (warm
 tracing+lowering and compile seconds separately: the cache saves XLA's compile, not Python's trace.
 
 All three write their JSON after every measurement, so a run cut off by a time limit keeps what it finished.
+`mjx-fable bench --part all --out DIR/bench.json` runs every part, each into DIR/bench_<part>.json.
 """
 
 from __future__ import annotations

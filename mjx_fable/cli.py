@@ -368,10 +368,11 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seed", type=int, default=0)
     be.add_argument("--show", default=None, help="print the table of a saved bench JSON and run nothing")
     be.add_argument("--markdown", action="store_true", help="print the table as markdown (for BENCHMARKS.md)")
-    be.add_argument("--part", default="throughput", choices=["throughput", "settings", "warm-start", "backends"],
+    be.add_argument("--part", default="throughput", choices=["throughput", "settings", "warm-start", "backends", "all"],
                     help="throughput (default): rollout vs bare mjx.step vs native per batch; settings: the physics "
                          "settings table (first batch = throughput batch, the others latency); warm-start: cold vs "
-                         "warm compile in two fresh processes; backends: robot.backend=mjx vs native per batch")
+                         "warm compile in two fresh processes; backends: robot.backend=mjx vs native per batch; all: every "
+                         "part, each into OUT_<part>.json")
     be.add_argument("--settings", default=None, help="with --part settings: indices into bench_settings.SETTINGS")
     be.add_argument("--controller", default=None, choices=["pid", "pid+cerebellum"],
                     help="with --part settings: the rollout's controller (default pid+cerebellum)")

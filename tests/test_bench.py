@@ -38,3 +38,41 @@ def test_bench_writes_json(tmp_path):
 def test_bench_rejects_bad_batches():
     with pytest.raises(config_lib.ConfigError, match="--batches"):
         bench._parse_batches("1,x")
+
+
+def test_bench_backends_part_times_both_backends(tmp_path):
+    out = tmp_path / "backends.json"
+    args = cli.build_parser().parse_args(["bench", "--part", "backends", "--batches", "2", "--steps", "3",
+                                          "--repeats", "1", "--gen-population", "0", "--out", str(out)])
+    assert args.fn(args) == 0
+    doc = json.loads(out.read_text())
+    assert doc["part"] == "backends" and doc["paper_generation"] is None
+    (r,) = doc["results"]
+    assert r["batch"] == 2 and r["native_speedup"] > 0
+    for backend in ("mjx", "native"):
+        assert r[backend]["invalid"] == 0 and r[backend]["us_per_control_step"] > 0
+    # The two backends simulate the same gaits: after 3 steps they stand within a millimetre.
+    assert abs(r["mjx"]["mean_distance_m"] - r["native"]["mean_distance_m"]) < 1e-3
+    assert cli.main(["bench", "--show", str(out)]) == 0
+
+
+def test_bench_warm_start_part_reports_cold_and_warm(tmp_path):
+    out = tmp_path / "warm.json"
+    args = cli.build_parser().parse_args(["bench", "--part", "warm-start", "--steps", "2", "--gen-population", "2",
+                                          "--out", str(out), "robot.backend=native"])
+    assert args.fn(args) == 0
+    runs = json.loads(out.read_text())["runs"]
+    assert [r["label"] for r in runs] == ["cold", "warm"]
+    assert all(r["compile_s"] > 0 and r["trace_lower_s"] > 0 and r["process_wall_s"] > 0 for r in runs)
+
+
+def test_settings_foot_shapes_change_the_contacts():
+    from mjx_fable import bench_settings, robot
+
+    box = bench_settings.constraint_counts(robot.load_model(robot.RobotConfig()))
+    sphere = bench_settings.constraint_counts(robot.load_model(robot.RobotConfig(foot="sphere")))
+    no_torso = bench_settings.constraint_counts(robot.load_model(robot.RobotConfig(foot="sphere", torso_contact=False)))
+    assert box["contacts"] == 16 and sphere["contacts"] == 4  # 4 per foot box, 1 per sphere, standing
+    assert sphere["constraint_rows"] < box["constraint_rows"] and no_torso["contacts"] == 4
+    names = [name for name, _ in bench_settings.SETTINGS]
+    assert names[0] == "box elliptic 8/8" and len(set(names)) == len(names)
