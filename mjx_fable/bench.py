@@ -468,7 +468,8 @@ def main(args) -> int:
         import copy
 
         out = Path(args.out)
-        for name in PARTS:
+        # warm-start first: its probes are fresh processes, best started before this one holds a GPU.
+        for name in ("warm-start", "throughput", "settings", "backends"):
             sub = copy.copy(args)
             sub.part = name
             sub.out = str(out.with_name(f"{out.stem}_{name}{out.suffix or '.json'}"))

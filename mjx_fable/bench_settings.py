@@ -126,23 +126,29 @@ from mjx_fable import bench
 t1 = time.perf_counter()
 r = bench.bench_generation(int(sys.argv[2]), int(sys.argv[3]), 1, sys.argv[4:])
 r["import_s"] = t1 - t0
+r["meta"] = bench.metadata(0)
 print("PROBE " + json.dumps(r))
 """
 
 
 def run_warm_start(out: Path, steps: int, population: int, overrides: list[str], console) -> dict:
-    doc = {"schema": bench.SCHEMA, "part": "warm-start", "meta": bench.metadata(0),
+    # The machine's metadata comes from the probes: this process must not start JAX on a GPU, whose
+    # preallocated memory would leave the probes none (seen on an H100: cuSolver could not start).
+    doc = {"schema": bench.SCHEMA, "part": "warm-start", "meta": None,
            "config": {"steps": steps, "population": population, "overrides": overrides}, "runs": []}
+    env = {**os.environ, "MJX_FABLE_NO_CACHE": "", "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
     with tempfile.TemporaryDirectory(prefix="mjx_fable_cache_") as folder:
         for label in ("cold", "warm"):
             t0 = time.perf_counter()
             res = subprocess.run([sys.executable, "-c", _PROBE, folder, str(steps), str(population), *overrides],
-                                 capture_output=True, text=True, env={**os.environ, "MJX_FABLE_NO_CACHE": ""})
+                                 capture_output=True, text=True, env=env)
             wall = time.perf_counter() - t0
             line = next((x for x in res.stdout.splitlines() if x.startswith("PROBE ")), None)
             if res.returncode != 0 or line is None:
                 raise RuntimeError(f"warm-start probe ({label}) failed:\n{res.stderr[-2000:]}")
             r = json.loads(line[len("PROBE "):])
+            doc["meta"] = doc["meta"] or r.pop("meta")
+            r.pop("meta", None)
             r.update(label=label, process_wall_s=wall,
                      cache_files=sum(1 for _ in Path(folder).rglob("*") if _.is_file()))
             doc["runs"].append(r)
