@@ -174,32 +174,43 @@ def initial_state(stepper: Stepper, dtype) -> NativeState:
 
 
 def step(stepper: Stepper, state: NativeState, torque: jax.Array, damping: jax.Array, friction: jax.Array) -> NativeState:
-    """`substeps` native physics steps with `torque` held (pure from JAX's side; one callback per batch)."""
+    """`substeps` native physics steps with `torque` held (pure from JAX's side; one callback per batch).
+
+    Everything crosses the callback as one `uint32` array each way (state bits, then the torque, damping
+    and friction, or qpos and qvel, as the raw bits of the rollout's dtype): JAX converts every callback
+    argument separately (most of a small batch's callback cost, measured), and it would canonicalise a
+    float64 result to float32 on the thread that runs the callback, where a caller's jax.enable_x64
+    context does not reach.
+    """
     dtype = state.qpos.dtype
-    # Float64 results cross the callback as raw bits: JAX canonicalises a callback's float64 outputs to
-    # float32 on the thread that runs it, where a jax.enable_x64 context of the caller does not reach.
-    wide = dtype == jnp.float64
+    width = np.dtype(dtype).itemsize // 4  # uint32 words per number
+    m = stepper.m
+    n_bits = state.bits.shape[-1]
+    packed = jnp.concatenate([state.bits, _to_words(torque.astype(dtype)),
+                              _to_words(jnp.stack([damping, friction]).astype(dtype))])
+    out_shape = jax.ShapeDtypeStruct((n_bits + (m.nq + m.nv) * width,), jnp.uint32)
+    n_u = torque.shape[-1]
 
-    def spec(shape):
-        return jax.ShapeDtypeStruct(shape + (2,), jnp.uint32) if wide else jax.ShapeDtypeStruct(shape, dtype)
+    def host(words):
+        words = np.ascontiguousarray(words, np.uint32)
+        batch = words.shape[:-1]
+        flat = words.reshape(-1, words.shape[-1])
+        nums = np.ascontiguousarray(flat[:, n_bits:]).view(dtype)
+        bits, q, v = stepper.step(flat[:, :n_bits], nums[:, :n_u], nums[:, n_u], nums[:, n_u + 1])
+        back = np.concatenate([q, v], axis=1).astype(dtype).view(np.uint32)
+        return np.concatenate([bits, back], axis=1).reshape(batch + (-1,))
 
-    shapes = (jax.ShapeDtypeStruct(state.bits.shape, jnp.uint32), spec(state.qpos.shape), spec(state.qvel.shape))
-
-    def host(bits, ctrl, damp, mu):
-        b, q, v = stepper.step(bits, ctrl, damp, mu)
-        if wide:
-            return b, _bits(q), _bits(v)
-        return b, q.astype(dtype), v.astype(dtype)
-
-    bits, qpos, qvel = jax.pure_callback(host, shapes, state.bits, torque, damping, friction,
-                                         vmap_method="broadcast_all")
-    if wide:
-        qpos = jax.lax.bitcast_convert_type(qpos, jnp.float64)
-        qvel = jax.lax.bitcast_convert_type(qvel, jnp.float64)
-    return NativeState(bits, qpos, qvel)
+    out = jax.pure_callback(host, out_shape, packed, vmap_method="broadcast_all")
+    nums = _from_words(out[n_bits:], dtype)
+    return NativeState(out[:n_bits], nums[:m.nq], nums[m.nq:])
 
 
-def _bits(x: np.ndarray) -> np.ndarray:
-    """float64 (...,) -> uint32 (..., 2), the same bytes."""
-    x = np.ascontiguousarray(x, np.float64)
-    return x.view(np.uint32).reshape(x.shape + (2,))
+def _to_words(x: jax.Array) -> jax.Array:
+    """(n,) float32 or float64 -> (n * width,) uint32, the same bytes."""
+    return jax.lax.bitcast_convert_type(x, jnp.uint32).reshape(-1)
+
+
+def _from_words(w: jax.Array, dtype) -> jax.Array:
+    """The inverse of `_to_words`."""
+    width = np.dtype(dtype).itemsize // 4
+    return jax.lax.bitcast_convert_type(w.reshape(-1, width) if width > 1 else w, dtype)
