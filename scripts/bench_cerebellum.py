@@ -65,7 +65,7 @@ def _population(key: jax.Array, batch: int, rcfg: rollout.RolloutConfig) -> roll
 
 
 def measure(batch: int, controller: str, k: int, steps: int, repeats: int, seed: int) -> dict:
-    rc = robot.RobotConfig()
+    rc = robot.RobotConfig(backend="mjx")  # the cerebellum's share of an MJX control step
     m = robot.load_model(rc)
     rcfg = rollout.RolloutConfig(duration=steps * rc.control_period, controller=controller)
     spec = rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=k))

@@ -52,7 +52,7 @@ def sample(key: jax.Array, n: int, rcfg: rollout.RolloutConfig) -> tuple[list[st
 
 
 def measure(duration: float, n: int, max_rfs: int, seed: int) -> dict:
-    rc = robot.RobotConfig()
+    rc = robot.RobotConfig(backend="mjx")  # as measured for docs/rf_capacity.json
     rcfg = rollout.RolloutConfig(duration=duration, controller="pid+cerebellum")
     m = robot.load_model(rc)
     spec = rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=max_rfs))

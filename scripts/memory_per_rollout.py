@@ -29,7 +29,7 @@ from mjx_fable import config, experiments, robot, rollout
 
 
 def measure(controller: str, k: int, trace_every: int, seconds: float, batches: tuple[int, int]) -> dict:
-    over = [f"rollout.controller={controller}", f"rollout.duration={seconds}", f"rollout.trace_every={trace_every}",
+    over = ["robot.backend=mjx", f"rollout.controller={controller}", f"rollout.duration={seconds}", f"rollout.trace_every={trace_every}",
             "evolve.evolve_pid=false"] + ([f"cerebellum.max_rfs={k}"] if k else [])
     cfg = config.load(None, over)
     m = robot.load_model(cfg.robot)

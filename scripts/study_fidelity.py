@@ -73,7 +73,8 @@ CHATTER_KD = 0.06  # N m s/rad, Table 2's upper bound
 CONTROL_DAMPING = 0.005  # N m s/rad, far below the paper's range: the linear sampled loop is unstable there
 NOISE = 0.02  # encoder noise of the spread runs, fraction of the signal
 
-BASE = robot.RobotConfig(hip_convention="nrp", leg_inertial="offset", hip_frictionloss=0.1, armature=1e-3)
+BASE = robot.RobotConfig(hip_convention="nrp", leg_inertial="offset", hip_frictionloss=0.1, armature=1e-3,
+                         backend="mjx")  # the studies of docs/decisions.md ran on MJX
 # (name, RobotConfig) of the main study; the first two are part 1, the rest part 2 (all nrp).
 MAIN_CONFIGS = (
     ("nrp", BASE),

@@ -123,6 +123,22 @@ def trajectory_scale(q_ref: np.ndarray, hip_qpos: np.ndarray) -> dict:
     }
 
 
+def _parse_set(text: str) -> tuple[str, object]:
+    """`--set key=value` -> (key, value) for RobotConfig: true/false, numbers, else the string."""
+    key, _, value = text.partition("=")
+    fields = {f.name for f in dataclasses.fields(robot.RobotConfig)}
+    if key not in fields:
+        raise SystemExit(f"--set {text}: {key!r} is not a RobotConfig field ({sorted(fields)})")
+    if value in ("true", "false"):
+        return key, value == "true"
+    for cast in (int, float):
+        try:
+            return key, cast(value)
+        except ValueError:
+            pass
+    return key, value
+
+
 def part_parity(rcfg: robot.RobotConfig, horizons_s: tuple[float, ...]) -> dict:
     m = robot.load_model(rcfg)
     idx = robot.robot_index(m)
@@ -513,6 +529,8 @@ def _print_timestep(res):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--part", choices=("parity", "friction", "timestep", "bounds", "all"), default="all")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a RobotConfig field for every part, e.g. --set foot=sphere --set torso_contact=false")
     ap.add_argument("--out", type=Path, help="write the results as JSON here")
     ap.add_argument("--parity-horizons", default="0.2,0.5,1.0", help="s, comma separated")
     ap.add_argument("--closed-loop", action="store_true",
@@ -533,7 +551,8 @@ def main(argv=None):
     ap.add_argument("--armature", type=float, default=None, help="override RobotConfig.armature (bounds part)")
     args = ap.parse_args(argv)
 
-    base = robot.RobotConfig()
+    # MJX is what is validated here (against native MuJoCo); robot.backend=auto would be native on a CPU.
+    base = robot.RobotConfig(backend="mjx", **dict(_parse_set(s) for s in args.set))
     out = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
                        "jax": jax.__version__, "mujoco": mujoco.__version__, "backend": jax.default_backend()},
            "robot_config": dataclasses.asdict(base), "hip": hip_inertia(base)}
