@@ -32,7 +32,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from mjx_fable import bench, files
+from mjx_fable import bench, files, native
 
 # name -> robot overrides. The first is today's default; the rest change one or two things at a time.
 SETTINGS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -173,7 +173,7 @@ def run_backends(out: Path, steps: int, batches: list[int], repeats: int, overri
     real generation of the paper's protocol (population 10 x 120 s) on the native backend."""
     doc = {"schema": bench.SCHEMA, "part": "backends", "meta": bench.metadata(0),
            "config": {"steps": steps, "batches": batches, "repeats": repeats, "overrides": overrides,
-                      "native_threads": _native_threads()},
+                      "native_threads": native.default_threads()},
            "results": [], "paper_generation": None}
     setups = {b: bench.make_setup(steps, overrides + [f"robot.backend={b}"]) for b in ("mjx", "native")}
     for batch in batches:
@@ -199,10 +199,10 @@ def run_backends(out: Path, steps: int, batches: list[int], repeats: int, overri
     return doc
 
 
-def _native_threads() -> int:
-    from mjx_fable import native
-
-    return native.default_threads()
+def _ms(part: dict) -> float | None:
+    """ms per control step of a timed part, or None if it was not measured."""
+    us = part.get("us_per_control_step")
+    return None if us is None else us / 1e3
 
 
 def backends_markdown(doc: dict) -> str:
@@ -212,8 +212,8 @@ def backends_markdown(doc: dict) -> str:
         mj, na = r.get("mjx", {}), r.get("native", {})
         lines.append("| " + " | ".join([
             str(r["batch"]),
-            bench._fmt(mj.get("us_per_control_step", None) and mj["us_per_control_step"] / 1e3, ".3f"),
-            bench._fmt(na.get("us_per_control_step", None) and na["us_per_control_step"] / 1e3, ".3f"),
+            bench._fmt(_ms(mj), ".3f"),
+            bench._fmt(_ms(na), ".3f"),
             bench._fmt(r.get("native_speedup"), ".1f") + ("x" if "native_speedup" in r else ""),
             bench._fmt(mj.get("compile_s"), ".1f"), bench._fmt(na.get("compile_s"), ".1f"),
         ]) + " |")

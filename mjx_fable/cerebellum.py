@@ -36,6 +36,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mjx_fable import lwpr
 
@@ -137,8 +138,6 @@ def hyper(spec: CerebellumSpec, beta=None, w_gen=None, init_D=None, init_alpha=N
     then has leading shape S, ready for vmap). A value left None is the spec's (the config's). Concrete
     values are checked, and a bad one is named: beta >= 0, w_gen in (0, 1), init_D > 0, init_alpha > 0,
     capacity an integer in [1, cerebellum.max_rfs] (the slots are the program's shape)."""
-    import numpy as np
-
     cfg = spec.lwpr
     d0 = np.asarray(cfg.init_D)
     a0 = np.asarray(cfg.init_alpha)

@@ -141,8 +141,7 @@ class Stepper:
         bad = reset | ~np.isfinite(damp) | ~np.isfinite(mu) | ~np.all(np.isfinite(u[:, 0]), axis=1) \
             | ~np.all(np.isfinite(x), axis=1)
         new[bad] = np.nan
-        qpos = new[:, 1:1 + m.nq].copy()
-        qvel = new[:, 1 + m.nq:1 + m.nq + m.nv].copy()
+        qpos, qvel = (a.copy() for a in _qpos_qvel(m, new))
         out_bits = new.view(np.uint32).reshape(batch_shape + (2 * self.nstate,))
         return out_bits, qpos.reshape(batch_shape + (m.nq,)), qvel.reshape(batch_shape + (m.nv,))
 
@@ -162,15 +161,16 @@ def _copy_model(m: mujoco.MjModel) -> mujoco.MjModel:
     return copy.copy(m)  # MjModel's copy is a full mj_copyModel
 
 
+def _qpos_qvel(m: mujoco.MjModel, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """qpos and qvel (views) of full-physics states x (..., nstate): time comes first, then qpos, qvel."""
+    return x[..., 1:1 + m.nq], x[..., 1 + m.nq:1 + m.nq + m.nv]
+
+
 def initial_state(stepper: Stepper, dtype) -> NativeState:
     """The standing keyframe as the scan's first physics state."""
-    x0 = stepper.x0
-    m = stepper.m
-    return NativeState(
-        bits=jnp.asarray(x0.view(np.uint32)),
-        qpos=jnp.asarray(x0[1:1 + m.nq], dtype),
-        qvel=jnp.asarray(x0[1 + m.nq:1 + m.nq + m.nv], dtype),
-    )
+    qpos, qvel = _qpos_qvel(stepper.m, stepper.x0)
+    return NativeState(bits=jnp.asarray(stepper.x0.view(np.uint32)), qpos=jnp.asarray(qpos, dtype),
+                       qvel=jnp.asarray(qvel, dtype))
 
 
 def step(stepper: Stepper, state: NativeState, torque: jax.Array, damping: jax.Array, friction: jax.Array) -> NativeState:
