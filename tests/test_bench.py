@@ -76,3 +76,29 @@ def test_settings_foot_shapes_change_the_contacts():
     assert sphere["constraint_rows"] < box["constraint_rows"] and no_torso["contacts"] == 4
     names = [name for name, _ in bench_settings.SETTINGS]
     assert names[0] == "box elliptic 8/8" and len(set(names)) == len(names)
+
+
+def test_bench_part_all_runs_every_part_into_its_own_file(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_other(args, part, batches, steps, repeats):  # the JAX-heavy parts, recorded instead of run
+        calls.append((part, args.out, batches))
+        return 0
+
+    monkeypatch.setattr(bench, "_main_other", fake_other)
+    out = tmp_path / "b.json"
+    args = cli.build_parser().parse_args(["bench", "--part", "all", "--batches", "2", "--steps", "2", "--repeats", "1",
+                                          "--skip", "rollout,mjx_step,generation", "--out", str(out)])
+    assert args.fn(args) == 0
+    assert (tmp_path / "b_throughput.json").is_file()  # the throughput part itself ran (native only)
+    assert [(p, o) for p, o, _ in calls] == [(p, str(tmp_path / f"b_{p}.json")) for p in ("warm-start", "settings", "backends")]
+    assert dict((p, b) for p, _, b in calls)["settings"] == [2, 1, 10]  # throughput batch, then latency
+
+
+def test_bench_bad_settings_index_and_bad_foot_are_named(tmp_path):
+    args = cli.build_parser().parse_args(["bench", "--part", "settings", "--settings", "0,99", "--out",
+                                          str(tmp_path / "s.json")])
+    with pytest.raises(config_lib.ConfigError, match=r"--settings: indices must lie in \[0, 8\), got \[99\]"):
+        args.fn(args)
+    with pytest.raises(config_lib.ConfigError, match="robot.foot"):
+        config_lib.load(None, ["robot.foot=cube"])
