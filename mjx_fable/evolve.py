@@ -533,8 +533,39 @@ def _run_arms(
     for all of them in `out` (so a sweep resumes as one run).
     """
     t0 = time.perf_counter()
+    backend = arms_backend(arms)
+    with robot.physics_device(backend):  # native on a GPU machine: the whole evolution on the host
+        return _run_arms_on(arms, backend, out, resume, write_config, progress, t0)
+
+
+def generation_batch(cfg: config_lib.ExperimentConfig) -> int:
+    """Rollouts one generation of `cfg` evaluates: runs x population x variants (robots x frictions)."""
+    damping, _ = cfg.variants.robots()
+    return cfg.evolve.n_runs * cfg.evolve.population * len(damping) * len(cfg.variants.friction)
+
+
+def arms_backend(arms: list[_Arm]) -> str:
+    """The physics backend of a run of `arms` in one program: the stage rule (robot.stage_backend) for the
+    batch of all arms together where every arm says auto, else "mixed" (each arm keeps its own; the
+    program stays on the default device)."""
+    backends = {a.cfg.robot.backend for a in arms}
+    if backends != {"auto"}:
+        return backends.pop() if len(backends) == 1 else "mixed"
+    sharded = any(a.cfg.evolve.shard for a in arms)
+    return robot.stage_backend("auto", sum(generation_batch(a.cfg) for a in arms), sharded)
+
+
+def _with_backend(cfg: config_lib.ExperimentConfig, backend: str) -> config_lib.ExperimentConfig:
+    """`cfg` stepping with `backend` (for building its problem only: files keep the config as given)."""
+    if backend in ("mixed", cfg.robot.backend):
+        return cfg
+    return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, backend=backend))
+
+
+def _run_arms_on(arms, backend, out, resume, write_config, progress, t0) -> dict[str, Result]:
     # Every config problem surfaces here, before anything is written.
-    problems = {a.name: build_problem(a.cfg) for a in arms}
+    problems = {a.name: build_problem(_with_backend(a.cfg, backend)) for a in arms}
+    rollout.note_backend(backend)
     strategies = {a.name: make_strategy(a.cfg.evolve, problems[a.name].gspec.size) for a in arms}
     for folder in dict.fromkeys([out, *(a.folder for a in arms)]):
         files.check_writable(folder)  # before compiling: a folder that cannot be written fails now

@@ -246,10 +246,14 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     chunk = max(1, min(chunk, -(-n // n_dev))) * n_dev  # per device, times the devices
     if shard:
         spec = evolve._sharded_backend(spec, "study.shard")
+    else:  # auto: per chunk (robot.stage_backend); native on a GPU machine runs on the host
+        spec = dataclasses.replace(spec, backend=robot.stage_backend(spec.backend, chunk))
+    rollout.note_backend(spec.backend)
     fn = _flat_evaluator(spec, None if cache_key is None else (cache_key, spec.backend))
     if shard:
         split, replicated = batch_shardings()
         model = jax.device_put(model, replicated)
+    model = robot.to_physics_device(spec.backend, model)
     outs = []
     for start in range(0, n, chunk):
         idx = np.minimum(np.arange(start, start + chunk), n - 1)
@@ -257,7 +261,8 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
         args = (jax.tree.map(take, variants), jax.tree.map(take, params), keys[idx])
         if shard:
             args = jax.device_put(args, split)
-        m, tr = fn(model, *args)
+        with robot.physics_device(spec.backend):
+            m, tr = fn(model, *robot.to_physics_device(spec.backend, args))
         outs.append(jax.device_get((m, tr)))
         if progress is not None:
             progress(min(start + chunk, n), n)

@@ -62,6 +62,8 @@ def render(ctx, paper: dict) -> str:
             physics = backend if backend != "auto" else mach.get("physics_auto", "?")
             if backend == "auto" and (st.shard if name != "evolve" else arm.evolve.shard):
                 physics = "mjx"  # a sharded run steps MJX
+            if s.get("physics"):  # what the stage recorded it chose (stages of older versions lack it)
+                physics = ", ".join(s["physics"])
             if name not in SIMULATING:
                 physics = ""
             lines.append(f"| {name} | {s['wall_s']:.1f} | {s['finished']} | {mach.get('device', '?')} | {physics} |")

@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, experiments, files, genome, robot
+from mjx_fable import evolve, experiments, files, genome, robot, rollout
 
 STAGES = ("evolve", "select", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
 VIDEO_SIZE = (480, 352)  # px; every frame of a 60-120 s trace is rendered, so smaller than render's default
@@ -446,10 +446,11 @@ def run(study: config_lib.Study, out: str | Path, redo: str | None = None, x64: 
             continue
         log(f"{name}: running")
         t0 = time.perf_counter()
+        rollout.backends_noted(clear=True)
         summary = STAGE_FNS[name](ctx)
         wall = time.perf_counter() - t0
         stages[name] = {"done": True, "wall_s": round(wall, 2), "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
-                        "machine": machine(), "summary": summary}
+                        "machine": machine(), "physics": rollout.backends_noted(clear=True), "summary": summary}
         files.write_json(out / STAGES_FILE, stages)
         log(f"{name}: done in {wall:.1f} s")
         if name == until:

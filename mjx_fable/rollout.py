@@ -155,6 +155,25 @@ class _Acc(NamedTuple):
     invalid: jax.Array
 
 
+# The physics backends the commands of this process chose (evolve._run_arms, experiments.evaluate_rollouts),
+# for the record of a stage (reproduce's stages.json): cleared with `backends_noted(clear=True)`.
+_NOTED_BACKENDS: list[str] = []
+
+
+def note_backend(backend: str) -> None:
+    """Record that a command stepped its physics with `backend` (what a stage reports it ran on)."""
+    if backend not in _NOTED_BACKENDS:
+        _NOTED_BACKENDS.append(backend)
+
+
+def backends_noted(clear: bool = False) -> list[str]:
+    """The backends noted since the last clear, in the order first used."""
+    out = list(_NOTED_BACKENDS)
+    if clear:
+        _NOTED_BACKENDS.clear()
+    return out
+
+
 class _Carry(NamedTuple):
     data: Any  # mjx.Data (backend mjx) or native.NativeState (backend native): both have qpos, qvel
     cpg: cpg.CPGState

@@ -75,6 +75,9 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     assert cli.main(["reproduce", "--out", str(out)]) == 0  # continues from the saved study.yaml
     stages = json.loads((out / "stages.json").read_text())
     assert all(stages[s]["done"] for s in reproduce.STAGES)
+    # Each stage records the physics it stepped (auto on this CPU: native), the analysis stages none.
+    assert all(stages[s]["physics"] == ["native"] for s in ("evolve", "select", "base", "grid", "dynamic"))
+    assert stages["stats"]["physics"] == [] and stages["report"]["physics"] == []
     log = capsys.readouterr().err
     assert "evolve: done" in log and "skipped" in log
 

@@ -1,0 +1,129 @@
+"""How the commands choose a physics backend per batch, and where a native run's program lives.
+
+On this CPU machine auto is always native. On an accelerator machine (faked here by making
+`jax.default_backend()` answer "gpu" to mjx_fable's own calls) auto is native up to
+`robot.native_max_batch()` rollouts and MJX above, and a native evolution or test chunk runs on the host
+CPU device (`robot.physics_device`). The fake cannot move arrays between devices (there is one), so the
+tests check the rule, that the host path runs end to end under its device context, and that it gives
+the same result bit for bit.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mujoco import mjx
+
+from mjx_fable import config, evolve, experiments, native, robot, rollout
+
+TINY = ["evolve.generations=1", "evolve.population=4", "rollout.duration=0.2", "cerebellum.max_rfs=8"]
+
+
+@pytest.fixture
+def fake_gpu(monkeypatch):
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.delenv("MJX_FABLE_NATIVE_MAX_BATCH", raising=False)
+
+
+def test_on_the_cpu_auto_is_native_at_every_batch_and_mjx_when_sharded():
+    for batch in (1, 10, 10**6):
+        assert robot.stage_backend("auto", batch) == "native"
+    assert robot.stage_backend("auto", 10, sharded=True) == "mjx"
+    assert robot.stage_backend("mjx", 1) == "mjx"
+    assert not robot.on_host("native") and not robot.on_host("mjx")
+
+
+def test_on_an_accelerator_auto_is_native_up_to_the_crossover_then_mjx(fake_gpu, monkeypatch):
+    limit = robot.native_max_batch()
+    assert limit == robot.NATIVE_BATCH_PER_THREAD * native.default_threads() > 0
+    assert robot.stage_backend("auto", limit) == "native"
+    assert robot.stage_backend("auto", limit + 1) == "mjx"
+    assert robot.stage_backend("auto", 1, sharded=True) == "mjx"
+    assert robot.stage_backend("native", 10**6) == "native"  # an explicit choice stands
+    # Inside an already placed program auto stays MJX (resolve_backend is what jitted code calls).
+    assert robot.resolve_backend("auto", 1) == "mjx"
+    assert robot.on_host("native") and not robot.on_host("mjx")
+    monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "5")
+    assert robot.native_max_batch() == 5
+    assert robot.stage_backend("auto", 5) == "native" and robot.stage_backend("auto", 6) == "mjx"
+    monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "many")
+    with pytest.raises(ValueError, match="MJX_FABLE_NATIVE_MAX_BATCH"):
+        robot.native_max_batch()
+
+
+def test_physics_device_places_new_arrays_and_programs_on_the_host(fake_gpu):
+    cpu = jax.devices("cpu")[0]
+    with robot.physics_device("native"):
+        x = jnp.ones(3)
+        y = jax.jit(lambda a: a * 2)(x)
+    assert x.devices() == {cpu} and y.devices() == {cpu}
+    moved = robot.to_physics_device("native", {"a": np.zeros(2)})
+    assert moved["a"].devices() == {cpu}
+    untouched = {"a": np.zeros(2)}
+    assert robot.to_physics_device("mjx", untouched) is untouched
+
+
+def test_a_sweep_chooses_one_backend_for_the_batch_of_all_its_arms(fake_gpu, monkeypatch):
+    sweep = config.sweep_from_data(config.PAPER_BOTH, ["evolve.n_runs=3"], "paper", "paper_both")
+    arms = [evolve._Arm(name, cfg, None) for name, cfg in sweep.arms]
+    batch = sum(evolve.generation_batch(cfg) for _, cfg in sweep.arms)
+    assert batch == 2 * 3 * 10  # two arms x 3 runs x population 10 x 1 variant
+    monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", str(batch))
+    assert evolve.arms_backend(arms) == "native"
+    monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", str(batch - 1))
+    assert evolve.arms_backend(arms) == "mjx"  # all arms or none: one program, one device
+    mixed = config.sweep_from_data(config.PAPER_BOTH, ["arms.adapt_in_evo.robot.backend=mjx"], "paper", "paper_both")
+    assert evolve.arms_backend([evolve._Arm(n, c, None) for n, c in mixed.arms]) == "mixed"
+
+
+def _evolve(tmp_path, name):
+    cfg = config.load(None, TINY + ["rollout.controller=pid+cerebellum"])
+    rollout.backends_noted(clear=True)
+    result = evolve.run(cfg, tmp_path / name)
+    return result, rollout.backends_noted(clear=True)
+
+
+def test_a_native_evolution_on_an_accelerator_machine_runs_on_the_host_and_equals_the_cpu_run(tmp_path, monkeypatch):
+    ref, used = _evolve(tmp_path, "cpu")
+    assert used == ["native"]
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "4")
+    entered = []
+    real = robot.physics_device
+
+    def spy(backend):
+        entered.append(backend)
+        return real(backend)
+
+    monkeypatch.setattr(robot, "physics_device", spy)
+    host, used = _evolve(tmp_path, "host")
+    assert used == ["native"] and entered == ["native"]
+    np.testing.assert_array_equal(host.best_distance, ref.best_distance)
+    assert host.best_genome == ref.best_genome
+    # The config on disk is the one given (auto), so the run resumes and compares as written.
+    assert config.load(tmp_path / "host" / "config.yaml").robot.backend == "auto"
+
+
+def test_a_test_chunk_on_an_accelerator_machine_runs_natively_on_the_host_up_to_the_crossover(monkeypatch):
+    cfg = config.load(None, ["rollout.duration=0.2"])
+    problem = evolve.build_problem(cfg)
+    x = np.tile(evolve.initial_mean(cfg, problem.gspec), (3, 1))
+    params = evolve.physical_population_to_params(problem, jnp.asarray(x, jnp.float32))
+    variants = jax.tree.map(lambda a: jnp.stack([a] * 3), robot.make_variant())
+    keys = jax.random.split(jax.random.key(1), 3)
+    model = mjx.put_model(robot.load_model(cfg.robot))
+
+    def run():
+        rollout.backends_noted(clear=True)
+        m, _ = experiments.evaluate_rollouts(problem.spec, model, variants, params, keys, max_batch=2)
+        return m, rollout.backends_noted(clear=True)
+
+    ref, used = run()
+    assert used == ["native"]
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "2")
+    host, used = run()
+    assert used == ["native"]
+    np.testing.assert_array_equal(host.distance, ref.distance)
+    assert np.all(np.isfinite(ref.distance)) and ref.distance.shape == (3,)
