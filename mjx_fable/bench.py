@@ -425,13 +425,13 @@ def _summary_lines(doc: dict) -> list[str]:
     return lines
 
 
-def _parse_batches(text: str) -> list[int]:
+def _parse_batches(text: str, flag: str = "--batches") -> list[int]:
     try:
         batches = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise config_lib.ConfigError(f"--batches: expected comma-separated integers, got {text!r}") from None
+        raise config_lib.ConfigError(f"{flag}: expected comma-separated integers, got {text!r}") from None
     if not batches or any(b < 1 for b in batches):
-        raise config_lib.ConfigError(f"--batches: need positive integers, got {text!r}")
+        raise config_lib.ConfigError(f"{flag}: need positive integers, got {text!r}")
     return batches
 
 
@@ -449,7 +449,7 @@ def main(args) -> int:
         from mjx_fable import bench_settings
 
         other = {"settings": bench_settings.settings_markdown, "backends": bench_settings.backends_markdown,
-                 "warm-start": bench_settings.warm_start_markdown}
+                 "warm-start": bench_settings.warm_start_markdown, "sweep": bench_settings.sweep_markdown}
         if doc.get("part") in other:
             print(other[doc["part"]](doc))
         else:
@@ -469,7 +469,7 @@ def main(args) -> int:
 
         out = Path(args.out)
         # warm-start first: its probes are fresh processes, best started before this one holds a GPU.
-        for name in ("warm-start", "throughput", "settings", "backends"):
+        for name in ("warm-start", "throughput", "settings", "backends", "sweep"):
             sub = copy.copy(args)
             sub.part = name
             sub.out = str(out.with_name(f"{out.stem}_{name}{out.suffix or '.json'}"))
@@ -576,7 +576,7 @@ def main(args) -> int:
     return 0
 
 
-PARTS = ("throughput", "settings", "warm-start", "backends")
+PARTS = ("throughput", "settings", "warm-start", "backends", "sweep")
 
 
 def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -> int:
@@ -610,6 +610,20 @@ def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -
         pop = int(getattr(args, "gen_population", 10)) or 10
         doc = bench_settings.run_warm_start(out, steps, pop, overrides, console)
         print(bench_settings.warm_start_markdown(doc))
+    elif part == "sweep":
+        seeds = _parse_batches(getattr(args, "seeds", None) or "1,10,100", "--seeds")
+        backends = [b.strip() for b in (getattr(args, "backends", None) or "mjx,native").split(",") if b.strip()]
+        bad = [b for b in backends if b not in robot.BACKENDS]
+        if bad or not backends:
+            raise config_lib.ConfigError(f"--backends: each must be one of {list(robot.BACKENDS)}, got {backends}")
+        horizon = getattr(args, "horizon", None)
+        horizon = 12.0 if horizon is None else float(horizon)
+        gens = getattr(args, "generations", None)
+        gens = 2 if gens is None else int(gens)
+        if horizon <= 0 or gens < 1:
+            raise config_lib.ConfigError(f"--horizon must be > 0 and --generations >= 1, got {horizon}, {gens}")
+        doc = bench_settings.run_sweep(out, seeds, horizon, gens, backends, console)
+        print(bench_settings.sweep_markdown(doc))
     else:
         gen = int(getattr(args, "gen_population", 10)) > 1
         doc = bench_settings.run_backends(out, steps, batches, repeats, overrides, seed, console, gen)

@@ -368,14 +368,20 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seed", type=int, default=0)
     be.add_argument("--show", default=None, help="print the table of a saved bench JSON and run nothing")
     be.add_argument("--markdown", action="store_true", help="print the table as markdown (for BENCHMARKS.md)")
-    be.add_argument("--part", default="throughput", choices=["throughput", "settings", "warm-start", "backends", "all"],
+    be.add_argument("--part", default="throughput",
+                    choices=["throughput", "settings", "warm-start", "backends", "sweep", "all"],
                     help="throughput (default): rollout vs bare mjx.step vs native per batch; settings: the physics "
                          "settings table (first batch = throughput batch, the others latency); warm-start: cold vs "
-                         "warm compile in two fresh processes; backends: robot.backend=mjx vs native per batch; all: every "
+                         "warm compile in two fresh processes; backends: robot.backend=mjx vs native per batch; sweep: "
+                         "the paper's two-arm sweep at --seeds per arm on each of --backends; all: every "
                          "part, each into OUT_<part>.json")
     be.add_argument("--settings", default=None, help="with --part settings: indices into bench_settings.SETTINGS")
     be.add_argument("--controller", default=None, choices=["pid", "pid+cerebellum"],
                     help="with --part settings: the rollout's controller (default pid+cerebellum)")
+    be.add_argument("--seeds", default=None, help="with --part sweep: seeds per arm, comma-separated (default 1,10,100)")
+    be.add_argument("--backends", default=None, help="with --part sweep: physics backends to time (default mjx,native)")
+    be.add_argument("--horizon", type=float, default=None, help="with --part sweep: seconds per evaluation (default 12)")
+    be.add_argument("--generations", type=int, default=None, help="with --part sweep: generations timed (default 2)")
     be.add_argument("overrides", nargs="*", help="config overrides for the benchmarked robot, e.g. robot.cone=pyramidal")
     be.set_defaults(fn=cmd_bench)
     return p

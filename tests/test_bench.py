@@ -91,7 +91,7 @@ def test_bench_part_all_runs_every_part_into_its_own_file(tmp_path, monkeypatch)
                                           "--skip", "rollout,mjx_step,generation", "--out", str(out)])
     assert args.fn(args) == 0
     assert (tmp_path / "b_throughput.json").is_file()  # the throughput part itself ran (native only)
-    assert [(p, o) for p, o, _ in calls] == [(p, str(tmp_path / f"b_{p}.json")) for p in ("warm-start", "settings", "backends")]
+    assert [(p, o) for p, o, _ in calls] == [(p, str(tmp_path / f"b_{p}.json")) for p in ("warm-start", "settings", "backends", "sweep")]
     assert dict((p, b) for p, _, b in calls)["settings"] == [2, 1, 10]  # throughput batch, then latency
 
 
@@ -102,3 +102,29 @@ def test_bench_bad_settings_index_and_bad_foot_are_named(tmp_path):
         args.fn(args)
     with pytest.raises(config_lib.ConfigError, match="robot.foot"):
         config_lib.load(None, ["robot.foot=cube"])
+
+
+def test_bench_sweep_part_times_real_generations_and_projects_them(tmp_path):
+    out = tmp_path / "sweep.json"
+    args = cli.build_parser().parse_args(["bench", "--part", "sweep", "--seeds", "1", "--backends", "native",
+                                          "--horizon", "0.1", "--generations", "2", "--out", str(out)])
+    assert args.fn(args) == 0
+    doc = json.loads(out.read_text())
+    assert doc["part"] == "sweep" and doc["config"]["paper_generations"] == 16
+    (r,) = doc["results"]
+    assert r["seeds_per_arm"] == 1 and r["batch"] == 2 * 10 and r["backend"] == "native" and r["auto_picks"] == "native"
+    w = r["generation_wall_s"]
+    assert len(w) == 2 and all(x > 0 for x in w)
+    assert r["compile_s_est"] == pytest.approx(max(0.0, w[0] - w[1]))
+    assert r["paper_sweep_s_projected"] == pytest.approx(r["compile_s_est"] + 16 * w[1] * 120.0 / 0.1)
+    assert cli.main(["bench", "--show", str(out)]) == 0
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--backends", "gpu"], "--backends"), (["--seeds", "0"], "--seeds"), (["--horizon", "0"], "--horizon"),
+    (["--generations", "0"], "--generations"),
+])
+def test_bench_sweep_bad_arguments_are_named(tmp_path, flags, message):
+    args = cli.build_parser().parse_args(["bench", "--part", "sweep", *flags, "--out", str(tmp_path / "s.json")])
+    with pytest.raises(config_lib.ConfigError, match=message):
+        args.fn(args)
