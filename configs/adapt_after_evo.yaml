@@ -38,6 +38,7 @@ cerebellum:
   w_gen: 0.6
   add_threshold: 0.95
   beta: 0.07
+  update_chunk: 0       # 0: every field slot per LWPR update; 16: only the gated ones, 16 at a time (CPU: faster at B >= 64)
 variants:
   hip_damping:
   - 0.15

@@ -15,6 +15,7 @@ cerebellum:
   w_gen: 0.6
   add_threshold: 0.95
   beta: 0.07
+  update_chunk: 0       # 0: every field slot per LWPR update; 16: only the gated ones, 16 at a time (CPU: faster at B >= 64)
 evolve:
   generations: 16
   population: 10

@@ -63,6 +63,7 @@ class CerebellumConfig:
     w_gen: float = 0.6
     add_threshold: float = 0.95
     beta: float = 0.07
+    update_chunk: int = 0  # lwpr.LWPRConfig.update_chunk: 0 every slot per update, m > 0 the gated ones, m at a time
 
     def __post_init__(self):
         if not self.beta >= 0.0:
@@ -76,7 +77,7 @@ class CerebellumConfig:
     def lwpr_config(self) -> lwpr.LWPRConfig:
         return lwpr.LWPRConfig(n_in=N_IN, max_rfs=self.max_rfs, init_D=self.init_D,
                                init_alpha=self.init_alpha, w_gen=self.w_gen,
-                               add_threshold=self.add_threshold)
+                               add_threshold=self.add_threshold, update_chunk=self.update_chunk)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -84,6 +84,10 @@ class LWPRConfig:
       kernel: "Gaussian" or "BiSquare".
       norm_in, norm_out: inputs are divided by norm_in, the target by norm_out; predictions are
         multiplied back by norm_out.
+      update_chunk: how ``update`` computes the fields' updates (not a library parameter; the
+        arithmetic is the same either way): 0 (default) every slot, keeping the gated ones; m > 0 only
+        the gated slots, m at a time in a while loop (`_update_gated`), cheaper where few of many
+        slots are gated (docs/performance.md, "The LWPR update").
     """
 
     n_in: int
@@ -105,6 +109,7 @@ class LWPRConfig:
     kernel: str = "Gaussian"
     norm_in: float | Sequence = 1.0
     norm_out: float = 1.0
+    update_chunk: int = 0
 
     def __post_init__(self):
         def check(ok: bool, field: str, msg: str):
@@ -158,6 +163,9 @@ class LWPRConfig:
                   f"must be a bool, got {getattr(self, field)!r}")
             object.__setattr__(self, field, bool(getattr(self, field)))
         check(self.kernel in KERNELS, "kernel", f"must be one of {KERNELS}, got {self.kernel!r}")
+        check(isinstance(self.update_chunk, (int, np.integer)) and not isinstance(self.update_chunk, bool)
+              and self.update_chunk >= 0, "update_chunk", f"must be an int >= 0, got {self.update_chunk!r}")
+        object.__setattr__(self, "update_chunk", int(self.update_chunk))
 
     @property
     def init_nreg(self) -> int:
@@ -473,10 +481,45 @@ def _update_rf(config: LWPRConfig, rf: ReceptiveFields, xn, yn, w, dw, ddw):
     return new, yp_rf
 
 
-def _where_slots(mask, a, b):
-    """Per-slot select between two ReceptiveFields (mask shape (K,))."""
-    return jax.tree.map(lambda u, v: jnp.where(mask.reshape(mask.shape + (1,) * (u.ndim - 1)), u, v),
-                        a, b)
+def _update_dense(config: LWPRConfig, rfs: ReceptiveFields, xn, yn, w, dw, ddw, gated):
+    """`_update_rf` of all K slots, the gated ones kept: (rfs, yp_rf), yp_rf (K,) 0 where not gated."""
+    new, yp_rf = jax.vmap(_update_rf, in_axes=(None, 0, None, None, 0, 0, 0))(config, rfs, xn, yn, w, dw, ddw)
+    keep = lambda u, v: jnp.where(gated.reshape(gated.shape + (1,) * (u.ndim - 1)), u, v)  # noqa: E731
+    return jax.tree.map(keep, new, rfs), jnp.where(gated, yp_rf, 0.0)
+
+
+def _update_gated(config: LWPRConfig, rfs: ReceptiveFields, xn, yn, w, dw, ddw, gated):
+    """`_update_rf` of the gated slots only (config.update_chunk = m > 0), the others untouched: the same
+    result as `_update_dense`.
+
+    Their slots are gathered m at a time (in slot order), updated, and written back, in a while loop
+    that makes as many passes as the gated count needs (under vmap, as the batch's largest count needs).
+    Lanes past the count write nowhere (an out-of-range index, dropped). Along a gait's limit cycle
+    about 9 of the cerebellum's fields are gated at the median and 17 at most (docs/performance.md).
+    """
+    k = w.shape[0]
+    m = min(config.update_chunk, k)
+    n_pad = -(-k // m) * m
+    g = gated.astype(jnp.int32)
+    n_gated = jnp.sum(g)
+    # order[p]: the slot of the p-th gated field (slot order); the tail is padding (slot 0, never written).
+    order = jnp.zeros((n_pad,), jnp.int32).at[jnp.where(gated, jnp.cumsum(g) - 1, n_pad)].set(
+        jnp.arange(k, dtype=jnp.int32), mode="drop")
+    lane = jnp.arange(m, dtype=jnp.int32)
+
+    def one_pass(carry):
+        p, rfs, yp = carry
+        idx = jax.lax.dynamic_slice(order, (p * m,), (m,))
+        target = jnp.where(p * m + lane < n_gated, idx, k)  # k: out of range, dropped
+        sub = jax.tree.map(lambda a: a[idx], rfs)
+        new, yp_sub = jax.vmap(_update_rf, in_axes=(None, 0, None, None, 0, 0, 0))(
+            config, sub, xn, yn, w[idx], dw[idx], ddw[idx])
+        rfs = jax.tree.map(lambda a, v: a.at[target].set(v, mode="drop"), rfs, new)
+        return p + 1, rfs, yp.at[target].set(yp_sub, mode="drop")
+
+    _, rfs, yp_rf = jax.lax.while_loop(lambda c: c[0] * m < n_gated, one_pass,
+                                       (jnp.zeros((), jnp.int32), rfs, jnp.zeros((k,), w.dtype)))
+    return rfs, yp_rf
 
 
 def _set_slot(rfs: ReceptiveFields, slot, do, value: ReceptiveFields) -> ReceptiveFields:
@@ -532,11 +575,13 @@ def update_with_origin(config: LWPRConfig, state: LWPRState, x, y, hyper: Hyper 
     i_sec = jnp.argmax(w_others)
     w_sec = w_others[i_sec]
 
-    # §3.2-3.7 every slot in parallel; only those above the gate keep the result.
+    # §3.2-3.7 the slots above the gate, in parallel; the others keep their state.
     gated = active & (w > _W_GATE)
-    new, yp_rf = jax.vmap(_update_rf, in_axes=(None, 0, None, None, 0, 0, 0))(
-        config, rfs, xn, yn, w, dw, ddw)
-    rfs = _where_slots(gated, new, rfs)._replace(w=jnp.where(gated, w, 0.0))
+    if config.update_chunk:
+        rfs, yp_rf = _update_gated(config, rfs, xn, yn, w, dw, ddw, gated)
+    else:
+        rfs, yp_rf = _update_dense(config, rfs, xn, yn, w, dw, ddw, gated)
+    rfs = rfs._replace(w=jnp.where(gated, w, 0.0))
     contributes = gated & rfs.trustworthy
     sum_w = jnp.sum(jnp.where(contributes, w, 0.0))
     y_fit = _safe_div(jnp.sum(jnp.where(contributes, w * yp_rf, 0.0)), sum_w)

@@ -495,3 +495,44 @@ def test_bisquare_kernel_is_compact():
     near, far = activations(jnp.array([0.2, 0.0])), activations(jnp.array([0.41, 0.0]))
     assert float(near[0]) == pytest.approx((1 - 25 * 0.04 / 4) ** 2, rel=1e-6)
     assert float(far[0]) == 0.0
+
+
+def _stream(config, X, Y):
+    """(states, y_fit, gated count) over a stream, in a freshly traced scan."""
+    def step(state, xy):
+        x, y = xy
+        w, _, _ = lwpr._kernel(config, state.rfs, lwpr._normalise(config, x, state.rfs.c.dtype))
+        n_gated = jnp.sum((jnp.arange(config.max_rfs) < state.n_rfs) & (w > lwpr._W_GATE))
+        state, y_fit, _ = lwpr.update(config, state, x, y)
+        return state, (y_fit, n_gated, state)
+
+    return jax.jit(lambda X, Y: jax.lax.scan(step, lwpr.init(config, X.dtype), (X, Y))[1])(X, Y)
+
+
+def test_gated_passes_equal_the_dense_update_of_every_slot(cross):
+    """update_chunk > 0 (only the gated fields, that many at a time) is the dense update's arithmetic
+    (float64, to the library parity's tolerances; the integer state exactly) on a stream where many
+    more fields than one pass holds are gated at once (wide fields in 2-D), so the multi-pass path
+    runs, and on the cross benchmark's lib_example setting."""
+    cases = [(dict(max_rfs=64, init_D=2.0, w_gen=0.85), True), (dict(max_rfs=K_CROSS, **SETTINGS["lib_example"]), False)]
+    with jax.enable_x64(True):
+        for kw, crowded in cases:
+            X = jnp.asarray(cross["X_stream"][:1500], jnp.float64)
+            Y = jnp.asarray(cross["Y_stream"][:1500], jnp.float64)
+            y_d, count, s_d = _stream(lwpr.LWPRConfig(n_in=2, **kw), X, Y)
+            y_g, _, s_g = _stream(lwpr.LWPRConfig(n_in=2, update_chunk=16, **kw), X, Y)
+            # XLA fuses a 16-slot vmap differently from a 64-slot one, so the last bit of a few
+            # operations differs (1e-15) and the stream carries it on, as in the library parity:
+            # the same tolerances as that parity.
+            np.testing.assert_allclose(np.asarray(y_g), np.asarray(y_d), rtol=0, atol=PRED_ATOL)
+            for a, b in zip(jax.tree.leaves(s_g), jax.tree.leaves(s_d)):
+                a, b = np.asarray(a), np.asarray(b)
+                if a.dtype.kind in "biu":
+                    np.testing.assert_array_equal(a, b)  # counts, nreg, trustworthy: exactly
+                else:
+                    np.testing.assert_allclose(a, b, rtol=STATE_RTOL, atol=STATE_ATOL_REL * np.max(np.abs(b)) + 1e-300)
+            assert int(jnp.max(s_g.n_rfs)) > 4  # fields were created, so there was something to gate
+            if crowded:
+                assert int(jnp.max(count)) > 2 * 16  # three passes or more did run
+    with pytest.raises(ValueError, match="update_chunk"):
+        lwpr.LWPRConfig(n_in=2, update_chunk=-1)
