@@ -622,7 +622,7 @@ def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -
         gens = 2 if gens is None else int(gens)
         if horizon <= 0 or gens < 1:
             raise config_lib.ConfigError(f"--horizon must be > 0 and --generations >= 1, got {horizon}, {gens}")
-        doc = bench_settings.run_sweep(out, seeds, horizon, gens, backends, console)
+        doc = bench_settings.run_sweep(out, seeds, horizon, gens, backends, console, overrides)
         print(bench_settings.sweep_markdown(doc))
     else:
         gen = int(getattr(args, "gen_population", 10)) > 1

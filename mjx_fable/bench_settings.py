@@ -225,14 +225,15 @@ def backends_markdown(doc: dict) -> str:
 
 
 def run_sweep(out: Path, seeds: list[int], horizon_s: float, generations: int, backends: list[str],
-              console) -> dict:
+              console, overrides: list[str] = ()) -> dict:
     """The paper's two evolutions as one sweep (`evolve.run_sweep`, the embedded paper_both) at S seeds
     per arm, for each S and physics backend: `generations` real generations at `horizon_s` seconds
     per evaluation, timed one by one. The first generation's extra time over the second is its
     compile; the projection to the paper's protocol (16 generations x 120 s) is that compile plus 16
     times the second generation's wall scaled by 120 / horizon_s (a rollout's cost is linear in its
     control steps: the scan does the same work every step). `auto` is what `robot.stage_backend` picks
-    for that batch on this machine."""
+    for that batch on this machine. `overrides` (section.key=value) apply to every arm, under the
+    timing's own."""
     from mjx_fable import config as config_lib
     from mjx_fable import evolve, robot
 
@@ -242,14 +243,14 @@ def run_sweep(out: Path, seeds: list[int], horizon_s: float, generations: int, b
     doc = {"schema": bench.SCHEMA, "part": "sweep", "meta": bench.metadata(native.default_threads()),
            "config": {"seeds": seeds, "horizon_s": horizon_s, "generations": generations, "backends": backends,
                       "paper_horizon_s": paper_h, "paper_generations": paper_g,
-                      "native_max_batch": robot.native_max_batch()},
+                      "native_max_batch": robot.native_max_batch(), "overrides": list(overrides)},
            "results": []}
     for s in seeds:
         for backend in backends:
-            overrides = [f"evolve.n_runs={s}", f"evolve.generations={generations}",
-                         f"rollout.duration={horizon_s}", f"robot.backend={backend}"]
-            sweep = config_lib.sweep_from_data(config_lib.PAPER_BOTH, overrides, "the embedded paper_both sweep",
-                                               "paper_both")
+            timing = [f"evolve.n_runs={s}", f"evolve.generations={generations}",
+                      f"rollout.duration={horizon_s}", f"robot.backend={backend}"]
+            sweep = config_lib.sweep_from_data(config_lib.PAPER_BOTH, [*overrides, *timing],
+                                               "the embedded paper_both sweep", "paper_both")
             batch = sum(evolve.generation_batch(cfg) for _, cfg in sweep.arms)
             r = {"seeds_per_arm": s, "backend": backend, "batch": batch,
                  "auto_picks": robot.stage_backend("auto", batch), "generation_wall_s": []}
