@@ -107,12 +107,15 @@ def test_bench_bad_settings_index_and_bad_foot_are_named(tmp_path):
 def test_bench_sweep_part_times_real_generations_and_projects_them(tmp_path):
     out = tmp_path / "sweep.json"
     args = cli.build_parser().parse_args(["bench", "--part", "sweep", "--seeds", "1", "--backends", "native",
-                                          "--horizon", "0.1", "--generations", "2", "--out", str(out)])
+                                          "--horizon", "0.1", "--generations", "2", "--out", str(out),
+                                          "evolve.population=4", "cerebellum.max_rfs=8"])
     assert args.fn(args) == 0
     doc = json.loads(out.read_text())
     assert doc["part"] == "sweep" and doc["config"]["paper_generations"] == 16
     (r,) = doc["results"]
-    assert r["seeds_per_arm"] == 1 and r["batch"] == 2 * 10 and r["backend"] == "native" and r["auto_picks"] == "native"
+    assert doc["config"]["overrides"] == ["evolve.population=4", "cerebellum.max_rfs=8"]
+    # The overrides reach every arm: 2 arms x 1 run x population 4.
+    assert r["seeds_per_arm"] == 1 and r["batch"] == 2 * 4 and r["backend"] == "native" and r["auto_picks"] == "native"
     w = r["generation_wall_s"]
     assert len(w) == 2 and all(x > 0 for x in w)
     assert r["compile_s_est"] == pytest.approx(max(0.0, w[0] - w[1]))
