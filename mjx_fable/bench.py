@@ -475,6 +475,9 @@ def main(args) -> int:
             sub.out = str(out.with_name(f"{out.stem}_{name}{out.suffix or '.json'}"))
             if name == "settings":
                 sub.batches = ",".join(str(b) for b in [max(batches), 1, 10])
+            if name == "sweep":  # short unless asked: S = 100 at 12 s takes hours on any machine
+                sub.seeds = getattr(args, "seeds", None) or "1,10"
+                sub.horizon = getattr(args, "horizon", None) or 2.0
             main(sub)
         return 0
     if part != "throughput":
@@ -620,8 +623,9 @@ def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -
         horizon = 12.0 if horizon is None else float(horizon)
         gens = getattr(args, "generations", None)
         gens = 2 if gens is None else int(gens)
-        if horizon <= 0 or gens < 1:
-            raise config_lib.ConfigError(f"--horizon must be > 0 and --generations >= 1, got {horizon}, {gens}")
+        if horizon <= 0 or gens < 2:
+            raise config_lib.ConfigError(f"--horizon must be > 0 and --generations >= 2 (the first one compiles), "
+                                         f"got {horizon}, {gens}")
         doc = bench_settings.run_sweep(out, seeds, horizon, gens, backends, console, overrides)
         print(bench_settings.sweep_markdown(doc))
     else:

@@ -277,7 +277,8 @@ def run_sweep(out: Path, seeds: list[int], horizon_s: float, generations: int, b
 
 def sweep_markdown(doc: dict) -> str:
     c = doc["config"]
-    lines = [f"Paper sweep (2 arms x S seeds x population 10), {c['generations']} generations at {c['horizon_s']} s "
+    over = f", overrides {' '.join(c['overrides'])}" if c.get("overrides") else ""
+    lines = [f"Paper sweep (2 arms x S seeds per arm{over}), {c['generations']} generations at {c['horizon_s']} s "
              f"timed; projected to {c['paper_generations']} generations x {c['paper_horizon_s']} s.", "",
              "| S per arm | B | backend | auto picks | gen s (timed) | compile s (est.) | gen s at 120 s | "
              "paper sweep s (projected) | physics steps/s |",

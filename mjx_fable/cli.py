@@ -381,7 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seeds", default=None, help="with --part sweep: seeds per arm, comma-separated (default 1,10,100)")
     be.add_argument("--backends", default=None, help="with --part sweep: physics backends to time (default mjx,native)")
     be.add_argument("--horizon", type=float, default=None, help="with --part sweep: seconds per evaluation (default 12)")
-    be.add_argument("--generations", type=int, default=None, help="with --part sweep: generations timed (default 2)")
+    be.add_argument("--generations", type=int, default=None, help="with --part sweep: generations timed, >= 2 (default 2)")
     be.add_argument("overrides", nargs="*", help="config overrides for the benchmarked robot, e.g. robot.cone=pyramidal")
     be.set_defaults(fn=cmd_bench)
     return p

@@ -60,7 +60,9 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
         raise config_lib.ConfigError(str(e)) from None
     if cfg.evolve.shard:
         spec = _sharded_backend(spec, "evolve.shard")
-    mx = mjx.put_model(m)
+    # mjx.put_* commit to the default device; a native run on a GPU machine keeps everything on the host.
+    spec = dataclasses.replace(spec, data0=robot.to_physics_device(spec.backend, spec.data0))
+    mx = robot.to_physics_device(spec.backend, mjx.put_model(m))
     v = cfg.variants
     damping, noise = v.robots()
     variants = robot.grid(damping, noise, v.friction)
@@ -565,7 +567,8 @@ def _with_backend(cfg: config_lib.ExperimentConfig, backend: str) -> config_lib.
 def _run_arms_on(arms, backend, out, resume, write_config, progress, t0) -> dict[str, Result]:
     # Every config problem surfaces here, before anything is written.
     problems = {a.name: build_problem(_with_backend(a.cfg, backend)) for a in arms}
-    rollout.note_backend(backend)
+    for problem in problems.values():  # "mixed": each arm's own
+        rollout.note_backend(problem.spec.with_backend(generation_batch(problem.cfg)).backend)
     strategies = {a.name: make_strategy(a.cfg.evolve, problems[a.name].gspec.size) for a in arms}
     for folder in dict.fromkeys([out, *(a.folder for a in arms)]):
         files.check_writable(folder)  # before compiling: a folder that cannot be written fails now

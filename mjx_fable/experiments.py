@@ -87,8 +87,11 @@ def evaluate_genome(
         base = robot.grid(vcfg.hip_damping, vcfg.noise_level, vcfg.friction)
         n_base = base.hip_damping.shape[0]
         variants = jax.tree.map(lambda a: jnp.concatenate([a] * repeats), base)  # repeat-major
+        spec = rollout.for_call(spec, repeats * n_base)
         model_b, in_axes = robot.batch_model(mjx.put_model(m), spec.index, variants)
-        metrics, _ = rollout.make_evaluate(spec, in_axes)(model_b, variants, params, jax.random.key(seed))
+        with robot.physics_device(spec.backend):
+            metrics, _ = rollout.make_evaluate(spec, in_axes)(
+                *robot.to_physics_device(spec.backend, (model_b, variants, params)), jax.random.key(seed))
         metrics = jax.tree.map(lambda a: np.asarray(a[0]).reshape((repeats, n_base) + a.shape[2:]), metrics)
 
     rows = []
@@ -246,14 +249,15 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     chunk = max(1, min(chunk, -(-n // n_dev))) * n_dev  # per device, times the devices
     if shard:
         spec = evolve._sharded_backend(spec, "study.shard")
+        rollout.note_backend(spec.backend)
     else:  # auto: per chunk (robot.stage_backend); native on a GPU machine runs on the host
-        spec = dataclasses.replace(spec, backend=robot.stage_backend(spec.backend, chunk))
-    rollout.note_backend(spec.backend)
+        spec = rollout.for_call(spec, chunk)
+        # Copied to the host once (a no-op elsewhere), not chunk by chunk.
+        model, variants, params, keys = robot.to_physics_device(spec.backend, (model, variants, params, keys))
     fn = _flat_evaluator(spec, None if cache_key is None else (cache_key, spec.backend))
     if shard:
         split, replicated = batch_shardings()
         model = jax.device_put(model, replicated)
-    model = robot.to_physics_device(spec.backend, model)
     outs = []
     for start in range(0, n, chunk):
         idx = np.minimum(np.arange(start, start + chunk), n - 1)
@@ -262,7 +266,7 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
         if shard:
             args = jax.device_put(args, split)
         with robot.physics_device(spec.backend):
-            m, tr = fn(model, *robot.to_physics_device(spec.backend, args))
+            m, tr = fn(model, *args)
         outs.append(jax.device_get((m, tr)))
         if progress is not None:
             progress(min(start + chunk, n), n)

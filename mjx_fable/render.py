@@ -223,7 +223,10 @@ def genome_trace(cfg, x: np.ndarray, *, damping: float, noise: float, schedule, 
     spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
     params = jax.tree.map(lambda a: a[None], evolve.physical_to_params(cfg, gspec, np.asarray(x, np.float32)))
     variants = robot.stack_variants([variant])
-    metrics, trace = rollout.make_evaluate_flat(spec)(mjx.put_model(m), variants, params, jax.random.key(seed)[None])
+    spec = rollout.for_call(spec, 1)
+    with robot.physics_device(spec.backend):
+        metrics, trace = rollout.make_evaluate_flat(spec)(
+            *robot.to_physics_device(spec.backend, (mjx.put_model(m), variants, params)), jax.random.key(seed)[None])
     trace = {k: np.asarray(v)[0] for k, v in trace._asdict().items()}
     metrics = {k: np.asarray(v)[0].tolist() for k, v in metrics._asdict().items()}
     return trace, metrics

@@ -161,6 +161,7 @@ def native_max_batch() -> int:
     """The largest batch auto steps natively on an accelerator machine (see NATIVE_BATCH_PER_THREAD)."""
     import os
 
+    from mjx_fable import config as config_lib  # (config imports this module)
     from mjx_fable import native
 
     env = os.environ.get("MJX_FABLE_NATIVE_MAX_BATCH")
@@ -168,7 +169,7 @@ def native_max_batch() -> int:
         try:
             return max(0, int(env))
         except ValueError:
-            raise ValueError(f"MJX_FABLE_NATIVE_MAX_BATCH: expected an integer, got {env!r}") from None
+            raise config_lib.ConfigError(f"MJX_FABLE_NATIVE_MAX_BATCH: expected an integer, got {env!r}") from None
     return NATIVE_BATCH_PER_THREAD * native.default_threads()
 
 

@@ -174,6 +174,15 @@ def backends_noted(clear: bool = False) -> list[str]:
     return out
 
 
+def for_call(spec: "RolloutSpec", batch: int, sharded: bool = False) -> "RolloutSpec":
+    """`spec` for one call of `batch` rollouts from a command: the backend chosen by the stage rule
+    (robot.stage_backend), the initial state on the device that backend runs on, the choice noted.
+    Run the call inside `robot.physics_device(spec.backend)` with its inputs `robot.to_physics_device`d."""
+    backend = robot.stage_backend(spec.backend, batch, sharded)
+    note_backend(backend)
+    return dataclasses.replace(spec, backend=backend, data0=robot.to_physics_device(backend, spec.data0))
+
+
 class _Carry(NamedTuple):
     data: Any  # mjx.Data (backend mjx) or native.NativeState (backend native): both have qpos, qvel
     cpg: cpg.CPGState

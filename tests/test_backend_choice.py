@@ -48,7 +48,7 @@ def test_on_an_accelerator_auto_is_native_up_to_the_crossover_then_mjx(fake_gpu,
     assert robot.native_max_batch() == 5
     assert robot.stage_backend("auto", 5) == "native" and robot.stage_backend("auto", 6) == "mjx"
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "many")
-    with pytest.raises(ValueError, match="MJX_FABLE_NATIVE_MAX_BATCH"):
+    with pytest.raises(config.ConfigError, match="MJX_FABLE_NATIVE_MAX_BATCH"):
         robot.native_max_batch()
 
 
@@ -127,3 +127,71 @@ def test_a_test_chunk_on_an_accelerator_machine_runs_natively_on_the_host_up_to_
     assert used == ["native"]
     np.testing.assert_array_equal(host.distance, ref.distance)
     assert np.all(np.isfinite(ref.distance)) and ref.distance.shape == (3,)
+
+
+_TWO_DEVICES = r'''
+import json, os, sys
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+os.environ["MJX_FABLE_NATIVE_MAX_BATCH"] = "64"
+import jax
+import numpy as np
+dev0, host = jax.devices()
+# device 0 plays the accelerator (the default device), device 1 the host CPU device
+real_devices = jax.devices
+jax.devices = lambda backend=None: [host] if backend == "cpu" else real_devices(backend)
+jax.default_backend = lambda: "gpu"
+from mujoco import mjx
+from mjx_fable import config, evolve, experiments, robot, rollout
+
+def on(tree):
+    return sorted({str(d) for leaf in jax.tree.leaves(tree) for d in leaf.devices()})
+
+seen = {}
+real_build = evolve.build_problem
+def build(cfg):
+    seen["problem"] = p = real_build(cfg)
+    return p
+evolve.build_problem = build
+cfg = config.load(None, ["evolve.generations=1", "evolve.population=4", "rollout.duration=0.1",
+                         "cerebellum.max_rfs=8", "rollout.controller=pid+cerebellum"])
+result = evolve.run(cfg, sys.argv[1])
+p = seen["problem"]
+out = {"model": on(p.model), "data0": on(p.spec.data0), "variants": on(p.variants),
+       "distance": np.asarray(result.best_distance).tolist()}
+
+real_fe = experiments._flat_evaluator
+def flat(spec, key):
+    fn = real_fe(spec, key)
+    def call(*args):
+        res = fn(*args)
+        out["chunk_in"], out["chunk_out"] = on(args), on(res)
+        return res
+    return call
+experiments._flat_evaluator = flat
+x = np.tile(evolve.initial_mean(cfg, p.gspec), (2, 1)).astype(np.float32)
+params = evolve.physical_population_to_params(p, jax.numpy.asarray(x))
+variants = jax.tree.map(lambda a: jax.numpy.stack([a] * 2), robot.make_variant())
+keys = jax.random.split(jax.random.key(1), 2)
+m, _ = experiments.evaluate_rollouts(p.spec, mjx.put_model(robot.load_model(cfg.robot)), variants, params, keys)
+out["host"], out["accelerator"], out["rollouts"] = str(host), str(dev0), np.asarray(m.distance).tolist()
+print(json.dumps(out))
+'''
+
+
+def test_on_two_devices_a_native_run_keeps_every_array_on_the_host_device(tmp_path):
+    """Two virtual CPU devices, the first playing the accelerator: a native evolution's model, initial
+    state and variants, and a test chunk's inputs and outputs, all live on the host device. (One
+    device cannot show this: there every array is on the host anyway.)"""
+    import json
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(tmp_path / "evo")], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    host = [out["host"]]
+    assert out["host"] != out["accelerator"]
+    for what in ("model", "data0", "variants", "chunk_in", "chunk_out"):
+        assert out[what] == host, (what, out[what])
+    assert np.all(np.isfinite(out["distance"])) and np.all(np.isfinite(out["rollouts"]))

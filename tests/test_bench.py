@@ -125,7 +125,7 @@ def test_bench_sweep_part_times_real_generations_and_projects_them(tmp_path):
 
 @pytest.mark.parametrize("flags, message", [
     (["--backends", "gpu"], "--backends"), (["--seeds", "0"], "--seeds"), (["--horizon", "0"], "--horizon"),
-    (["--generations", "0"], "--generations"),
+    (["--generations", "1"], "--generations"),
 ])
 def test_bench_sweep_bad_arguments_are_named(tmp_path, flags, message):
     args = cli.build_parser().parse_args(["bench", "--part", "sweep", *flags, "--out", str(tmp_path / "s.json")])
