@@ -33,6 +33,16 @@ def _fmt_p(p) -> str:
     return "< 0.0005" if p < 0.0005 else f"{p:.3g}"
 
 
+def stage_device(stage: dict) -> str:
+    """What a stage ran on, for the wall-time table: the machine's device, or its host CPU where the
+    stage stepped native physics beside an accelerator (robot.stage_backend)."""
+    mach = stage.get("machine", {})
+    device = mach.get("device", "?")
+    if stage.get("physics") == ["native"] and mach.get("backend") not in (None, "cpu"):
+        return f"host CPU ({mach.get('cpus', '?')} cores; {device} idle)"
+    return device
+
+
 def render(ctx, paper: dict) -> str:
     from mjx_fable import reproduce
 
@@ -66,7 +76,7 @@ def render(ctx, paper: dict) -> str:
                 physics = ", ".join(s["physics"])
             if name not in SIMULATING:
                 physics = ""
-            lines.append(f"| {name} | {s['wall_s']:.1f} | {s['finished']} | {mach.get('device', '?')} | {physics} |")
+            lines.append(f"| {name} | {s['wall_s']:.1f} | {s['finished']} | {stage_device(s)} | {physics} |")
         elif name == "report":
             lines.append("| report | (this file) | | | |")
     total = sum(s["wall_s"] for k, s in stages.items() if k != "machine" and s.get("done"))

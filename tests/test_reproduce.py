@@ -146,3 +146,13 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     one = reproduce.read_table(csv)
     assert len(one) == 3 * 3 * 2 and set(one["ground"]) == {0.3, 0.5, 0.95}
     assert cli.main(["evaluate", str(out / "evolution" / "adapt_in_evo"), "study.nope=1", "--experiment", "grid"]) == 2
+
+
+def test_a_stage_that_ran_native_beside_a_gpu_names_the_host_in_the_report():
+    from mjx_fable import report
+
+    gpu = {"backend": "gpu", "device": "NVIDIA H200", "cpus": 16}
+    assert report.stage_device({"machine": gpu, "physics": ["native"]}) == "host CPU (16 cores; NVIDIA H200 idle)"
+    assert report.stage_device({"machine": gpu, "physics": ["mjx"]}) == "NVIDIA H200"
+    assert report.stage_device({"machine": {"backend": "cpu", "device": "cpu"}, "physics": ["native"]}) == "cpu"
+    assert report.stage_device({"machine": gpu}) == "NVIDIA H200"  # stages of older versions
