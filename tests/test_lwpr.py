@@ -536,3 +536,22 @@ def test_gated_passes_equal_the_dense_update_of_every_slot(cross):
                 assert int(jnp.max(count)) > 2 * 16  # three passes or more did run
     with pytest.raises(ValueError, match="update_chunk"):
         lwpr.LWPRConfig(n_in=2, update_chunk=-1)
+
+
+def test_gated_passes_in_float32_with_the_cerebellums_five_inputs():
+    """The cerebellum's own setting (5 inputs, K = 128, its Table 2 hyper-parameters, float32) on a
+    limit-cycle stream: the gated update keeps the dense one's field count at every step and its
+    predictions to float32 rounding carried through the stream (1e-4 of the target's range)."""
+    from mjx_fable import cerebellum
+
+    t = np.arange(1500) * 0.01
+    a = 2 * np.pi * 1.2 * t
+    X = jnp.asarray(np.stack([0.5 * np.sin(a), 0.5 * np.cos(a), 0.4 * np.sin(2 * a), 0.3 * np.cos(a + 1), 0.2 * np.sin(3 * a)], -1)
+                    * 8.0, jnp.float32)
+    Y = jnp.asarray(0.3 * np.sin(a + 0.5), jnp.float32)
+    dense = cerebellum.CerebellumConfig().lwpr_config()
+    y_d, count, s_d = _stream(dense, X, Y)
+    y_g, _, s_g = _stream(dataclasses.replace(dense, update_chunk=16), X, Y)
+    np.testing.assert_array_equal(np.asarray(s_g.n_rfs), np.asarray(s_d.n_rfs))
+    np.testing.assert_allclose(np.asarray(y_g), np.asarray(y_d), rtol=0, atol=1e-4 * 0.6)
+    assert int(s_d.n_rfs[-1]) > 16 and int(jnp.max(count)) > 1  # many fields, several gated at once
