@@ -195,3 +195,33 @@ def test_on_two_devices_a_native_run_keeps_every_array_on_the_host_device(tmp_pa
     for what in ("model", "data0", "variants", "chunk_in", "chunk_out"):
         assert out[what] == host, (what, out[what])
     assert np.all(np.isfinite(out["distance"])) and np.all(np.isfinite(out["rollouts"]))
+
+
+def test_evaluate_and_render_choose_by_the_rule_too(fake_gpu, monkeypatch):
+    """`mjx-fable evaluate` (experiments.evaluate_genome) and `mjx-fable render` (render.genome_trace) go
+    through the same per-call rule: with room for their batch they step natively (and say so); with
+    none, MJX."""
+    import pathlib
+
+    from mjx_fable import render
+
+    folder = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "evolve_default_cpu"  # a saved run
+    cfg = config.load(folder / "config.yaml", ["rollout.duration=0.1", "rollout.trace_every=5"])
+    x, _ = experiments.load_genome(folder / "best_genome.json", evolve.genome.genome_spec(evolve_pid=True))
+    monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "2")
+    rollout.backends_noted(clear=True)
+    experiments.evaluate_genome(cfg, folder / "best_genome.json", damping=[0.15], noise=[0.0], friction=[1.0, 0.5])  # 2 rollouts
+    assert rollout.backends_noted(clear=True) == ["native"]
+    render.genome_trace(cfg, x, damping=0.15, noise=0.0, schedule=((0.0, 1.0),))  # 1 rollout
+    assert rollout.backends_noted(clear=True) == ["native"]
+    monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "1")
+    picked = []
+
+    def stop(spec, in_axes):
+        picked.append(spec.backend)
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(rollout, "make_evaluate", stop)
+    with pytest.raises(RuntimeError, match="stop"):
+        experiments.evaluate_genome(cfg, folder / "best_genome.json", damping=[0.15], noise=[0.0], friction=[1.0, 0.5])
+    assert picked == ["mjx"]  # 2 rollouts > 1: MJX (stopped before it compiles)
