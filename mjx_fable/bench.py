@@ -10,7 +10,7 @@ For each batch size B, on the current JAX backend, in one process:
 * **mjx_step**: bare `mjx.step` of the same model, vmapped over B data, inside one jitted `lax.scan` of
   the same number of physics steps, open-loop sinusoidal torques. rollout_overhead = rollout wall /
   mjx_step wall (the cost of CPG + encoder noise + PID + streaming metrics + friction schedule).
-* **native**: `mujoco.rollout` (float64, C, a thread pool of `native_threads` = os.cpu_count() threads),
+* **native**: `mujoco.rollout` (float64, C, a thread pool of `native_threads` = `native.default_threads()`),
   B rollouts of the same model from the same keyframe, the same open-loop torques and number of
   physics steps, run in time chunks (the state output is B x chunk x nstate doubles).
   mjx_vs_native = rollout physics steps/s / native physics steps/s.
@@ -39,7 +39,7 @@ import numpy as np
 
 # config before evolve: config builds EvolveConfig() at import, which imports evolve's registry.
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, files, genome, robot, rollout
+from mjx_fable import evolve, files, genome, native, robot, rollout
 
 SCHEMA = 1
 OPEN_LOOP_AMPLITUDE = 0.8  # N m, open-loop hip torque amplitude for mjx_step and native (limit 1.56)
@@ -486,7 +486,7 @@ def main(args) -> int:
     unknown = skip - {"rollout", "mjx_step", "native", "generation"}
     if unknown:
         raise config_lib.ConfigError(f"--skip: unknown part(s) {sorted(unknown)}")
-    threads = int(getattr(args, "native_threads", None) or os.cpu_count() or 1)
+    threads = int(getattr(args, "native_threads", None) or native.default_threads())
     gen_pop = int(getattr(args, "gen_population", 10))
     seed = int(getattr(args, "seed", 0))
     out = Path(args.out)

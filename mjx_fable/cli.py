@@ -362,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--out", default="bench.json", help="JSON output path")
     be.add_argument("--repeats", type=int, default=3, help="timed calls per measurement (median reported)")
     be.add_argument("--skip", default="", help="parts to leave out, comma-separated: rollout,mjx_step,native,generation")
-    be.add_argument("--native-threads", type=int, default=None, help="native MuJoCo threads (default: os.cpu_count())")
+    be.add_argument("--native-threads", type=int, default=None, help="native MuJoCo threads (default: MJX_FABLE_NATIVE_THREADS, else the cores this process may use)")
     be.add_argument("--gen-population", type=int, default=10,
                     help="population of the timed evolve.make_generation call (0: skip it)")
     be.add_argument("--seed", type=int, default=0)

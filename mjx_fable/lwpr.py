@@ -500,11 +500,9 @@ def _update_gated(config: LWPRConfig, rfs: ReceptiveFields, xn, yn, w, dw, ddw, 
     k = w.shape[0]
     m = min(config.update_chunk, k)
     n_pad = -(-k // m) * m
-    g = gated.astype(jnp.int32)
-    n_gated = jnp.sum(g)
+    n_gated = jnp.sum(gated.astype(jnp.int32))
     # order[p]: the slot of the p-th gated field (slot order); the tail is padding (slot 0, never written).
-    order = jnp.zeros((n_pad,), jnp.int32).at[jnp.where(gated, jnp.cumsum(g) - 1, n_pad)].set(
-        jnp.arange(k, dtype=jnp.int32), mode="drop")
+    order = jnp.nonzero(gated, size=n_pad, fill_value=0)[0].astype(jnp.int32)
     lane = jnp.arange(m, dtype=jnp.int32)
 
     def one_pass(carry):

@@ -79,6 +79,7 @@ class Stepper:
         self._pool = None
         self._datas: list[mujoco.MjData] = []
         self._lock = threading.Lock()
+        self._last = None  # (damping and friction bytes, models) of the last call
         d = mujoco.MjData(m)
         mujoco.mj_resetDataKeyframe(m, d, 0)
         mujoco.mj_forward(m, d)
@@ -108,6 +109,16 @@ class Stepper:
             self._models[key] = m
         return m
 
+    def _models_for(self, damp: np.ndarray, mu: np.ndarray) -> list[mujoco.MjModel]:
+        """One model per robot; the list of the last call is reused while damping and friction stay the
+        same (every control step of a rollout between friction changes), sparing a per-robot lookup."""
+        key = (damp.tobytes(), mu.tobytes())
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        models = [self.model_for(dv, fv) for dv, fv in zip(damp.tolist(), mu.tolist())]
+        self._last = (key, models)
+        return models
+
     def step(self, bits: np.ndarray, ctrl: np.ndarray, damping: np.ndarray, friction: np.ndarray):
         """bits (..., 2 nstate) uint32, ctrl (..., nu), damping (...), friction (...) -> (bits, qpos, qvel)."""
         batch_shape = ctrl.shape[:-1]
@@ -119,13 +130,7 @@ class Stepper:
         mu = np.asarray(friction, np.float64).reshape(b)
         with self._lock:
             self._ensure_pool(b)
-            pairs = {}
-            models = []
-            for dv, fv in zip(damp.tolist(), mu.tolist()):
-                m = pairs.get((dv, fv))
-                if m is None:
-                    m = pairs[(dv, fv)] = self.model_for(dv, fv)
-                models.append(m)
+            models = self._models_for(damp, mu)
             state = np.empty((b, self.substeps, self.nstate))
             self._pool.rollout(models, self._datas, x, np.ascontiguousarray(u), nstep=self.substeps,
                                state=state, skip_checks=True)
@@ -141,7 +146,7 @@ class Stepper:
         bad = reset | ~np.isfinite(damp) | ~np.isfinite(mu) | ~np.all(np.isfinite(u[:, 0]), axis=1) \
             | ~np.all(np.isfinite(x), axis=1)
         new[bad] = np.nan
-        qpos, qvel = (a.copy() for a in _qpos_qvel(m, new))
+        qpos, qvel = _qpos_qvel(m, new)  # views of the fresh `new`, which nothing writes to after this
         out_bits = new.view(np.uint32).reshape(batch_shape + (2 * self.nstate,))
         return out_bits, qpos.reshape(batch_shape + (m.nq,)), qvel.reshape(batch_shape + (m.nv,))
 
