@@ -70,10 +70,12 @@ STAR_LEVELS = ((0.001, "***"), (0.01, "**"), (0.05, "*"))
 
 
 def tracking_error(traces: dict[str, dict], stem) -> list[Path]:
-    """Fig. 5A/E: position error |theta_ref - q| (rad), mean +- std over the 4 legs, vs time.
+    """Fig. 5A/E: position error |theta_ref - q| (rad) over the 4 legs vs time: the mean, and the band
+    between the 10 % and 90 % quantiles (linear interpolation between the legs' sorted errors), which
+    stays inside the legs' range, so never below 0 (a ± 1 std band of an absolute error can).
 
-    One panel per controller, shared y. std is the population std over the legs (ddof = 0).
-    CSV columns: controller, t_s, error_mean_rad, error_std_rad.
+    One panel per controller, shared y. std is the population std over the legs (ddof = 0), in the CSV only.
+    CSV columns: controller, t_s, error_mean_rad, error_q10_rad, error_q90_rad, error_std_rad.
     """
     tr = _check_traces(traces, ("t", "theta_ref", "q"))
     fig, axes = _panels(len(tr), sharey=True)
@@ -81,13 +83,14 @@ def tracking_error(traces: dict[str, dict], stem) -> list[Path]:
     for ax, (label, d) in zip(axes, tr.items()):
         err = np.abs(d["theta_ref"] - d["q"])
         mean, std = np.mean(err, axis=1), np.std(err, axis=1)
-        ok = np.isfinite(mean) & np.isfinite(std)
-        ax.fill_between(d["t"], mean - std, mean + std, where=ok, color="tab:blue", alpha=0.3, lw=0,
-                        label="± 1 std over legs")
+        q10, q90 = np.quantile(err, [0.1, 0.9], axis=1)
+        ok = np.isfinite(q10) & np.isfinite(q90)
+        ax.fill_between(d["t"], q10, q90, where=ok, color="tab:blue", alpha=0.3, lw=0,
+                        label="10–90 % of legs")
         ax.plot(d["t"], mean, color="tab:blue", lw=1.0, label="mean over legs")
         _titled(ax, label, "time (s)", "position error |θ_ref − q| (rad)")
         frames.append(pd.DataFrame({"controller": label, "t_s": d["t"], "error_mean_rad": mean,
-                                    "error_std_rad": std}))
+                                    "error_q10_rad": q10, "error_q90_rad": q90, "error_std_rad": std}))
     axes[0].legend(loc="upper right", fontsize="small")
     return _save(fig, frames, stem)
 
@@ -326,6 +329,39 @@ def fitness_curves(curves: dict[str, np.ndarray], stem, ylabel="best distance (m
     ax.legend(handles=ax.get_legend_handles_labels()[0] + band, loc="lower right", fontsize="small")
     ax.set_xlabel("generation")
     ax.set_ylabel(ylabel)
+    return _save(fig, frames, stem)
+
+
+def evolution_fitness(generation, best, mean, stem, title: str = "", ylabel: str = "distance (m)") -> list[Path]:
+    """One evolution (`mjx-fable evolve`'s fitness.png): per generation, each run's best and mean score
+    of its population, one colour per run (best solid, mean dashed).
+
+    generation: (G,) the logged generation numbers (0-based); best, mean: (n_runs, G), NaN where unknown
+    (drawn as gaps).
+    CSV columns: run, generation, best, mean.
+    """
+    gen = np.asarray(generation, np.float64)
+    cv = _check_curves({"best": best, "mean": mean})
+    b, m = cv["best"], cv["mean"]
+    if b.shape != m.shape or gen.shape != (b.shape[1],):
+        raise ValueError(f"best {b.shape}, mean {m.shape} and generation {gen.shape}: expected (n_runs, G) twice and (G,)")
+    fig = _figure((6.0, 4.0))
+    ax = fig.add_subplot()
+    frames = []
+    for r in range(b.shape[0]):
+        color = f"C{r % 10}"
+        ax.plot(gen, b[r], color=color, lw=1.4, marker="." if len(gen) < 30 else None,
+                label=f"run {r}" if b.shape[0] <= 10 else None)
+        ax.plot(gen, m[r], color=color, lw=1.0, ls="--")
+        frames.append(pd.DataFrame({"run": r, "generation": gen.astype(int), "best": b[r], "mean": m[r]}))
+    style = [Line2D([], [], color="0.3", lw=1.4, label="best of the population"),
+             Line2D([], [], color="0.3", lw=1.0, ls="--", label="mean of the population")]
+    ax.legend(handles=ax.get_legend_handles_labels()[0] + style, loc="best", fontsize="small")
+    ax.set_xlabel("generation")
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.grid(True, lw=0.3, alpha=0.5)
     return _save(fig, frames, stem)
 
 

@@ -78,13 +78,37 @@ def test_user_backend_untouched_and_no_pyplot(traces, tmp_path):
 def test_tracking_error_csv_is_mean_and_std_over_legs(traces, tmp_path):
     stem = tmp_path / "fig5_error"
     df = _written(plots.tracking_error(traces, stem), stem)
-    assert list(df.columns) == ["controller", "t_s", "error_mean_rad", "error_std_rad"]
+    assert list(df.columns) == ["controller", "t_s", "error_mean_rad", "error_q10_rad", "error_q90_rad", "error_std_rad"]
     for c, d in traces.items():
         sub = df[df.controller == c]
         err = np.abs(d["theta_ref"] - d["q"])
         np.testing.assert_allclose(sub.t_s, d["t"], rtol=0, atol=TOL)
         np.testing.assert_allclose(sub.error_mean_rad, np.mean(err, axis=1), rtol=0, atol=TOL)
         np.testing.assert_allclose(sub.error_std_rad, np.std(err, axis=1), rtol=0, atol=TOL)
+
+
+def test_tracking_error_band_is_the_10_90_quantiles_and_never_below_zero(tmp_path, monkeypatch):
+    # One leg far off, three on track: mean - std < 0, a band of an absolute error must not go there.
+    t = np.arange(6) * 0.1
+    theta_ref = np.zeros((6, 4))
+    q = np.zeros((6, 4))
+    q[:, 3] = np.linspace(0.2, 1.0, 6)
+    q[:, 2] = 0.05
+    drawn = []
+    real_save = plots._save
+    monkeypatch.setattr(plots, "_save", lambda fig, frames, stem: drawn.append(fig) or real_save(fig, frames, stem))
+    stem = tmp_path / "band"
+    df = _written(plots.tracking_error({"a": {"t": t, "theta_ref": theta_ref, "q": q}}, stem), stem)
+    # By hand: 4 sorted errors e0 <= .. <= e3; linear interpolation puts 10 % at 0.3 of the way e0 -> e1
+    # and 90 % at 0.7 of the way e2 -> e3.
+    e = np.sort(np.abs(q - theta_ref), axis=1)
+    lo, hi = e[:, 0] + 0.3 * (e[:, 1] - e[:, 0]), e[:, 2] + 0.7 * (e[:, 3] - e[:, 2])
+    np.testing.assert_allclose(df.error_q10_rad, lo, rtol=0, atol=TOL)
+    np.testing.assert_allclose(df.error_q90_rad, hi, rtol=0, atol=TOL)
+    assert (df.error_mean_rad - df.error_std_rad < 0).all()  # the case a ± std band gets wrong
+    (band,) = [c for c in drawn[0].axes[0].collections if len(c.get_paths())]
+    y = np.concatenate([p.vertices[:, 1] for p in band.get_paths()])
+    assert y.min() >= 0 and y.min() == pytest.approx(lo.min()) and y.max() == pytest.approx(hi.max())
 
 
 def test_contribution_ratios_csv(traces, tmp_path):
@@ -222,6 +246,29 @@ def test_fitness_curves_csv(tmp_path):
         for name, q in (("median", 50), ("q25", 25), ("q75", 75)):
             np.testing.assert_allclose(sub[sub.series == name].value, np.percentile(y, q, axis=0), rtol=0, atol=TOL)
         assert sub[sub.series != "run"].run.isna().all()
+
+
+def test_evolution_fitness_csv_and_one_line_pair_per_run(tmp_path, monkeypatch):
+    rng = np.random.default_rng(5)
+    best = rng.random((3, 7)) + 1.0
+    mean = best - 0.5
+    mean[1, 4] = np.nan  # unknown: a gap
+    drawn = []
+    real_save = plots._save
+    monkeypatch.setattr(plots, "_save", lambda fig, frames, stem: drawn.append(fig) or real_save(fig, frames, stem))
+    stem = tmp_path / "fitness"
+    df = _written(plots.evolution_fitness(np.arange(7), best, mean, stem, title="tiny"), stem)
+    assert list(df.columns) == ["run", "generation", "best", "mean"]
+    for r in range(3):
+        sub = df[df.run == r]
+        assert list(sub.generation) == list(range(7))
+        np.testing.assert_allclose(sub.best, best[r], rtol=0, atol=TOL)
+        np.testing.assert_allclose(sub["mean"], mean[r], rtol=0, atol=TOL)
+    ax = drawn[0].axes[0]
+    assert len(ax.lines) == 6  # best and mean of each run
+    np.testing.assert_allclose(ax.lines[2].get_ydata(), best[1])
+    with pytest.raises(ValueError, match="generation"):
+        plots.evolution_fitness(np.arange(6), best, mean, tmp_path / "bad")
 
 
 def test_nan_is_drawn_as_a_gap(traces, tmp_path):
