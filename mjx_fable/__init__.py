@@ -38,9 +38,25 @@ if (sys.platform.startswith("linux") and "MUJOCO_GL" not in os.environ
     if ctypes.util.find_library("EGL"):
         os.environ["MUJOCO_GL"] = "egl"
 
+# A MUJOCO_GL that MuJoCo does not accept makes `import mujoco` itself raise, which would stop every
+# command with a traceback. It is recorded here and MuJoCo imported without GL ("disable"), so that only
+# rendering fails, with a line naming the variable (mjx_fable.render.check_gl); the variable is then put
+# back as it was, for subprocesses. Linux's values (mujoco/rendering/classic/gl_context.py), lower-cased.
+_GL_OK = ("", "glfw", "egl", "osmesa", "glx", "enable", "enabled", "on", "true", "1",
+          "disable", "disabled", "off", "false", "0")
+_gl = os.environ.get("MUJOCO_GL")
+INVALID_MUJOCO_GL = _gl if (sys.platform.startswith("linux") and _gl is not None
+                            and _gl.lower().strip() not in _GL_OK) else None
+if INVALID_MUJOCO_GL is not None:
+    os.environ["MUJOCO_GL"] = "disable"
+
 # mujoco-mjx prints "Failed to import warp" on import when its optional Warp backend is absent;
 # the JAX backend used here does not need it, so keep that line out of users' output.
-with contextlib.redirect_stdout(io.StringIO()):
-    from mujoco import mjx as _mjx  # noqa: F401
+try:
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx as _mjx  # noqa: F401
+finally:
+    if INVALID_MUJOCO_GL is not None:
+        os.environ["MUJOCO_GL"] = INVALID_MUJOCO_GL
 
 __version__ = "0.1.0"

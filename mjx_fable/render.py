@@ -8,12 +8,18 @@ frame is set by `mj_kinematics` from the recorded positions; a camera tracks the
 
 Headless: `MUJOCO_GL=egl` (set by `mjx_fable` on Linux without a display, unless already set) renders
 through EGL on the GPU machine and through Mesa's EGL on a CPU machine; `osmesa` also works where Mesa's
-OSMesa is installed. Without any GL backend `RenderError` says so instead of a crash. Files are written
-with imageio: `.gif` through Pillow, `.mp4` (H.264) through imageio-ffmpeg's bundled ffmpeg.
+OSMesa is installed, `glfw` on a machine with a display. Without any GL backend, or with a MUJOCO_GL that
+MuJoCo does not know (mjx_fable imports MuJoCo without GL then, so that every other command works),
+`RenderError` says so instead of a crash. `.mp4` (H.264) is written through imageio-ffmpeg's bundled
+ffmpeg, every frame; `.gif` with Pillow, small: at most GIF_MAX_FPS frames
+per second (every k-th frame, played in real time) in one GIF_COLORS-colour palette shared by all
+frames, without dithering (a 2 s clip at 640x480: 2.79 MB with every frame in per-frame palettes,
+0.22 MB so).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from pathlib import Path
@@ -26,6 +32,9 @@ from mjx_fable import files
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 DEFAULT_SIZE = (640, 480)  # width, height: multiples of 16, as H.264 encoders want
+GIF_MAX_FPS = 12.5  # a GIF keeps every k-th frame, the smallest k that gets at most this rate
+GIF_COLORS = 64  # one palette for the whole GIF (32 shifts the torso's orange visibly)
+GL_BACKENDS = ("egl", "osmesa", "glfw")  # the MUJOCO_GL values for Linux: headless EGL, headless OSMesa, a display
 
 
 class RenderError(config_lib.ConfigError):
@@ -69,9 +78,22 @@ def render_model(robot_cfg) -> mujoco.MjModel:
     return spec.compile()
 
 
+def check_gl() -> None:
+    """RenderError when MUJOCO_GL held a value MuJoCo does not accept at import (mjx_fable then imported it
+    without GL; `mjx_fable.INVALID_MUJOCO_GL`): a command that renders fails at once, naming the variable
+    and the values that work, before it evaluates anything."""
+    import mjx_fable
+
+    if mjx_fable.INVALID_MUJOCO_GL is not None:
+        raise RenderError(f"MUJOCO_GL={mjx_fable.INVALID_MUJOCO_GL!r} is not a GL backend MuJoCo knows; set MUJOCO_GL to "
+                          "egl (headless, libEGL: Mesa or the NVIDIA driver), osmesa (headless, libOSMesa) or glfw "
+                          "(a display), or unset it")
+
+
 def _renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
     if width % 2 or height % 2 or width < 16 or height < 16:
         raise RenderError(f"--size: width and height must be even and >= 16, got {width}x{height}")
+    check_gl()
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, height)
     try:
@@ -152,8 +174,27 @@ def frames(model: mujoco.MjModel, trace: dict, title: str = "", size: tuple[int,
     return out
 
 
+def gif_step(fps: float) -> int:
+    """Every how many frames a GIF keeps one: the smallest k with fps / k <= GIF_MAX_FPS."""
+    return max(1, math.ceil(fps / GIF_MAX_FPS - 1e-9))
+
+
+def _gif(path: Path, video: np.ndarray, fps: float) -> None:
+    """A small GIF: every gif_step(fps)-th frame, played in real time, quantized without dithering to one
+    GIF_COLORS-colour palette taken from up to 8 frames spread over the clip."""
+    from PIL import Image
+
+    kept = video[:: gif_step(fps)]
+    sample = np.concatenate(list(kept[:: max(1, len(kept) // 8)]), axis=0)
+    palette = Image.fromarray(sample).quantize(colors=GIF_COLORS, method=Image.Quantize.MEDIANCUT)
+    images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in kept]
+    images[0].save(path, format="GIF", save_all=True, append_images=images[1:], loop=0,
+                   duration=1000.0 * gif_step(fps) / fps)  # ms per frame
+
+
 def write_video(path: str | Path, video: np.ndarray, fps: float) -> Path:
-    """Write frames as .mp4 (H.264, yuv420p) or .gif, atomically (a temporary file renamed)."""
+    """Write frames as .mp4 (H.264, yuv420p, every frame) or .gif (small: see the module docstring),
+    atomically (a temporary file renamed)."""
     import imageio.v2 as imageio
 
     path = Path(path)
@@ -167,7 +208,7 @@ def write_video(path: str | Path, video: np.ndarray, fps: float) -> Path:
             # warning about forking a multithreaded process does not apply to it.
             warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
             if path.suffix.lower() == ".gif":
-                imageio.mimsave(tmp, list(video), duration=1000.0 / fps, loop=0)  # Pillow: duration in ms
+                _gif(tmp, video, fps)
             else:
                 with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
                                         pixelformat="yuv420p", macro_block_size=16, quality=7) as w:
@@ -181,10 +222,14 @@ def write_video(path: str | Path, video: np.ndarray, fps: float) -> Path:
 
 def render_trace(model: mujoco.MjModel, trace: dict, out: str | Path, fps: float, title: str = "",
                  size: tuple[int, int] = DEFAULT_SIZE) -> dict:
-    """frames + write_video; returns {file, frames, fps, seconds}."""
+    """frames + write_video; returns {file, frames, fps, seconds, bytes} of the file written (a GIF keeps
+    every gif_step(fps)-th frame)."""
     video = frames(model, trace, title, size)
     path = write_video(out, video, fps)
-    return {"file": str(path), "frames": int(len(video)), "fps": fps, "seconds": len(video) / fps}
+    step = gif_step(fps) if path.suffix.lower() == ".gif" else 1
+    n = len(video[::step])
+    return {"file": str(path), "frames": int(n), "fps": fps / step, "seconds": n * step / fps,
+            "bytes": path.stat().st_size}
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -197,10 +242,14 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def parse_friction(text: str) -> tuple[tuple[float, float], ...]:
     """`0.5` (constant) or `0:1,50:0,100:0.5` (time s : coefficient, ...) -> a friction schedule."""
+    items = text.split(",")
+    empty = [i for i, x in enumerate(items) if not x.strip()]
+    if empty:
+        raise RenderError(f"--friction: item {empty[0] + 1} of {text!r} is empty")
     try:
         if ":" not in text:
             return ((0.0, float(text)),)
-        return tuple((float(t), float(mu)) for t, mu in (item.split(":") for item in text.split(",") if item.strip()))
+        return tuple((float(t), float(mu)) for t, mu in (item.split(":") for item in items))
     except ValueError:
         raise RenderError(f"--friction: expected a coefficient or t:mu,t:mu,..., got {text!r}") from None
 

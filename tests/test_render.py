@@ -45,11 +45,11 @@ def test_frames_replay_the_trace():
 
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # ffmpeg started by subprocess (exec at once)
 def test_render_cli_writes_gif_and_mp4_of_an_evaluated_rollout(tmp_path, capsys):
-    for suffix in (".gif", ".mp4"):
+    for suffix, frames in ((".gif", 13), (".mp4", 25)):  # seconds x fps frames; a GIF every 2nd (12.5 fps)
         out = tmp_path / f"gait{suffix}"
         assert cli.main(["render", str(GENOME), "--seconds", "1", "--fps", "25", "--size", SIZE, "--out", str(out)]) == 0
         video = _read(out)
-        assert video.shape[0] == 25 and video.shape[1:3] == (128, 160), video.shape  # seconds x fps frames
+        assert video.shape[0] == frames and video.shape[1:3] == (128, 160), video.shape
         assert video.std() > 10 and np.abs(video[0].astype(int) - video[-1].astype(int)).mean() > 1
     assert "wrote" in capsys.readouterr().err
     # The torso moves during the rollout the frames replay (its trace, same evaluation as the video's).
@@ -59,6 +59,47 @@ def test_render_cli_writes_gif_and_mp4_of_an_evaluated_rollout(tmp_path, capsys)
     trace, metrics = render.genome_trace(cfg, x, damping=0.15, noise=0.0, schedule=((0.0, 1.0),))
     assert trace["qpos"].shape == (25, 11) and np.linalg.norm(trace["xy"][-1] - trace["xy"][0]) > 0.005
     np.testing.assert_array_equal(trace["qpos"][:, :2], trace["xy"])
+
+
+def test_a_gif_is_small_every_other_frame_in_one_64_colour_palette(tmp_path):
+    model = render.render_model(config.RobotConfig())
+    video = render.frames(model, _walk(20), "walk", (320, 240))
+    info = render.write_video(tmp_path / "w.gif", video, 25.0)
+    from PIL import Image
+
+    with Image.open(info) as im:
+        durations, colours = [], set()
+        for i in range(im.n_frames):
+            im.seek(i)
+            durations.append(im.info["duration"])
+            colours |= {c for _, c in im.convert("RGB").getcolors(maxcolors=1 << 16)}
+    assert im.n_frames == 10 and durations == [80] * 10  # every 2nd of 20 frames at 25 fps: real time
+    assert len(colours) <= render.GIF_COLORS
+    naive = tmp_path / "naive.gif"  # every frame, imageio's default (a palette per frame)
+    imageio.mimsave(naive, list(video), duration=40, loop=0)
+    assert info.stat().st_size < naive.stat().st_size / 3, (info.stat().st_size, naive.stat().st_size)
+    kept = video[::2].astype(int)
+    assert np.abs(_read(info).astype(int) - kept).mean() < 6  # the palette keeps the picture
+
+
+def test_an_unknown_mujoco_gl_is_one_line_naming_the_values_that_work(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": "bogus"}
+    p = subprocess.run([sys.executable, "-m", "mjx_fable.cli", "--no-cache", "render", str(GENOME), "--seconds", "0.2",
+                        "--out", str(tmp_path / "v.gif")], env=env, capture_output=True, text=True, timeout=300)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
+    assert len(lines) == 1 and "MUJOCO_GL='bogus'" in lines[0], lines
+    assert all(v in lines[0] for v in ("egl", "osmesa", "glfw"))
+    assert not (tmp_path / "v.gif").exists()
+    # Commands that do not render are not stopped by it.
+    p = subprocess.run([sys.executable, "-c", "import mjx_fable, mujoco, os; print(mjx_fable.INVALID_MUJOCO_GL, "
+                        "os.environ['MUJOCO_GL'], mujoco.MjModel.from_xml_string('<mujoco/>').nq)"],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0 and p.stdout.split() == ["bogus", "bogus", "0"], p.stderr[-2000:]
 
 
 def test_a_saved_trace_replays_and_bad_options_are_named(tmp_path, capsys, monkeypatch):
