@@ -8,6 +8,7 @@ keys, bounds, files) are printed as one line naming the problem, with exit statu
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -108,8 +109,12 @@ def format_generation(row: dict) -> str:
 
 
 def _parse_floats(text: str, name: str) -> list[float]:
+    items = text.split(",")
+    empty = [i for i, x in enumerate(items) if not x.strip()]
+    if empty:
+        raise config_lib.ConfigError(f"--{name}: item {empty[0] + 1} of {text!r} is empty")
     try:
-        return [float(x) for x in text.split(",") if x.strip()]
+        return [float(x) for x in items]
     except ValueError:
         raise config_lib.ConfigError(f"--{name}: expected comma-separated numbers, got {text!r}") from None
 
@@ -147,6 +152,7 @@ def cmd_evaluate(args) -> int:
         noise = noise * len(damping)
     friction = _parse_floats(args.friction, "friction")
     if args.json:
+        files.check_replaceable(args.json, args.force)
         files.check_writable(Path(args.json).parent)  # before compiling
     res = experiments.evaluate_genome(
         cfg, genome_path, damping, noise, friction, repeats=args.repeats, run=args.run, seed=args.seed, x64=args.x64
@@ -188,6 +194,7 @@ def _evaluate_experiment(args, genome_path: Path, base) -> int:
     x, record = experiments.load_genome(genome_path, gspec, args.run)
     ctrl = experiments.Controller(cfg.name, cfg.name, int(record.get("run") or 0), cfg, np.asarray(x, np.float32))
     if args.csv:
+        files.check_replaceable(args.csv, args.force)
         files.check_writable(Path(args.csv).parent)  # before compiling
     fn = {"base": experiments.base_comparison, "grid": experiments.robustness_grid,
           "dynamic": experiments.dynamic_friction}[args.experiment]
@@ -212,16 +219,28 @@ def _evaluate_experiment(args, genome_path: Path, base) -> int:
 def cmd_reproduce(args) -> int:
     from mjx_fable import reproduce
 
-    out = Path(args.out) if args.out else Path("runs") / f"reproduce_{args.scale}_{time.strftime('%Y%m%d-%H%M%S')}"
+    scale = args.scale or "paper"
+    out = Path(args.out) if args.out else Path("runs") / f"reproduce_{scale}_{time.strftime('%Y%m%d-%H%M%S')}"
     saved = out / reproduce.STUDY_FILE
+    if saved.is_file():  # continuing a study: at its own scale
+        scale = reproduce._saved_scale(saved)
+        if args.scale is not None and args.scale != scale:
+            raise config_lib.ConfigError(
+                f"--scale {args.scale}: {out} holds a {scale}-scale study ({saved}); continue it without --scale "
+                f"(or with --scale {scale}), or choose another --out")
     if saved.is_file() and args.config is None and not args.overrides:
-        # Continuing a study: its saved settings, whatever --scale says.
-        study = config_lib.load_study(saved, scale=reproduce._saved_scale(saved))
+        study = config_lib.load_study(saved, scale=scale)  # its saved settings
     else:
-        study = config_lib.load_study(args.config, args.overrides, scale=args.scale)
+        study = config_lib.load_study(args.config, args.overrides, scale=scale)
     console = _console()
     runs = study.sweep.arm("adapt_in_evo").evolve.n_runs
     console.print(f"[bold]mjx-fable reproduce[/] {study.sweep.name} ({study.scale} scale, {runs} run(s) per arm) -> {out}")
+    for arm, c in study.sweep.arms:
+        console.print(f"  {arm}: {c.evolve.generations} generations x {_describe(c)}")
+    t = study.study
+    console.print(f"  tests: base {t.base_repeats} x {t.base_duration:g} s, grid {t.grid_robots} robots x "
+                  f"{len(t.grid_frictions)} frictions x {t.grid_repeats} x {t.grid_duration:g} s, dynamic "
+                  f"{t.dynamic_repeats} x {t.dynamic_duration:g} s")
     stages = reproduce.run(study, out, redo=args.redo, x64=args.x64, log=console.print, until=args.until)
     total = sum(s["wall_s"] for k, s in stages.items() if k != "machine")
     console.print(f"done: {total:.1f} s of stages; report in {out / 'report.md'}")
@@ -233,12 +252,14 @@ def cmd_render(args) -> int:
     is evaluated now, with the trace the video replays) or a traces.npz of `reproduce` (replayed)."""
     from mjx_fable import experiments, genome, render, reproduce
 
+    render.check_gl()  # an unknown MUJOCO_GL: one line now, not after the evaluation
     console = _console()
     source = Path(args.source)
     size = render.parse_size(args.size)
     out = Path(args.out)
     if out.suffix.lower() not in render.VIDEO_SUFFIXES:
         raise config_lib.ConfigError(f"--out: {out} must end in {' or '.join(render.VIDEO_SUFFIXES)}")
+    files.check_replaceable(out, args.force)
     files.check_writable(out.parent)
     if source.suffix == ".npz":
         traces = reproduce.load_traces(source)
@@ -273,6 +294,10 @@ def cmd_render(args) -> int:
         cfg = config_lib.load(base, [*args.overrides, *extra])
         x, record = experiments.load_genome(genome_path, genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid), args.run)
         schedule = render.parse_friction(args.friction)
+        late = [t for t, _ in schedule if t >= args.seconds]
+        if late:
+            raise config_lib.ConfigError(f"--friction: the switch at {late[0]:g} s lies past the rollout's end "
+                                         f"(--seconds {args.seconds:g}); it would never happen")
         console.print(f"[bold]mjx-fable render[/] {genome_path} (run {record.get('run')}, {cfg.rollout.controller}): "
                       f"{args.seconds:g} s, damping {args.damping:g}, noise {args.noise:g}, friction {args.friction} -> {out}")
         trace, metrics = render.genome_trace(cfg, x, damping=args.damping, noise=args.noise, schedule=schedule, seed=args.seed)
@@ -326,12 +351,16 @@ def build_parser() -> argparse.ArgumentParser:
                          "e.g. study.grid_robots=15): base = nominal robot, grid = robots x frictions, "
                          "dynamic = friction 1 -> 0 -> 0.5")
     ea.add_argument("--csv", default=None, help="with --experiment: write the per-rollout table to this CSV")
+    ea.add_argument("--force", action="store_true",
+                    help="let --json/--csv replace an existing file of a run or study (refused otherwise)")
     ea.set_defaults(fn=cmd_evaluate)
 
     rp = sub.add_parser("reproduce", help="the paper's whole protocol: evolutions, tests, statistics, figures, report")
     rp.add_argument("--out", default=None, help="output folder (default runs/reproduce_<scale>_<time>); an existing one continues")
-    rp.add_argument("--scale", default="paper", choices=list(config_lib.SCALES),
-                    help="paper: the paper's budgets; quick: the same code path in minutes on a CPU")
+    rp.add_argument("--scale", default=None, choices=list(config_lib.SCALES),
+                    help="paper (default): the paper's budgets; quick: the same code path in minutes on a CPU, its "
+                         "sizes applied on top of --config's (only overrides beat them); an existing study "
+                         "continues at its own scale")
     rp.add_argument("--config", default=None, help="a sweep file with the arms adapt_after_evo/adapt_in_evo and a study section")
     rp.add_argument("--redo", default=None, help="rerun this stage and every later one (evolve select base dynamic grid stats figures report)")
     rp.add_argument("--until", default=None, help="stop after this stage (e.g. simulate on a GPU, analyse elsewhere)")
@@ -354,6 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--run", type=int, default=None, help="which run of a multi-run file (default: the best)")
     rd.add_argument("--seed", type=int, default=0, help="encoder-noise key")
     rd.add_argument("--out", default="gait.mp4", help="output video: .mp4 or .gif")
+    rd.add_argument("--force", action="store_true", help="let --out replace an existing file of a run or study")
     rd.set_defaults(fn=cmd_render)
 
     be = sub.add_parser("bench", help="throughput benchmark: rollout vs bare mjx.step vs native MuJoCo")
@@ -382,13 +412,32 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--backends", default=None, help="with --part sweep: physics backends to time (default mjx,native)")
     be.add_argument("--horizon", type=float, default=None, help="with --part sweep: seconds per evaluation (default 12)")
     be.add_argument("--generations", type=int, default=None, help="with --part sweep: generations timed, >= 2 (default 2)")
+    be.add_argument("--force", action="store_true", help="let --out replace an existing file of a run or study")
     be.add_argument("overrides", nargs="*", help="config overrides for the benchmarked robot, e.g. robot.cone=pyramidal")
     be.set_defaults(fn=cmd_bench)
     return p
 
 
+# A `section.key=value` override (or a top-level `key=value`, e.g. name=x; `arms.NAME.section.key=value`).
+_OVERRIDE = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*(\.[A-Za-z0-9_-]+)*=")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line, with `section.key=value` overrides anywhere after the command (argparse takes
+    only the ones right after the positional arguments; the rest come back unrecognised and join them,
+    in order). Anything else unrecognised is argparse's usual error."""
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    bad = [a for a in rest if not _OVERRIDE.match(a)]
+    if bad:
+        parser.error(f"unrecognized arguments: {' '.join(bad)}")
+    if rest:
+        args.overrides = [*args.overrides, *rest]
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse_args(argv)
     if not args.no_cache:
         from mjx_fable import cache
 
@@ -398,6 +447,39 @@ def main(argv: list[str] | None = None) -> int:
     except (config_lib.ConfigError, files.FileError, FileNotFoundError, FileExistsError) as e:
         print(f"mjx-fable {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except Exception as e:  # noqa: BLE001 - only out-of-memory is turned into a line; the rest is re-raised
+        if not _out_of_memory(e):
+            raise
+        print(f"mjx-fable {args.command}: error: out of memory ({_first_line(e)}); lower {_to_lower(args)}", file=sys.stderr)
+        return 2
+
+
+def _out_of_memory(e: BaseException) -> bool:
+    """numpy's MemoryError, or XLA's RESOURCE_EXHAUSTED (jax's JaxRuntimeError / XlaRuntimeError): what the
+    memory estimate (mjx_fable.memory) did not foresee."""
+    if isinstance(e, MemoryError):
+        return True
+    return type(e).__name__ in ("JaxRuntimeError", "XlaRuntimeError") and "RESOURCE_EXHAUSTED" in str(e)
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0]}" if text else type(e).__name__
+
+
+def _to_lower(args) -> str:
+    """The options that size what a command allocates, for an out-of-memory line."""
+    if args.command == "evolve":
+        return "evolve.population (or evolve.n_runs, the variants)"
+    if args.command == "evaluate":
+        if getattr(args, "experiment", None):
+            return "study.max_batch (or the test's sizes, e.g. study.grid_robots, study.grid_repeats)"
+        return "--repeats (or the robots and frictions: --damping, --noise, --friction)"
+    if args.command == "reproduce":
+        return "study.max_batch, evolve.population or the tests' sizes (study.grid_robots, study.grid_repeats)"
+    if args.command == "render":
+        return "--seconds, --fps or --size"
+    return "--batches"
 
 
 if __name__ == "__main__":

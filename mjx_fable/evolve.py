@@ -34,7 +34,7 @@ from evosax import algorithms as evosax_algorithms
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
-from mjx_fable import files, genome, pid, robot, rollout
+from mjx_fable import files, genome, memory, pid, robot, rollout
 
 STRATEGIES = config_lib.STRATEGIES  # evosax class names usable in `evolve.strategy`
 INVALID_FITNESS = 1e6  # m of "negative distance"; worse than any walk
@@ -118,11 +118,13 @@ def initial_mean(cfg: config_lib.ExperimentConfig, gspec: genome.GenomeSpec) -> 
 def _fitness(metrics: rollout.Metrics, cfg: config_lib.EvolveConfig = config_lib.EvolveConfig()
              ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(fitness to minimise, score, invalid flag) per individual from (P, V) metrics; the score is the
-    mean distance over the variants, or their `cfg.fitness_quantile`-quantile (evolve.fitness)."""
+    mean distance over the variants, or their `cfg.fitness_quantile`-quantile (evolve.fitness); with
+    evolve.fitness_fall = until_fall a rollout that flipped counts the distance it had walked when it did."""
+    per_variant = metrics.distance_until_fall if cfg.fitness_fall == "until_fall" else metrics.distance
     if cfg.fitness == "quantile":
-        distance = jnp.quantile(metrics.distance, cfg.fitness_quantile, axis=-1)
+        distance = jnp.quantile(per_variant, cfg.fitness_quantile, axis=-1)
     else:
-        distance = jnp.mean(metrics.distance, axis=-1)
+        distance = jnp.mean(per_variant, axis=-1)
     invalid = jnp.any(metrics.invalid, axis=-1) | ~jnp.isfinite(distance)
     fitness = jnp.where(invalid, INVALID_FITNESS, -distance)
     return fitness, jnp.where(invalid, 0.0, distance), invalid
@@ -403,17 +405,55 @@ class _Arm(NamedTuple):
     folder: Path
 
 
-def _check_resume(out: Path, saved_file: Path, resume: bool, same: Callable[[], bool]) -> None:
-    if resume:
-        if not saved_file.is_file():
-            raise FileNotFoundError(f"--resume: {saved_file} not found; nothing to resume in {out}")
-        if not same():
-            raise config_lib.ConfigError(
-                f"--resume: the config differs from the one saved in {saved_file}; "
-                "resume with the same config (or without --config/overrides, which loads the saved one)"
-            )
-    elif has_checkpoint(out):
-        raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+def _generations(cfg) -> int:
+    return (cfg.arms[0][1] if isinstance(cfg, config_lib.SweepConfig) else cfg).evolve.generations
+
+
+def _with_generations(cfg, n: int):
+    """`cfg` (an ExperimentConfig or a SweepConfig, every arm) with evolve.generations = n."""
+    if isinstance(cfg, config_lib.SweepConfig):
+        return dataclasses.replace(cfg, arms=tuple((a, _with_generations(c, n)) for a, c in cfg.arms))
+    return dataclasses.replace(cfg, evolve=dataclasses.replace(cfg.evolve, generations=n))
+
+
+# Files that make a folder another kind of output than the one being started (a run, a sweep, a study).
+_FOREIGN = {"config.yaml": ("sweep.yaml", "study.yaml", "stages.json"),
+            "sweep.yaml": ("config.yaml", "study.yaml", "stages.json")}
+
+
+def _check_resume(out: Path, saved_file: Path, resume: bool, load_saved: Callable[[], object], wanted) -> bool:
+    """Whether `out` may take this run: a fresh run needs a folder without a checkpoint (a folder whose run
+    never checkpointed a generation holds nothing a resume would keep, and is started over) and without
+    another kind of output; a resume needs the saved config to equal `wanted`, except that
+    evolve.generations may be raised (then True: the saved config is rewritten with the new count)."""
+    if not resume:
+        if has_checkpoint(out):
+            raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+        foreign = [n for n in _FOREIGN[saved_file.name] if (out / n).is_file()]
+        if foreign:
+            raise FileExistsError(f"{out} holds {foreign[0]} of another run, sweep or study; choose another --out")
+        return False
+    if not saved_file.is_file():
+        raise FileNotFoundError(f"--resume: {saved_file} not found; nothing to resume in {out}")
+    saved = load_saved()
+    if saved == wanted:
+        return False
+    old, new = _generations(saved), _generations(wanted)
+    if _with_generations(saved, new) == wanted:
+        if new > old:
+            return True
+        raise config_lib.ConfigError(f"--resume: evolve.generations can be raised on resume, not lowered "
+                                     f"(saved in {saved_file}: {old}, asked: {new})")
+    raise config_lib.ConfigError(
+        f"--resume: the config differs from the one saved in {saved_file}; resume with the same config (or without "
+        "--config/overrides, which loads the saved one); only evolve.generations may be raised"
+    )
+
+
+def _check_saved(out: Path, saved_file: Path, resume: bool) -> None:
+    """Before the lock creates the folder: a resume needs a saved config."""
+    if resume and not saved_file.is_file():
+        raise FileNotFoundError(f"--resume: {saved_file} not found; nothing to resume in {out}")
 
 
 def _log_row(g: int, cfg: config_lib.ExperimentConfig, state: EvoState, log: GenLog, wall: float) -> dict:
@@ -527,17 +567,19 @@ def _run_arms(
     resume: bool,
     write_config: Callable[[], None],
     progress: Callable[[int, int, dict], None] | None,
+    extend: bool = False,
 ) -> dict[str, Result]:
     """Evolve every arm in lockstep: one jitted call per generation advances all of them.
 
     Arms may differ in genome, controller, population and runs; they share the generation count.
     Files: each arm's generations.jsonl / best_genome.json / config.yaml in its folder, one checkpoint
-    for all of them in `out` (so a sweep resumes as one run).
+    for all of them in `out` (so a sweep resumes as one run). `extend`: a resume that raised
+    evolve.generations rewrites the saved configs once the checkpoint has loaded.
     """
     t0 = time.perf_counter()
     backend = arms_backend(arms)
     with robot.physics_device(backend):  # native on a GPU machine: the whole evolution on the host
-        return _run_arms_on(arms, backend, out, resume, write_config, progress, t0)
+        return _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend)
 
 
 def generation_batch(cfg: config_lib.ExperimentConfig) -> int:
@@ -564,11 +606,26 @@ def _with_backend(cfg: config_lib.ExperimentConfig, backend: str) -> config_lib.
     return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, backend=backend))
 
 
-def _run_arms_on(arms, backend, out, resume, write_config, progress, t0) -> dict[str, Result]:
+def _check_memory(arms: list[_Arm], problems: dict[str, Problem], backend: str) -> None:
+    """ConfigError naming the population of the largest arm unless one generation of every arm (one call)
+    fits the free memory of the device it runs on (memory.rollout_bytes per rollout; split over the
+    devices when sharded)."""
+    per = {a.name: memory.rollout_bytes(problems[a.name].spec) / (jax.device_count() if a.cfg.evolve.shard else 1)
+           for a in arms}
+    big = max(arms, key=lambda a: generation_batch(a.cfg) * per[a.name])
+    key = f"arms.{big.name}.evolve.population" if big.name else "evolve.population"
+    others = sum(generation_batch(a.cfg) * per[a.name] for a in arms if a is not big)
+    memory.check(key, "one generation" + (f" of arm {big.name} (with the other arms beside it)" if others else ""),
+                 generation_batch(big.cfg), per[big.name], robot.on_host(backend),
+                 f"{key} (or evolve.n_runs, the variants)", extra_bytes=others)
+
+
+def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=False) -> dict[str, Result]:
     # Every config problem surfaces here, before anything is written.
     problems = {a.name: build_problem(_with_backend(a.cfg, backend)) for a in arms}
     for problem in problems.values():  # "mixed": each arm's own
         rollout.note_backend(problem.spec.with_backend(generation_batch(problem.cfg)).backend)
+    _check_memory(arms, problems, backend)  # before the strategies, whose states grow with the population
     strategies = {a.name: make_strategy(a.cfg.evolve, problems[a.name].gspec.size) for a in arms}
     for folder in dict.fromkeys([out, *(a.folder for a in arms)]):
         files.check_writable(folder)  # before compiling: a folder that cannot be written fails now
@@ -587,6 +644,10 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0) -> dict
             _trim_log(a.folder / "generations.jsonl", start)
             if (a.folder / INDIVIDUALS_FILE).exists():  # (runs begun before it existed log from their resume on)
                 _trim_log(a.folder / INDIVIDUALS_FILE, start, complete=False)
+        if extend:  # evolve.generations raised on resume: the run's configs record the new count
+            for a in arms:
+                files.atomic_write(a.folder / "config.yaml", config_lib.dump(a.cfg))
+            write_config()
     fns = {a.name: generation_fn(problems[a.name], strategies[a.name]) for a in arms}
     generation = jax.jit(lambda sts: {name: fns[name](st) for name, st in sts.items()})
 
@@ -631,12 +692,18 @@ def run(
     resume: bool = False,
     progress: Callable[[int, int, dict], None] | None = None,
 ) -> Result:
-    """Run (or resume) an evolution into folder `out`. progress(done, total, row) after each generation."""
+    """Run (or resume) an evolution into folder `out`. progress(done, total, row) after each generation.
+
+    The folder is locked for the whole run (files.folder_lock: a second writer is refused). A resume
+    needs the saved config, except that evolve.generations may be raised (the run is extended and its
+    config.yaml records the new count)."""
     out = Path(out)
     config_path = out / "config.yaml"
-    _check_resume(out, config_path, resume, lambda: config_lib.load(config_path) == cfg)
-    report = None if progress is None else (lambda done, total, rows: progress(done, total, rows[""]))
-    return _run_arms([_Arm("", cfg, out)], out, resume, lambda: None, report)[""]
+    _check_saved(out, config_path, resume)
+    with files.folder_lock(out):  # one writer per folder, for the whole run
+        extend = _check_resume(out, config_path, resume, lambda: config_lib.load(config_path), cfg)
+        report = None if progress is None else (lambda done, total, rows: progress(done, total, rows[""]))
+        return _run_arms([_Arm("", cfg, out)], out, resume, lambda: None, report, extend)[""]
 
 
 SWEEP_FILE = "sweep.yaml"
@@ -650,9 +717,13 @@ def run_sweep(
 ) -> dict[str, Result]:
     """Run (or resume) a sweep of named arms into `out`: `out/sweep.yaml`, `out/checkpoint.npz` and one
     folder per arm (`out/<arm>/`: config.yaml, generations.jsonl, best_genome.json, readable on its own,
-    e.g. by `mjx-fable evaluate out/<arm>`). progress(done, total, {arm: row}) after each generation."""
+    e.g. by `mjx-fable evaluate out/<arm>`). progress(done, total, {arm: row}) after each generation.
+    Locked and resumed (evolve.generations raised in every arm included) as `run`."""
     out = Path(out)
     sweep_path = out / SWEEP_FILE
-    _check_resume(out, sweep_path, resume, lambda: config_lib.load_sweep(sweep_path) == sweep)
-    arms = [_Arm(name, cfg, out / name) for name, cfg in sweep.arms]
-    return _run_arms(arms, out, resume, lambda: files.atomic_write(sweep_path, config_lib.dump_sweep(sweep)), progress)
+    _check_saved(out, sweep_path, resume)
+    with files.folder_lock(out):  # one writer per folder (the arms' folders are inside it), for the whole run
+        extend = _check_resume(out, sweep_path, resume, lambda: config_lib.load_sweep(sweep_path), sweep)
+        arms = [_Arm(name, cfg, out / name) for name, cfg in sweep.arms]
+        return _run_arms(arms, out, resume, lambda: files.atomic_write(sweep_path, config_lib.dump_sweep(sweep)),
+                         progress, extend)

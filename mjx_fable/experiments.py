@@ -14,7 +14,6 @@ dtype and batch shape (tests/test_evolve.py).
 
 
 import dataclasses
-import os
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -24,7 +23,7 @@ import numpy as np
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, files, genome, robot, rollout
+from mjx_fable import evolve, files, genome, memory, robot, rollout
 
 
 def _enable_x64(on: bool):
@@ -84,6 +83,11 @@ def evaluate_genome(
         params = jax.tree.map(lambda a: a[None], evolve.physical_to_params(cfg, gspec, jnp.asarray(x, dtype)))
         m = robot.load_model(cfg.robot)
         spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
+        n_grid = len(vcfg.hip_damping) * len(vcfg.friction)
+        call = rollout.for_call(spec, repeats * n_grid)  # one call: every rollout at once
+        memory.check("--repeats", f"{repeats:,} repeats x {n_grid} robots x frictions in one call", repeats * n_grid,
+                     memory.rollout_bytes(call), robot.on_host(call.backend),
+                     "--repeats (or the robots and frictions: --damping, --noise, --friction)")
         base = robot.grid(vcfg.hip_damping, vcfg.noise_level, vcfg.friction)
         n_base = base.hip_damping.shape[0]
         variants = jax.tree.map(lambda a: jnp.concatenate([a] * repeats), base)  # repeat-major
@@ -142,7 +146,7 @@ class Controller(NamedTuple):
     x: np.ndarray
 
 
-TABLE_METRICS = ("distance", "forward", "rmse", "rmse_window", "mean_abs_torque", "min_up")
+TABLE_METRICS = ("distance", "forward", "rmse", "rmse_window", "mean_abs_torque", "max_abs_u_pl", "min_up")
 
 
 def controller_params(c: Controller) -> rollout.Params:
@@ -172,38 +176,64 @@ def _test_config(controllers: list[Controller], duration: float, window: tuple[f
     return dataclasses.replace(first, rollout=r)
 
 
-def _bytes(tree) -> int:
-    return int(sum(np.prod(a.shape) * np.dtype(a.dtype).itemsize for a in jax.tree.leaves(tree) if hasattr(a, "shape")))
-
-
-# Peak memory of one rollout in the batched program ~ this many times its scan carry (MJX's step
-# temporaries, the double-buffered carry). XLA's memory analysis of the flat evaluator on the CPU gave
-# 1.46x (K = 8) and 1.54x (K = 128) temporaries per rollout (batches 8 and 32, docs/decisions.md); 3 leaves
-# a 2x margin for other backends' layouts.
-MEMORY_PER_CARRY = 3
-
-
 def _available_bytes() -> int:
-    dev = jax.devices()[0]
-    stats = None
-    try:
-        stats = dev.memory_stats()
-    except Exception:  # CPU devices have none
-        stats = None
-    if stats and "bytes_limit" in stats:
-        return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
-    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
+    return memory.available_bytes()
 
 
 def auto_batch(spec: rollout.RolloutSpec, n: int, fraction: float = 0.5) -> int:
     """Rollouts per call that fit in `fraction` of the free memory of the default device (at most n):
-    each needs about MEMORY_PER_CARRY times its scan carry plus its trace."""
-    dtype = spec.data0.qpos.dtype
-    carry = _bytes(spec.data0) + _bytes(jax.eval_shape(lambda: spec.controller.init(dtype)))
-    records = spec.n_steps // spec.block if spec.cfg.trace_every else 0
-    trace = records * 64 * np.dtype(dtype).itemsize  # 46 numbers a record (Trace), rounded up
-    per = MEMORY_PER_CARRY * carry + 2 * trace
-    return int(max(1, min(n, fraction * _available_bytes() // per)))
+    each needs memory.rollout_bytes (MEMORY_PER_CARRY times its scan carry plus its trace)."""
+    return int(max(1, min(n, fraction * _available_bytes() // memory.rollout_bytes(spec))))
+
+
+# Host bytes a test keeps per rollout besides its trace: its inputs (robot variant, controller params,
+# key, indices), its metrics (per chunk and joined) and its table row; an upper bound (tests/test_memory.py).
+HOST_BYTES_PER_ROLLOUT = 2048
+
+
+def check_test_size(test: str, n: int, duration: float, trace_every: int, control_period: float, x64: bool,
+                    keys: tuple[str, ...]) -> None:
+    """ConfigError naming keys[0] (and the other keys to lower) unless the host memory holds a test of `n`
+    rollouts: inputs, metrics, table and traces (kept per chunk and joined), before anything is built."""
+    records = int(round(duration / control_period)) // trace_every if trace_every else 0
+    per = HOST_BYTES_PER_ROLLOUT + 3 * memory.trace_bytes(records, 8 if x64 else 4)
+    memory.check(keys[0], f"the {test} test", n, per, True, " or ".join(keys))
+
+
+def _study_sizes(study: config_lib.StudyConfig, n_controllers: int) -> dict[str, tuple[int, float, tuple[str, ...]]]:
+    """Per test after the selection: (rollouts, horizon s, keys that set its size)."""
+    return {
+        "base": (n_controllers * study.base_repeats, study.base_duration, ("study.base_repeats",)),
+        "dynamic": (n_controllers * study.dynamic_repeats, study.dynamic_duration, ("study.dynamic_repeats",)),
+        "grid": (n_controllers * study.grid_robots * len(study.grid_frictions) * study.grid_repeats, study.grid_duration,
+                 ("study.grid_robots", "study.grid_repeats", "study.grid_frictions")),
+    }
+
+
+def _select_size(cfg: config_lib.ExperimentConfig, study: config_lib.StudyConfig, n_candidates: int) -> tuple[int, int]:
+    """(rollouts, trace_every) of the adapt-after-evo selection of `n_candidates` on `cfg`'s variants."""
+    steps = int(round(cfg.rollout.duration / cfg.robot.control_period))
+    trace_every = study.trace_every if study.trace_every and steps % study.trace_every == 0 else 0
+    damping, _ = cfg.variants.robots()
+    return n_candidates * len(damping) * len(cfg.variants.friction) * study.select_repeats, trace_every
+
+
+def check_study_sizes(study: config_lib.Study, x64: bool = False) -> None:
+    """Every test of `mjx-fable reproduce` checked against the host memory (check_test_size) before the
+    study starts, so that a grid too large for the machine is refused now, not after the evolutions."""
+    st = study.study
+    after = study.sweep.arm("adapt_after_evo")
+    n_runs = after.evolve.n_runs
+    dt = after.robot.control_period
+    n, trace_every = _select_size(after, st, n_runs * st.select_top)
+    check_test_size("selection", n, after.rollout.duration, trace_every, dt, x64, ("study.select_top", "study.select_repeats"))
+    for test, (n, duration, keys) in _study_sizes(st, 2 * n_runs).items():
+        check_test_size(test, n, duration, st.trace_every, dt, x64, keys)
+
+
+def _check_study_test(test: str, controllers: list, study: config_lib.StudyConfig, x64: bool) -> None:
+    n, duration, keys = _study_sizes(study, len(controllers))[test]
+    check_test_size(test, n, duration, study.trace_every, controllers[0].cfg.robot.control_period, x64, keys)
 
 
 _EVALUATORS: dict = {}
@@ -247,6 +277,7 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     n_dev = jax.device_count() if shard else 1
     chunk = int(max_batch) if max_batch else auto_batch(spec, -(-n // n_dev))
     chunk = max(1, min(chunk, -(-n // n_dev))) * n_dev  # per device, times the devices
+    _check_chunk(spec if shard else rollout.for_call(spec, chunk), chunk // n_dev, max_batch)
     if shard:
         spec = evolve._sharded_backend(spec, "study.shard")
         rollout.note_backend(spec.backend)
@@ -274,6 +305,15 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     metrics = jax.tree.map(cat, *[o[0] for o in outs])
     trace = None if outs[0][1] is None else jax.tree.map(cat, *[o[1] for o in outs])
     return metrics, trace
+
+
+def _check_chunk(spec: rollout.RolloutSpec, per_device: int, max_batch: int) -> None:
+    """ConfigError unless a chunk of `per_device` rollouts fits the free memory of the device it runs on."""
+    on_host = robot.on_host(spec.backend)
+    lower = ("study.max_batch (0: the largest chunk that fits)" if max_batch else
+             "the test's duration or study.trace_every (one rollout does not fit)")
+    memory.check("study.max_batch", f"a chunk of {per_device:,} rollouts per call", per_device,
+                 memory.rollout_bytes(spec), on_host, lower)
 
 
 def robot_population(n: int, seed: int, damping_range=(0.08, 0.25), noise_range=(0.0, 0.10)) -> tuple[np.ndarray, np.ndarray]:
@@ -337,7 +377,9 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
         "repeat": n_i,
         "hip_damping": damping[r_i],
         "noise_level": noise[r_i],
-        "friction": np.asarray([schedules[i][0][1] for i in f_i], np.float64),
+        # The coefficient of a constant ground; a schedule as t:mu,... (render's --friction syntax).
+        "friction": (np.asarray([schedules[i][0][1] for i in f_i], np.float64) if all(len(s) == 1 for s in schedules)
+                     else np.asarray([schedule_text(schedules[i]) for i in f_i])),
     }
     for name in TABLE_METRICS:
         table[name] = np.asarray(getattr(metrics, name), np.float64)
@@ -352,12 +394,18 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
     return table, traces
 
 
+def schedule_text(schedule) -> str:
+    """((0, 1.0), (50, 0.0), (100, 0.5)) -> "0:1,50:0,100:0.5" (`--friction`'s syntax)."""
+    return ",".join(f"{float(t):g}:{float(mu):g}" for t, mu in schedule)
+
+
 def _rows(table: dict, mask: np.ndarray) -> dict:
     return {k: v[mask] for k, v in table.items()}
 
 
 def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
-                     max_batch: int = 0) -> tuple[dict[str, np.ndarray], dict[int, int]]:
+                     max_batch: int = 0, progress: Callable[[int, int], None] | None = None
+                     ) -> tuple[dict[str, np.ndarray], dict[int, int]]:
     """The paper's adapt-after-evo selection (Sect. 3): the cerebellum plugged into the best evolved
     individuals of each run, each re-evaluated study.select_repeats times on its evolution's own robots
     and horizon (score = mean distance over the whole run, the fitness). All candidates of all runs go in
@@ -369,34 +417,44 @@ def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig
     labelled = [c._replace(label=f"{c.label}#{i}") for i, c in enumerate(candidates)]
     # The study's trace setting when it fits the horizon (the trace is dropped; a test of the same horizon
     # then reuses this program), else none.
-    steps = int(round(cfg.rollout.duration / cfg.robot.control_period))
-    trace_every = study.trace_every if study.trace_every and steps % study.trace_every == 0 else 0
+    n, trace_every = _select_size(cfg, study, len(candidates))
+    check_test_size("selection", n, cfg.rollout.duration, trace_every, cfg.robot.control_period, x64,
+                    ("study.select_top", "study.select_repeats"))
     damping, noise = v.robots()
     table, _ = run_test(labelled, damping, noise, schedules, list(v.friction), study.select_repeats,
                         cfg.rollout.duration, (0.0, cfg.rollout.duration), study.seed, trace_every, max_batch, x64,
-                        shard=study.shard)
+                        progress, shard=study.shard)
     table["candidate"] = np.asarray([int(lbl.rsplit("#", 1)[1]) for lbl in table["controller"]])
-    # A candidate with any invalid (NaN or exploded) rollout ranks below every valid one.
-    score = np.array([-np.inf if table["invalid"][table["candidate"] == i].any()
-                      else np.mean(table["distance"][table["candidate"] == i]) for i in range(len(candidates))])
+    # A candidate with any invalid (NaN or exploded) rollout ranks below every valid one, and one whose
+    # robot flipped in any repetition below every one that stayed upright; distance decides within a rank.
+    def rank(i):
+        mine = table["candidate"] == i
+        tier = 0 if table["invalid"][mine].any() else (1 if table["fallen"][mine].any() else 2)
+        return tier, float(np.mean(table["distance"][mine]))
+
+    ranks = [rank(i) for i in range(len(candidates))]
     best = {}
     for run in sorted({c.run for c in candidates}):
         mine = [i for i, c in enumerate(candidates) if c.run == run]
-        best[run] = mine[int(np.argmax(score[mine]))]
+        best[run] = max(mine, key=lambda i: ranks[i])
     return table, best
 
 
-def base_comparison(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False):
+def base_comparison(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
+                    progress: Callable[[int, int], None] | None = None):
     """Each winner with the cerebellum on the nominal robot (damping 0.15, noise study.base_noise,
-    friction 1), study.base_repeats times, distance in study.base_window."""
+    friction 1), study.base_repeats times, distance in study.base_window. progress(done, total) after
+    each chunk of rollouts, as for every test."""
+    _check_study_test("base", controllers, study, x64)
     return run_test(controllers, [robot.NOMINAL_DAMPING], [study.base_noise], [((0.0, 1.0),)], [1.0],
                     study.base_repeats, study.base_duration, study.base_window, study.seed + 1,
-                    study.trace_every, study.max_batch, x64, shard=study.shard)
+                    study.trace_every, study.max_batch, x64, progress, shard=study.shard)
 
 
 def robustness_grid(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
                     progress: Callable[[int, int], None] | None = None):
     """The 15 perturbed robots (drawn from study.grid_seed) x study.grid_frictions x repetitions."""
+    _check_study_test("grid", controllers, study, x64)  # before the robots are drawn
     damping, noise = robot_population(study.grid_robots, study.grid_seed, study.grid_damping, study.grid_noise)
     schedules = [((0.0, float(mu)),) for mu in study.grid_frictions]
     return run_test(controllers, damping, noise, schedules, [float(mu) for mu in study.grid_frictions],
@@ -404,13 +462,15 @@ def robustness_grid(controllers: list[Controller], study: config_lib.StudyConfig
                     study.trace_every, study.max_batch, x64, progress, shard=study.shard)
 
 
-def dynamic_friction(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False):
+def dynamic_friction(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
+                     progress: Callable[[int, int], None] | None = None):
     """The representative robot under the friction schedule (paper: 1 -> 0 at 50 s -> 0.5 at 100 s)."""
+    _check_study_test("dynamic", controllers, study, x64)
     sched = tuple((float(t), float(mu)) for t, mu in study.dynamic_schedule)
     label = " -> ".join(f"{mu:g}" for _, mu in sched)
     return run_test(controllers, [study.dynamic_damping], [study.dynamic_noise], [sched], [label],
                     study.dynamic_repeats, study.dynamic_duration, study.dynamic_window, study.seed + 3,
-                    study.trace_every, study.max_batch, x64, shard=study.shard)
+                    study.trace_every, study.max_batch, x64, progress, shard=study.shard)
 
 
 def representative(table: dict[str, np.ndarray]) -> tuple[int, dict[tuple[str, object], int]]:

@@ -342,7 +342,8 @@ def stage_figures(ctx: Context) -> dict:
     for run in range(ctx.n_runs):
         sub = table[table["run"] == run]
         anova = read_anova(ctx.out, run)
-        effects = [{"ground": e["ground"], "p": e["p"]} for e in anova["simple_effects"]]
+        # Holm-corrected across the grounds, as report.md gives them (older stats files: the uncorrected p).
+        effects = [{"ground": e["ground"], "p": e.get("p_holm", e["p"])} for e in anova["simple_effects"]]
         written += plots.grid_bars(sub, fig / f"fig6_grid_bars_run{run}", simple_effects=effects, controller="arm")
     return {"files": [str(Path(p).relative_to(ctx.out)) for p in written]}
 
@@ -408,14 +409,29 @@ def load_stages(out: Path) -> dict:
 
 def run(study: config_lib.Study, out: str | Path, redo: str | None = None, x64: bool = False,
         log: Callable[[str], None] = print, until: str | None = None) -> dict:
-    """Run (or continue) the whole study in `out`. A folder that holds a study continues it only with an
-    equal study (the saved study.yaml is the reference); `redo` reruns that stage and every later one;
-    `until` stops after that stage."""
+    """Run (or continue) the whole study in `out`, holding the folder's lock (files.folder_lock) throughout.
+    A folder that holds a study continues it only with an equal study (the saved study.yaml is the
+    reference); a folder that holds something else (an evolve run, a sweep) is refused; `redo` reruns
+    that stage and every later one; `until` stops after that stage."""
     out = Path(out)
     for flag, value in (("--redo", redo), ("--until", until)):
         if value is not None and value not in STAGES:
             raise config_lib.ConfigError(f"{flag}: unknown stage {value!r} (stages: {', '.join(STAGES)})")
+    experiments.check_study_sizes(study, x64)  # a grid too large for this machine: refused now, not after evolving
+    with files.folder_lock(out):
+        return _run(study, out, redo, x64, log, until)
+
+
+def _run(study: config_lib.Study, out: Path, redo: str | None, x64: bool, log: Callable[[str], None],
+         until: str | None) -> dict:
     saved = out / STUDY_FILE
+    if not saved.is_file():
+        other = [m for m in files.RUN_MARKERS if (out / m).is_file()] + \
+                [f"{d}/" for d in ("evolution", "select", "base", "dynamic", "grid", "stats") if (out / d).exists()]
+        if other:
+            raise config_lib.ConfigError(
+                f"{out} holds {other[0]} but no {STUDY_FILE}: it is not a reproduce folder (an evolve run or sweep?); "
+                "choose another --out")
     if saved.is_file():
         old = config_lib.load_study(saved, scale=_saved_scale(saved))
         if old != study:

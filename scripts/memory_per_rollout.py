@@ -7,7 +7,7 @@ XLA's memory analysis gives the argument, output and temporary bytes of each pro
 (total(B2) - total(B1)) / (B2 - B1), so the fixed part (the model, constants) drops out; the largest batch
 that fits = (device memory - fixed) / per rollout, against `--card-bytes` (default: the device's
 bytes_limit where it reports one, else 80 GB). Also reported: the scan carry per rollout that
-experiments.MEMORY_PER_CARRY multiplies, and the measured ratio. JSON after every measurement.
+memory.MEMORY_PER_CARRY multiplies (memory.rollout_bytes), and the measured ratio. JSON after every measurement.
 
     python scripts/memory_per_rollout.py --ks 16,128 --out mem.json
 """
@@ -25,7 +25,7 @@ import jax
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import config, experiments, robot, rollout
+from mjx_fable import config, memory, robot, rollout
 
 
 def measure(controller: str, k: int, trace_every: int, seconds: float, batches: tuple[int, int]) -> dict:
@@ -53,8 +53,7 @@ def measure(controller: str, k: int, trace_every: int, seconds: float, batches: 
     b1, b2 = batches
     per = (totals[b2]["total"] - totals[b1]["total"]) / (b2 - b1)
     fixed = totals[b1]["total"] - per * b1
-    dtype = spec.data0.qpos.dtype
-    carry = experiments._bytes(spec.data0) + experiments._bytes(jax.eval_shape(lambda: spec.controller.init(dtype)))
+    carry = memory.carry_bytes(spec)
     return {"controller": controller, "max_rfs": k if controller != "pid" else None, "trace_every": trace_every,
             "seconds": seconds, "batches": list(batches), "programs": {str(b): v for b, v in totals.items()},
             "bytes_per_rollout": per, "fixed_bytes": fixed, "carry_bytes": carry, "per_rollout_over_carry": per / carry}
