@@ -151,6 +151,27 @@ def test_vmap_over_legs_and_robots_equals_a_loop():
                 np.testing.assert_allclose(v, getattr(batched[1], name)[b, leg], atol=1e-6)
 
 
+def test_a_legs_input_row_is_its_own_reference_then_the_four_measured_angles():
+    """Section 2.2: leg i's ULM sees x = (theta_ref_i, q_meas_1, ..., q_meas_4). The rows are built here
+    by hand, with values that are all distinct, so any swap of columns or legs shows."""
+    theta = np.array([0.11, 0.22, 0.33, 0.44], np.float32)
+    q = np.array([-0.51, -0.62, -0.73, -0.84], np.float32)
+    by_hand = np.array([[theta[i], *q] for i in range(4)], np.float32)
+    np.testing.assert_array_equal(cerebellum.inputs(jnp.asarray(theta), jnp.asarray(q)), by_hand)
+    # And the four-leg step feeds each ULM exactly its row: step equals ulm_step on the hand-built rows,
+    # from a trained state (the prediction and the update both depend on x).
+    state = _run_jit(SPEC, cerebellum.init(SPEC), *_stream(jax.random.key(5), 60))
+    u = jnp.array([0.3, -0.2, 0.5, -0.4])
+    new, out = jax.jit(lambda s: cerebellum.step(SPEC, s, jnp.asarray(theta), jnp.asarray(q), u))(state)
+    for leg in range(4):
+        one, (u_lwpr, u_pl, u_t) = _ulm_jit(SPEC, jax.tree.map(lambda a: a[leg], state), jnp.asarray(by_hand[leg]), u[leg])
+        for a1, a2 in zip(jax.tree.leaves(one), jax.tree.leaves(jax.tree.map(lambda a: a[leg], new))):
+            np.testing.assert_allclose(a1, a2, atol=1e-6)
+        for name, v in zip(("u_lwpr", "u_pl", "u_t"), (u_lwpr, u_pl, u_t)):
+            np.testing.assert_allclose(v, getattr(out, name)[leg], atol=1e-6, err_msg=f"{name} leg {leg}")
+    assert float(jnp.max(jnp.abs(out.u_lwpr))) > 1e-3  # the prediction is not trivially 0 (x matters)
+
+
 def test_overflow_is_counted_not_fatal():
     tiny = cerebellum.make_spec(cerebellum.CerebellumConfig(max_rfs=2), robot.MOTOR_LIMIT)
     state = _run_jit(tiny, cerebellum.init(tiny), *_stream(jax.random.key(4), 200))

@@ -3,6 +3,7 @@ should, metrics and traces are what they claim."""
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
@@ -247,3 +248,76 @@ def test_build_problem_passes_the_controller_and_its_config():
     assert state.cerebellum.r.shape == (4, 7)  # four legs, K from the config
     with pytest.raises(ValueError, match="rollout.controller"):
         controller.make("mpc")
+
+
+def test_rmse_window_is_that_of_the_traced_steps_from_the_window_start(setup):
+    # The trace holds every control step: record k is step k (0-based), so the after-learning window is
+    # records k_rmse .. N-1 and its RMSE is recomputed here from theta_ref and q alone.
+    tr, met = setup["trace"], setup["metrics"]
+    k_rmse = setup["spec"].rmse_window_start
+    assert 0 < k_rmse < tr.q.shape[2]  # a proper part of the run, so a wrong step count changes the value
+    np.testing.assert_allclose(np.asarray(tr.t[0, 0, k_rmse]), (k_rmse + 1) * 0.01, rtol=1e-6)
+    err = np.asarray(tr.theta_ref, np.float64)[:, :, k_rmse:] - np.asarray(tr.q, np.float64)[:, :, k_rmse:]
+    np.testing.assert_allclose(met.rmse_window, np.sqrt(np.mean(err**2, axis=(2, 3))), rtol=1e-5)
+
+
+def test_forward_is_the_signed_x_displacement_of_the_traced_torso(setup):
+    # Independent of the metric's code: the keyframe's xy and the traced xy after the last step.
+    tr, met = setup["trace"], setup["metrics"]
+    disp = np.asarray(tr.xy[:, :, -1], np.float64) - np.asarray(setup["spec"].data0.qpos[:2], np.float64)
+    np.testing.assert_allclose(met.forward, disp[..., 0], rtol=0, atol=1e-6)
+    # Not vacuous: some rollouts drift sideways or walk backwards, so x alone differs from |xy|.
+    assert np.max(np.abs(np.abs(disp[..., 0]) - np.linalg.norm(disp, axis=-1))) > 1e-4
+
+
+def _started_turned(quat):
+    """Table 1's initial gait on the nominal robot, native physics, started from the keyframe with the
+    torso's orientation replaced by the unit quaternion `quat` (w, x, y, z): (metrics, trace of every step)."""
+    rc = robot.RobotConfig(backend="native")  # native: compiles in ~1 s (the model is a host callback)
+    m = robot.load_model(rc)
+    m.key_qpos[0, 3:7] = quat
+    spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=TRACE_EVERY), m)
+    gspec = genome.genome_spec(evolve_pid=True)
+    c, p = genome.decode(gspec, genome.to_physical(gspec, jnp.asarray(genome.initial_search(gspec))),
+                         fixed_pid=genome.FIXED_PID, coupling=5.0, gamma=4.0)
+    v = robot.make_variant(0.15, 0.0, ((0.0, 1.0),))
+    mv = robot.apply_variant(mjx.put_model(m), spec.index, v)
+    met, tr = jax.jit(lambda k: rollout.rollout(spec, mv, v, rollout.Params(c, p), k))(jax.random.key(0))
+    return jax.device_get(met), jax.device_get(tr), np.asarray(spec.data0.qpos)
+
+
+def _torso_up_z(qpos):
+    """z-component of the torso's up axis (third column of its rotation matrix), by MuJoCo's own
+    quaternion-to-matrix conversion, for every record: qpos (..., nq) -> (...)."""
+    flat = np.asarray(qpos, np.float64).reshape(-1, qpos.shape[-1])
+    out = np.empty(flat.shape[0])
+    mat = np.empty(9)
+    for i, q in enumerate(flat):
+        mujoco.mju_quat2Mat(mat, q[3:7] / np.linalg.norm(q[3:7]))
+        out[i] = mat[8]
+    return out.reshape(qpos.shape[:-1])
+
+
+def test_fallen_is_read_from_the_torso_orientation_in_the_trace(setup):
+    tr, met = setup["trace"], setup["metrics"]
+    up = _torso_up_z(tr.qpos)  # (P, V, N)
+    np.testing.assert_allclose(met.min_up, np.minimum(1.0, up.min(axis=2)), atol=1e-5)
+    np.testing.assert_array_equal(met.fallen, up.min(axis=2) < 0.0)
+    assert not np.any(met.fallen)  # 0.4 s of walking from the standing keyframe: nobody flips
+
+
+def test_a_robot_started_upside_down_has_fallen():
+    # 180 degrees about x: the torso's up axis points down from the first step on; the rollout stays valid.
+    met_f, tr_f, _ = _started_turned([0.0, 1.0, 0.0, 0.0])
+    assert bool(met_f.fallen) and not bool(met_f.invalid)
+    assert float(_torso_up_z(tr_f.qpos).min()) < -0.9 and float(met_f.min_up) < -0.9
+
+
+def test_a_robot_turned_round_walks_a_negative_forward_distance():
+    # Turned 180 degrees about z, the same gait walks towards -x: forward is the signed x displacement
+    # (negative here), distance its |xy| (positive); both read from the trace's torso position.
+    met, tr, qpos0 = _started_turned([0.0, 0.0, 0.0, 1.0])
+    disp = np.asarray(tr.xy[-1], np.float64) - qpos0[:2]
+    assert disp[0] < -0.01 and not bool(met.invalid)
+    np.testing.assert_allclose(float(met.forward), disp[0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(float(met.distance), np.linalg.norm(disp), rtol=0, atol=1e-6)
