@@ -12,6 +12,11 @@ Writing
     `keep_previous` the old one is kept as `<stem>.prev.npz` (checkpoints: one bad file never loses the
     run; `load_npz(..., fallback=True)` falls back to it and says so).
   - `check_writable(folder)`: create the folder and a probe file before anything expensive (compiling).
+  - `folder_lock(folder)`: an exclusive OS lock (`flock`) on an output folder for a command's whole life;
+    a second writer is refused with a message naming the holder. The kernel drops the lock when its
+    process dies, so a killed run leaves no stale lock.
+  - `check_replaceable(path, force)`: an output file named on the command line never replaces a file
+    of a run or study without `--force`.
 
 Reading
   A missing, empty, truncated, binary, wrong-kind, newer-format or pickled file raises `FileError` with
@@ -35,12 +40,16 @@ Fault injection (tests)
 from __future__ import annotations
 
 import collections
+import contextlib
 import errno
+import fcntl
 import hashlib
 import io
 import json
 import os
 import signal
+import sys
+import time
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -221,6 +230,91 @@ def check_writable(folder: str | Path) -> Path:
     finally:
         probe.unlink(missing_ok=True)
     return folder
+
+
+LOCK_FILE = ".mjx_fable.lock"
+
+
+def _holder(fd: int) -> str:
+    """Who holds a lock, from the lock file's text (written by its holder just after it took the lock)."""
+    try:
+        doc = json.loads(os.pread(fd, 4096, 0).decode("utf-8"))
+        return f"pid {doc['pid']}: {doc['command']}, since {doc['since']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "a process that is just starting"
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str | Path, command: str | None = None):
+    """Hold an exclusive lock on the output folder `folder` (created if needed) while the block runs.
+
+    The lock is `fcntl.flock` on `folder/.mjx_fable.lock`, which holds the holder's pid, `command`
+    (default: this process's command line) and start time; the file is removed on release. A folder
+    another process holds raises FileError naming the folder and the holder. The kernel drops a
+    flock when its process dies, so a killed process never leaves a stale lock (its lock file stays
+    until the next holder's release). Locks are per open file: do not nest two on one folder."""
+    folder = check_writable(folder)
+    path = folder / LOCK_FILE
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise FileError(f"output folder {folder}: cannot create its lock file {path.name}: {_why(e)}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            held = e.errno in (errno.EWOULDBLOCK, errno.EAGAIN)
+            who = _holder(fd) if held else ""
+            os.close(fd)
+            if held:
+                raise FileError(f"output folder {folder} is in use by another mjx-fable process ({who}); wait for it "
+                                "to finish or choose another folder") from None
+            raise FileError(f"output folder {folder} cannot be locked: {_why(e)}") from None
+        # The previous holder removes the file on release: if that happened between our open and our
+        # lock, we hold a lock on a file no longer in the folder; take the one that is.
+        try:
+            same = os.path.samestat(os.fstat(fd), os.stat(path))
+        except OSError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        me = command or " ".join([Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "python", *sys.argv[1:]])
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps({"pid": os.getpid(), "command": me,
+                                  "since": time.strftime("%Y-%m-%d %H:%M:%S")}).encode(), 0)
+        yield path
+    finally:
+        try:
+            path.unlink()  # while still locked: nobody else can hold this file now
+        except OSError:
+            pass
+        os.close(fd)
+
+
+# Files whose presence makes a folder a run (`evolve`), a sweep or a study (`reproduce`).
+RUN_MARKERS = ("config.yaml", "sweep.yaml", "generations.jsonl", "checkpoint.npz", "study.yaml", "stages.json")
+
+
+def run_folder_of(path: str | Path) -> Path | None:
+    """The run or study folder that the file `path` lies in (its folder or the one above, e.g. a study's
+    grid/), or None."""
+    for folder in list(Path(path).absolute().parents)[:2]:
+        if any((folder / m).is_file() for m in RUN_MARKERS):
+            return folder
+    return None
+
+
+def check_replaceable(path: str | Path, force: bool = False, flag: str = "--force") -> None:
+    """Refuse (FileError) to replace an existing file of a run or study (`run_folder_of`) unless `force`."""
+    path = Path(path)
+    if force or not path.exists():
+        return
+    folder = run_folder_of(path)
+    if folder is not None:
+        raise FileError(f"{path} exists in the run or study folder {folder}; it is never replaced unless you pass "
+                        f"{flag} (or write to another file)")
 
 
 # ---------------------------------------------------------------------------------------------
