@@ -12,6 +12,7 @@ turns them into params and static ints.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 import types
@@ -171,7 +172,9 @@ class ExperimentConfig:
     evolve: EvolveConfig = EvolveConfig()
 
     def __post_init__(self):
-        """Checks that span sections: times are whole control steps, the CPG's Euler step is stable."""
+        """Checks that span sections: times are whole control steps, the CPG's Euler step is stable; the
+        name is a safe folder name (it names the run folder, runs/<name>_<time>)."""
+        check_name(self.name, "name")
         dt = self.robot.control_period
         r = self.rollout
         for key, value in (("duration", r.duration), ("window_start", r.window_start), ("window_end", r.window_end),
@@ -319,6 +322,16 @@ class SweepConfig:
 
 
 _ARM_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")  # no '.': arms.NAME.key=value splits on dots
+
+
+def check_name(name: str, key: str) -> str:
+    """A name that becomes a path (a run's, a sweep's, an arm's): letters, digits, '_' or '-', starting with
+    a letter or digit (no '/', no '..': the folder stays where the tool puts it)."""
+    if not isinstance(name, str) or not _ARM_NAME.match(name):
+        raise ConfigError(f"{key}: must be letters, digits, '_' or '-' (it names a folder), got {name!r}")
+    return name
+
+
 _RESERVED_ARM_NAMES = ("checkpoint", "sweep")  # would sit beside out/checkpoint.npz and out/sweep.yaml
 ARMS_KEY = "arms"
 
@@ -408,7 +421,7 @@ def sweep_from_data(data: dict, overrides: list[str] = (), source: str = "sweep"
             f"{ARMS_KEY}: every arm needs the same evolve.generations (they step in lockstep), got "
             + ", ".join(f"{n}={c.evolve.generations}" for n, c in arms)
         )
-    return SweepConfig(name=str(name), arms=tuple(arms))
+    return SweepConfig(name=check_name(str(name), "name"), arms=tuple(arms))
 
 
 def dump_sweep(sweep: SweepConfig) -> str:
@@ -575,10 +588,26 @@ QUICK = {
 SCALES = ("paper", "quick")
 
 
+def _as_overrides(data: dict, prefix: str = "") -> list[str]:
+    """A nested mapping as `section.key=value` strings."""
+    out = []
+    for k, v in data.items():
+        if isinstance(v, dict):
+            out += _as_overrides(v, f"{prefix}{k}.")
+        else:
+            out.append(f"{prefix}{k}={json.dumps(v)}")  # JSON is YAML
+    return out
+
+
 def load_study(path: str | Path | None = None, overrides: list[str] = (), scale: str = "paper") -> Study:
     """The study: the embedded paper sweep (or a sweep file with a `study` section) <- the scale's
     preset <- overrides. `study.key=value` sets the tests, everything else the evolutions as in
-    load_sweep (`evolve.n_runs=4` for every arm, `arms.NAME.section.key=value` for one)."""
+    load_sweep (`evolve.n_runs=4` for every arm, `arms.NAME.section.key=value` for one).
+
+    The preset applies on top of the file, to every arm (a file's sizes, the arms' own included, give
+    way to `--scale quick`'s); only overrides beat it. A resolved study (a study.yaml written by
+    `dump_study`, which records its scale) already holds its preset's values and is read as it is; its
+    scale must be `scale`."""
     if scale not in SCALES:
         raise ConfigError(f"--scale: must be one of {list(SCALES)}, got {scale!r}")
     if path is None:
@@ -587,16 +616,20 @@ def load_study(path: str | Path | None = None, overrides: list[str] = (), scale:
         path = Path(path)
         data, source, stem = _read_yaml(path), f"config file {path}", path.stem
     data = dict(data)
-    data.pop("scale", None)  # written by dump_study; the scale is an argument
+    resolved = data.pop("scale", None)  # written by dump_study
+    if resolved is not None and resolved != scale:
+        raise ConfigError(f"{source}: is a resolved {resolved}-scale study, not {scale}; use --scale {resolved}, "
+                          "or the sweep file it came from")
     study_data = data.pop("study", {}) or {}
-    if scale == "quick":
+    preset = []
+    if scale == "quick" and resolved is None:
         quick = dict(QUICK)
-        study_data = _merge(quick.pop("study"), study_data)
-        data = _merge(quick, data) if path is not None else _merge(data, quick)
+        study_data = _merge(study_data, quick.pop("study"))
+        preset = _as_overrides(quick)
     extra = parse_overrides(list(overrides))
     study_data = _merge(study_data, extra.pop("study", {}) or {})
     flat = [o for o in overrides if not o.split("=", 1)[0].strip().startswith("study.")]
-    sweep = sweep_from_data(data, flat, source, stem)
+    sweep = sweep_from_data(data, [*preset, *flat], source, stem)
     names = tuple(n for n, _ in sweep.arms)
     if sorted(names) != sorted(STUDY_ARMS):
         raise ConfigError(f"{source}: a study needs exactly the arms {list(STUDY_ARMS)}, got {list(names)}")
