@@ -440,7 +440,26 @@ def main(args) -> int:
     args.repeats, args.skip (comma string of rollout,mjx_step,native,generation), args.native_threads,
     args.gen_population (0 = skip the generation timing), args.seed, args.overrides (section.key=value
     strings applied to the embedded config, e.g. robot.iterations=1); args.show (a saved JSON: print its
-    table, run nothing) and args.markdown (print the table as markdown)."""
+    table, run nothing) and args.markdown (print the table as markdown). The output's folder is locked
+    (files.folder_lock) while it runs; an output inside a run or study folder is not replaced without
+    args.force."""
+    if getattr(args, "show", None) is not None:
+        return _main(args)
+    out = Path(args.out)
+    part = getattr(args, "part", "throughput") or "throughput"
+    names = [f"{out.stem}_{name}{out.suffix or '.json'}" for name in ALL_PARTS] if part == "all" else [out.name]
+    for name in names:
+        files.check_replaceable(out.with_name(name), getattr(args, "force", False))
+    with files.folder_lock(out.parent):
+        return _main(args)
+
+
+# --part all: every part, in this order (warm-start first: its probes are fresh processes, best started
+# before this one holds a GPU).
+ALL_PARTS = ("warm-start", "throughput", "settings", "backends", "sweep")
+
+
+def _main(args) -> int:
     from rich.console import Console
 
     show = getattr(args, "show", None)
@@ -468,8 +487,7 @@ def main(args) -> int:
         import copy
 
         out = Path(args.out)
-        # warm-start first: its probes are fresh processes, best started before this one holds a GPU.
-        for name in ("warm-start", "throughput", "settings", "backends", "sweep"):
+        for name in ALL_PARTS:
             sub = copy.copy(args)
             sub.part = name
             sub.out = str(out.with_name(f"{out.stem}_{name}{out.suffix or '.json'}"))
@@ -478,7 +496,7 @@ def main(args) -> int:
             if name == "sweep":  # short unless asked: S = 100 at 12 s takes hours on any machine
                 sub.seeds = getattr(args, "seeds", None) or "1,10"
                 sub.horizon = getattr(args, "horizon", None) or 2.0
-            main(sub)
+            _main(sub)  # (main holds the folder's lock)
         return 0
     if part != "throughput":
         return _main_other(args, part, batches, steps, repeats)
