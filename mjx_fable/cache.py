@@ -13,7 +13,9 @@ Off: `MJX_FABLE_NO_CACHE=1` or the CLI's `--no-cache`.
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
+from typing import Callable
 
 import jax
 
@@ -26,15 +28,25 @@ def default_dir() -> Path:
     return base / "mjx_fable" / "jax"
 
 
-def enable(path: str | Path | None = None) -> Path | None:
+def _warn(message: str) -> None:
+    print(f"mjx-fable: warning: {message}", file=sys.stderr)
+
+
+def enable(path: str | Path | None = None, warn: Callable[[str], None] = _warn) -> Path | None:
     """Turn the persistent cache on at `path` (default `default_dir()`); returns the folder, or None when
-    `MJX_FABLE_NO_CACHE` is set or the folder cannot be created (the run then just compiles)."""
+    `MJX_FABLE_NO_CACHE` is set or the folder cannot be created or written (then `warn` says so, and
+    the run just compiles)."""
     if os.environ.get("MJX_FABLE_NO_CACHE", "") not in ("", "0"):
         return None
     folder = Path(path) if path is not None else default_dir()
+    probe = folder / f".mjx_fable_cache_probe_{os.getpid()}"
     try:
         folder.mkdir(parents=True, exist_ok=True)
-    except OSError:
+        probe.write_bytes(b"ok")
+        probe.unlink()
+    except OSError as e:
+        why = "is not a folder" if folder.exists() and not folder.is_dir() else (e.strerror or type(e).__name__)
+        warn(f"compilation cache {folder}: {why}; running without the cache (every program compiles)")
         return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
     # Cache every program: mjx_fable's small ones (a 0.2 s test rollout) still take seconds to compile.
