@@ -18,11 +18,13 @@ def stub_problem(problem, distance_fn):
         p, v = params.cpg.mu.shape[0], variants.hip_damping.shape[0]
         distance, invalid = distance_fn(params, p, v, key)
         zeros = jnp.zeros((p, v))
-        return rollout.Metrics(distance=distance, forward=distance, rmse=jnp.full((p, v), jnp.nan),
-                               rmse_legs=jnp.zeros((p, v, 4)), rmse_window=jnp.full((p, v), jnp.nan),
-                               share=jnp.zeros((p, v, 3)), share_window=jnp.zeros((p, v, 3)),
-                               n_rfs_max=jnp.zeros((p, v, 4), jnp.int32), n_overflow=jnp.zeros((p, v, 4), jnp.int32),
-                               mean_abs_torque=zeros, min_up=zeros + 1, fallen=zeros > 1, invalid=invalid), None
+        fields = dict(distance=distance, forward=distance, rmse=jnp.full((p, v), jnp.nan),
+                      rmse_legs=jnp.zeros((p, v, 4)), rmse_window=jnp.full((p, v), jnp.nan),
+                      share=jnp.zeros((p, v, 3)), share_window=jnp.zeros((p, v, 3)),
+                      n_rfs_max=jnp.zeros((p, v, 4), jnp.int32), n_overflow=jnp.zeros((p, v, 4), jnp.int32),
+                      mean_abs_torque=zeros, min_up=zeros + 1, fallen=zeros > 1, invalid=invalid)
+        # Metrics the bookkeeping never reads are zero (so a new metric does not break the stub).
+        return rollout.Metrics(**{name: fields.get(name, zeros) for name in rollout.Metrics._fields}), None
 
     return problem._replace(evaluate=evaluate)
 
