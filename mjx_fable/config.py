@@ -133,6 +133,9 @@ class EvolveConfig:
     # "quantile" (the fitness_quantile-quantile over the variants: a robust, worst-case-leaning score).
     fitness: str = "mean"
     fitness_quantile: float = 0.25
+    # What a rollout that flipped over scores: "ignore" (its distance over the whole window, the paper's
+    # plain distance) or "until_fall" (the distance it had covered when the torso first flipped).
+    fitness_fall: str = "ignore"
     learning_rate: float = 0.05  # Open_ES only: optax Adam's step on the mean (normalised search space)
     # Split each generation's population over all of jax.devices() (jax.sharding); population must be a
     # multiple of the device count.
@@ -145,6 +148,8 @@ class EvolveConfig:
             raise ConfigError(f"evolve.population: Open_ES samples antithetic pairs, so it must be even, got {self.population}")
         if self.fitness not in ("mean", "quantile"):
             raise ConfigError(f"evolve.fitness: must be mean or quantile, got {self.fitness!r}")
+        if self.fitness_fall not in ("ignore", "until_fall"):
+            raise ConfigError(f"evolve.fitness_fall: must be ignore or until_fall, got {self.fitness_fall!r}")
         if not 0.0 <= self.fitness_quantile <= 1.0:
             raise ConfigError(f"evolve.fitness_quantile: must lie in [0, 1], got {self.fitness_quantile}")
         if self.strategy not in STRATEGIES:
