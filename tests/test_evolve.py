@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from jax.experimental import io_callback
 
-from _stubs import stub_problem
+from _stubs import bowl, stub_problem
 from mjx_fable import cli, config, evolve, experiments, genome, rollout
 
 TINY = ["name=tiny", "rollout.duration=0.2", "evolve.generations=2", "evolve.population=4"]
@@ -250,6 +250,78 @@ def test_best_so_far_is_the_running_maximum(monkeypatch, tmp_path):
     best = [r["best_distance"] for r in rows]
     assert best[-1] > best[0] + 2.5  # later generations are certainly better
     assert [r["best_so_far"] for r in rows] == pytest.approx(list(np.maximum.accumulate(best)), rel=1e-6)
+
+
+def test_the_best_so_far_survives_later_worse_generations(monkeypatch, tmp_path):
+    # Generation g walks OFFSETS[g] m plus a small genome term (a host counter picks g): generation 0 is
+    # the best, 1 the worst, and 2 beats 1, so a best taken from the last generation, or compared with
+    # the last generation's best instead of the best so far, ends at generation 2's or 3's.
+    offsets = (3.0, 0.0, 2.0, 1.0)
+    calls = []
+
+    def offset(_):
+        calls.append(None)
+        return np.float32(offsets[len(calls) - 1])
+
+    def distance(params, p, v, key):
+        off = io_callback(offset, jax.ShapeDtypeStruct((), jnp.float32), params.cpg.omega[0, 0])
+        return off + 0.01 * params.cpg.omega[:, :1] * jnp.ones((p, v)), jnp.zeros((p, v), bool)
+
+    cfg = config.load(None, [*TINY, f"evolve.generations={len(offsets)}"])
+    real = evolve.build_problem
+    monkeypatch.setattr(evolve, "build_problem", lambda c: stub_problem(real(c), distance))
+    out = tmp_path / "ups_and_downs"
+    result = evolve.run(cfg, out)
+    rows = [json.loads(x) for x in (out / "generations.jsonl").read_text().splitlines()]
+    best = [r["best_distance"] for r in rows]
+    assert int(np.argmax(best)) == 0 and best[2] > best[1] + 1.0  # the landscape did what it should
+    assert [r["best_so_far"] for r in rows] == pytest.approx([best[0]] * len(offsets), rel=1e-6)
+    # The saved genome is generation 0's best individual, bit for bit, with its distance.
+    saved = json.loads((out / "best_genome.json").read_text())["runs"][0]
+    assert saved["distance_m"] == pytest.approx(best[0], rel=1e-6)
+    assert float(result.best_distance[0]) == pytest.approx(best[0], rel=1e-6)
+    ind = evolve.load_individuals(out)
+    first = int(np.argmax(ind["distance"][0, 0]))
+    gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
+    np.testing.assert_array_equal(genome.from_dict(gspec, saved["params"]).astype(np.float32), ind["x"][0, 0, first])
+
+
+def test_a_generation_with_one_invalid_rollout_is_told():
+    # One invalid rollout (individual 0 on one variant) among valid ones: it ranks worst, but the run's
+    # generation is told to the strategy as usual (only a generation with no valid rollout is not).
+    cfg = config.load(None, TINY)
+
+    def one_bad(params, p, v, key):
+        d, _ = bowl(params, p, v, key)
+        return d, jnp.zeros((p, v), bool).at[0, 0].set(True)
+
+    problem = stub_problem(evolve.build_problem(cfg), one_bad)
+    strategy = evolve.make_strategy(cfg.evolve, problem.gspec.size)
+    state = evolve.init_state(problem, strategy, jax.random.key(0))
+    new, log = evolve.make_generation(problem, strategy)(state)
+    np.testing.assert_array_equal(log.invalid[0], [True] + [False] * (cfg.evolve.population - 1))
+    assert bool(log.told[0])
+    assert not np.array_equal(np.asarray(new.strategy.mean), np.asarray(state.strategy.mean))  # it moved
+    assert int(new.strategy.generation_counter[0]) == int(state.strategy.generation_counter[0]) + 1
+    assert float(new.best_distance[0]) == pytest.approx(float(np.max(log.distance[0, 1:])))  # a valid one
+
+
+def test_each_run_and_generation_draws_its_own_noise():
+    # A stand-in whose distances are a function of the evaluation key alone: S runs sharing one key would
+    # score identically, and so would a generation reusing the last one's.
+    cfg = config.load(None, [*TINY, "evolve.n_runs=3"])
+    problem = stub_problem(evolve.build_problem(cfg),
+                           lambda params, p, v, key: (jax.random.uniform(key, (p, v)), jnp.zeros((p, v), bool)))
+    strategy = evolve.make_strategy(cfg.evolve, problem.gspec.size)
+    generation = evolve.make_generation(problem, strategy)
+    state = evolve.init_state(problem, strategy, jax.random.key(0))
+    state, first = generation(state)
+    _, second = generation(state)
+    d1, d2 = np.asarray(first.distance), np.asarray(second.distance)  # (S, P)
+    for a in range(3):
+        for b in range(a):
+            assert not np.any(np.isclose(d1[a], d1[b])), (a, b)
+    assert not np.any(np.isclose(d1, d2))
 
 
 @pytest.mark.parametrize("strategy", sorted(set(config.STRATEGIES) - {"RandomSearch"}))
