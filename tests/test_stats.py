@@ -239,3 +239,72 @@ def test_format_anova_and_three_controllers():
         assert s["p"] >= s["p_unc"] or s["F"] < GG_SAME_P_BELOW_F
     assert res3["simple_effects"][0]["p_holm"] < 0.01
     assert f"{res3['simple_effects'][0]['F']:.3f}" in stats.format_anova(res3)
+
+
+def _sums_of_squares(y):
+    """Sums of squares of the two-way repeated-measures model from a (subjects, a, b) array of cell means,
+    by the textbook decomposition (each effect and its effect x subject error term), in float64 NumPy."""
+    n, na, nb = y.shape
+    g = y.mean()
+    s = y.mean(axis=(1, 2))  # subjects
+    a, b, ab = y.mean(axis=(0, 2)), y.mean(axis=(0, 1)), y.mean(axis=0)
+    ya, yb = y.mean(axis=2), y.mean(axis=1)  # (n, a), (n, b): a subject's mean per level
+    return {
+        "a": (n * nb * np.sum((a - g) ** 2), nb * np.sum((ya - s[:, None] - a[None, :] + g) ** 2)),
+        "b": (n * na * np.sum((b - g) ** 2), na * np.sum((yb - s[:, None] - b[None, :] + g) ** 2)),
+        "a * b": (n * np.sum((ab - a[:, None] - b[None, :] + g) ** 2),
+                  np.sum((y - ya[:, :, None] - yb[:, None, :] - ab[None] + s[:, None, None] + a[None, :, None]
+                          + b[None, None, :] - g) ** 2)),
+    }
+
+
+def test_partial_eta_squared_is_the_effects_share_of_effect_plus_error_sums_of_squares():
+    # Three controllers, so every effect has df1 > 1 (2, 2, 4), where F / (F + df2) is not the partial eta squared.
+    controllers = ("a", "b", "c")
+    table = make_table(10, {("c", 0.3): 0.5, ("b", 0.95): 0.3}, controllers=controllers)
+    res = stats.rm_anova(table)
+    cells = stats.cell_means(table)
+    wide = cells.pivot(index="robot", columns=["controller", "ground"], values="distance")
+    y = wide[[(c, g) for c in controllers for g in GROUNDS]].to_numpy().reshape(-1, len(controllers), len(GROUNDS))
+    ss = _sums_of_squares(y)
+    for source, key in (("controller", "a"), ("ground", "b"), ("controller * ground", "a * b")):
+        r = row(res, source)
+        effect, error = ss[key]
+        assert r["ddof1"] > 1
+        # The sums of squares are the ANOVA's: they give its F.
+        assert r["F"] == pytest.approx((effect / r["ddof1"]) / (error / r["ddof2"]), rel=F_TOL), source
+        assert r["np2"] == pytest.approx(effect / (effect + error), rel=1e-9), source
+        assert abs(r["np2"] - r["F"] / (r["F"] + r["ddof2"])) > 1e-3  # the shortcut would differ here
+    # The simple effects (one-way per ground) too: SS_controller / (SS_controller + SS_controller x robot).
+    for k, s in enumerate(res["simple_effects"]):
+        one = y[:, :, k]
+        g, m_subj, m_lvl = one.mean(), one.mean(axis=1), one.mean(axis=0)
+        effect = one.shape[0] * np.sum((m_lvl - g) ** 2)
+        error = np.sum((one - m_subj[:, None] - m_lvl[None, :] + g) ** 2)
+        assert s["np2"] == pytest.approx(effect / (effect + error), rel=1e-9), s["ground"]
+
+
+def test_simple_effects_of_three_controllers_report_the_greenhouse_geisser_p():
+    # Controller c's robots spread far more than a's and b's in every ground: sphericity is violated, the
+    # correction matters (eps well below 1), and the p of each simple effect must be the corrected one.
+    table = make_table(11, {("c", 0.3): 0.6, ("c", 0.5): 0.4, ("c", 0.95): 0.5}, controllers=("a", "b", "c"),
+                       cell_sd=[[0.0, 0.0, 0.0], [0.05, 0.05, 0.05], [0.8, 0.8, 0.8]])
+    res = stats.rm_anova(table)
+    cells = stats.cell_means(table)
+    contrasts = orthonormal_contrasts(3)
+    for s in res["simple_effects"]:
+        wide = cells[cells["ground"] == s["ground"]].pivot(index="robot", columns="controller", values="distance")
+        m = contrasts.T @ np.cov(wide[["a", "b", "c"]].to_numpy(), rowvar=False) @ contrasts
+        eps = np.trace(m) ** 2 / (2 * np.trace(m @ m))
+        assert s["test"] == "rm anova" and eps < 0.75, (s["ground"], eps)
+        assert s["eps"] == pytest.approx(eps, rel=1e-9)
+        p_gg = scipy.stats.f.sf(s["F"], eps * s["ddof1"], eps * s["ddof2"])
+        assert s["p"] == pytest.approx(p_gg, rel=1e-9)
+        assert s["p_unc"] == pytest.approx(scipy.stats.f.sf(s["F"], s["ddof1"], s["ddof2"]), rel=1e-9)
+        assert abs(s["p"] - s["p_unc"]) > 0.01 * s["p"]  # not vacuous: the two differ
+    # Holm's step-down correction, by hand, of the corrected p's.
+    p = np.array([s["p"] for s in res["simple_effects"]])
+    order = np.argsort(p)
+    holm = np.empty_like(p)
+    holm[order] = np.minimum(1.0, np.maximum.accumulate(p[order] * (len(p) - np.arange(len(p)))))
+    assert [s["p_holm"] for s in res["simple_effects"]] == pytest.approx(list(holm), rel=1e-9)
