@@ -19,10 +19,31 @@ from mjx_fable import config as config_lib
 from mjx_fable import files
 
 
-def _console():
+def _console(stderr: bool = True):
+    """A rich Console on stderr (messages, progress) or stdout (tables). Outside a terminal (piped, in a
+    file) it neither wraps nor truncates: tables at their full width, one line per message and progress
+    event (rich would cut both at 80 columns there)."""
     from rich.console import Console
 
-    return Console(stderr=True)
+    console = Console(stderr=stderr)
+    return console if console.is_terminal else Console(stderr=stderr, width=100_000, soft_wrap=True)
+
+
+def _progress(console):
+    """A progress display for work whose size may be unknown at first: spinner, description, bar, done/total
+    and elapsed time (in a terminal; elsewhere its last state is printed once, when it ends)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    return Progress(SpinnerColumn(), TextColumn("[progress.description]{task.description}"), BarColumn(),
+                    MofNCompleteColumn(), TimeElapsedColumn(), console=console)
+
+
+def _wrote(console, *paths) -> None:
+    """The closing "wrote PATH" lines of a command, one per file or folder that exists."""
+    for path in paths:
+        path = Path(path)
+        if path.exists():
+            console.print(f"wrote {path}{'/' if path.is_dir() else ''}", highlight=False)
 
 
 def _load_cfg(args) -> config_lib.ExperimentConfig:
@@ -81,13 +102,55 @@ def cmd_evolve(args) -> int:
             results = evolve.run_sweep(sweep, out, resume=args.resume, progress=progress)
         else:
             results = {"": evolve.run(cfg, out, resume=args.resume, progress=progress)}
-    for arm, result in results.items():
-        best = result.best_genome[int(np.argmax(result.best_distance))]
-        console.print(
-            (f"{arm}: " if arm else "") + f"done in {result.wall_s:.1f} s: best distance {_fmt(best['distance_m'], '.3f')} m"
-            f" (run {best['run']}); results in {result.out}/ (generations.jsonl, best_genome.json, config.yaml)"
-        )
+    wall = next(iter(results.values())).wall_s
+    console.print(f"done in {wall:.1f} s")
+    _console(stderr=False).print(evolve_summary(results))
+    if sweep and len(results) > 1:
+        _console(stderr=False).print(sweep_comparison(results))
+    for result in results.values():
+        _wrote(console, *(result.out / f for f in ("config.yaml", "generations.jsonl", evolve.INDIVIDUALS_FILE,
+                                                   "best_genome.json", f"{evolve.FITNESS_FIGURE}.png",
+                                                   f"{evolve.FITNESS_FIGURE}.csv")))
+    _wrote(console, *(out / f for f in ((evolve.SWEEP_FILE,) if sweep else ()) + (evolve.CHECKPOINT_FILE,)))
     return 0
+
+
+def evolve_summary(results: dict):
+    """The end of `mjx-fable evolve`: per arm and run, the best distance and the generation that scored it
+    (evolve.Result; one evolution: the arm ""), as a rich Table."""
+    from rich.table import Table
+
+    table = Table(title="best per run (the fitness: distance walked; generation counted from 0)")
+    if any(results):
+        table.add_column("arm")
+    for col in ("run", "best distance m", "generation", "rmse rad"):
+        table.add_column(col, justify="right")
+    for arm, result in results.items():
+        for r, (rec, gen) in enumerate(zip(result.best_genome, result.best_generation or [None] * len(result.best_genome))):
+            row = [str(r), _fmt(rec["distance_m"], ".3f"), "–" if gen is None else str(gen), _fmt(rec["rmse_rad"], ".3f")]
+            table.add_row(*([arm] if arm else []) + row)
+    return table
+
+
+def sweep_comparison(results: dict):
+    """The arms of a sweep side by side: the best, median and worst run's best distance, and the best run."""
+    from rich.table import Table
+
+    table = Table(title="arms compared (best distance per run)")
+    for col, justify in (("arm", "left"), ("runs", "right"), ("best m", "right"), ("median m", "right"),
+                         ("worst m", "right"), ("best run", "right"), ("at generation", "right")):
+        table.add_column(col, justify=justify)
+    for arm, result in results.items():
+        d = np.asarray([np.nan if r["distance_m"] is None else r["distance_m"] for r in result.best_genome], np.float64)
+        i = int(np.nanargmax(d)) if np.isfinite(d).any() else 0
+        gens = result.best_generation or [None] * len(d)
+        table.add_row(arm, str(len(d)), _fmt(_finite(np.nanmax(d)), ".3f"), _fmt(_finite(np.nanmedian(d)), ".3f"),
+                      _fmt(_finite(np.nanmin(d)), ".3f"), str(i), "–" if gens[i] is None else str(gens[i]))
+    return table
+
+
+def _finite(x):
+    return float(x) if np.isfinite(x) else None
 
 
 def _fmt(value, spec: str) -> str:
@@ -154,12 +217,22 @@ def cmd_evaluate(args) -> int:
     if args.json:
         files.check_replaceable(args.json, args.force)
         files.check_writable(Path(args.json).parent)  # before compiling
-    res = experiments.evaluate_genome(
-        cfg, genome_path, damping, noise, friction, repeats=args.repeats, run=args.run, seed=args.seed, x64=args.x64
-    )
+    console = _console()
+    n = args.repeats * len(damping) * len(friction)
+    console.print(f"[bold]mjx-fable evaluate[/] {genome_path}: {len(damping)} robot(s) x {len(friction)} friction(s) x "
+                  f"{args.repeats} repeat(s) = {n} rollouts x {cfg.rollout.duration:g} s "
+                  f"({'float64' if args.x64 else 'float32'}, {cfg.rollout.controller})")
+    t0 = time.perf_counter()
+    with _progress(console) as bar:
+        task = bar.add_task("evaluating in one call (compiled first)", total=None)
+        res = experiments.evaluate_genome(
+            cfg, genome_path, damping, noise, friction, repeats=args.repeats, run=args.run, seed=args.seed, x64=args.x64
+        )
+        bar.update(task, total=n, completed=n, description="evaluated")
+    console.print(f"evaluated {n} rollouts in {time.perf_counter() - t0:.1f} s")
     table = Table(title=f"{genome_path} ({cfg.rollout.duration:g} s, {args.repeats} repeats, {res['dtype']};"
-                        " mean ± std over repeats)")
-    for col in ("damping", "noise", "friction", "distance m", "rmse rad", "fallen", "invalid"):
+                        " mean ± std over repeats; forward: signed x displacement)")
+    for col in ("damping", "noise", "friction", "distance m", "forward m", "rmse rad", "fallen", "invalid"):
         table.add_column(col, justify="right")
     for row in res["rows"]:
         table.add_row(
@@ -167,15 +240,15 @@ def cmd_evaluate(args) -> int:
             f"{row['noise_level']:.3f}",
             f"{row['friction']:.2f}",
             f"{row['distance_mean']:.3f} ± {row['distance_std']:.3f}",
+            f"{row['forward_mean']:+.3f} ± {row['forward_std']:.3f}",
             f"{row['rmse_mean']:.3f} ± {row['rmse_std']:.3f}",
             str(row["fallen"]),
             str(row["invalid"]),
         )
-    from rich.console import Console
-
-    Console().print(table)
+    _console(stderr=False).print(table)
     if args.json:
         files.write_json(args.json, res)
+        _wrote(console, args.json)
     return 0
 
 
@@ -192,27 +265,44 @@ def _evaluate_experiment(args, genome_path: Path, base) -> int:
     study = config_lib._build(config_lib.StudyConfig, data, "study")
     gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
     x, record = experiments.load_genome(genome_path, gspec, args.run)
-    ctrl = experiments.Controller(cfg.name, cfg.name, int(record.get("run") or 0), cfg, np.asarray(x, np.float32))
+    run = int(record.get("run") or 0)
+    # The genome's origin: its arm (a sweep's arm folder) or run folder, and its run, tested with the cerebellum.
+    arm = genome_path.parent.name if (genome_path.parent / "config.yaml").is_file() else cfg.name
+    ctrl = experiments.Controller(f"{arm}/run{run}", arm, run, cfg, np.asarray(x, np.float32))
     if args.csv:
         files.check_replaceable(args.csv, args.force)
         files.check_writable(Path(args.csv).parent)  # before compiling
     fn = {"base": experiments.base_comparison, "grid": experiments.robustness_grid,
           "dynamic": experiments.dynamic_friction}[args.experiment]
-    table, _ = fn([ctrl], study, args.x64)
-    title = f"{genome_path}: {args.experiment} test with the cerebellum (mean ± std over robots x repeats)"
+    n, duration, _ = experiments.study_test_sizes(study, 1)[args.experiment]
+    console = _console()
+    console.print(f"[bold]mjx-fable evaluate[/] {genome_path} (run {run}): the {args.experiment} test with the cerebellum, "
+                  f"{n} rollouts x {duration:g} s")
+    t0 = time.perf_counter()
+    with _progress(console) as bar:
+        task = bar.add_task(f"{args.experiment} test (the first chunk compiles)", total=n)
+
+        def progress(done, total):
+            bar.update(task, completed=done, total=total, description=f"{args.experiment} test")
+            bar.console.print(f"  {done}/{total} rollouts ({time.perf_counter() - t0:.1f} s)")
+
+        table, _ = fn([ctrl], study, args.x64, progress=progress)
+    title = (f"{genome_path}: {args.experiment} test with the cerebellum (mean ± std over robots x repeats; forward: "
+             "signed x displacement)")
     out = Table(title=title)
-    for col in ("ground", "rollouts", "distance m", "rmse rad", "rmse after learning", "fallen", "invalid", "overflow"):
+    for col in ("ground", "rollouts", "distance m", "forward m", "rmse rad", "rmse after learning", "fallen", "invalid",
+                "overflow"):
         out.add_column(col, justify="right")
     for g in dict.fromkeys(table["ground"].tolist()):
         m = table["ground"] == g
         out.add_row(str(g), str(int(m.sum())), f"{table['distance'][m].mean():.3f} ± {table['distance'][m].std():.3f}",
+                    f"{table['forward'][m].mean():+.3f} ± {table['forward'][m].std():.3f}",
                     f"{table['rmse'][m].mean():.3f} ± {table['rmse'][m].std():.3f}", f"{table['rmse_window'][m].mean():.3f}",
                     str(int(table["fallen"][m].sum())), str(int(table["invalid"][m].sum())), str(int(table["overflow"][m].sum())))
-    from rich.console import Console
-
-    Console().print(out)
+    _console(stderr=False).print(out)
     if args.csv:
         reproduce.write_table(Path(args.csv), table)
+        _wrote(console, args.csv)
     return 0
 
 
@@ -244,6 +334,8 @@ def cmd_reproduce(args) -> int:
     stages = reproduce.run(study, out, redo=args.redo, x64=args.x64, log=console.print, until=args.until)
     total = sum(s["wall_s"] for k, s in stages.items() if k != "machine")
     console.print(f"done: {total:.1f} s of stages; report in {out / 'report.md'}")
+    _wrote(console, *(out / f for f in (reproduce.STUDY_FILE, reproduce.STAGES_FILE, "evolution", "select", "base",
+                                        "dynamic", "grid", "stats", "figures", "videos", "report.md")))
     return 0
 
 
@@ -306,7 +398,8 @@ def cmd_render(args) -> int:
         console.print(f"rollout: distance {metrics['distance']:.3f} m, rmse {metrics['rmse']:.3f} rad"
                       + (", invalid (the video stops at the blow-up)" if metrics["invalid"] else ""))
     info = render.render_trace(render.render_model(cfg.robot), trace, out, fps, title, size)
-    console.print(f"wrote {info['file']}: {info['frames']} frames at {info['fps']:g} fps ({info['seconds']:.1f} s)")
+    console.print(f"wrote {info['file']}: {info['frames']} frames at {info['fps']:g} fps ({info['seconds']:.1f} s, "
+                  f"{info['bytes'] / 1e6:.2f} MB)", highlight=False)
     return 0
 
 
@@ -314,6 +407,10 @@ def cmd_bench(args) -> int:
     from mjx_fable import bench
 
     return bench.main(args)
+
+
+# reproduce.STAGES, for the help (importing reproduce would import jax); tests/test_cli_output.py keeps them equal.
+REPRODUCE_STAGES = ("evolve", "select", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -324,25 +421,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="compilation cache folder (default: $MJX_FABLE_CACHE_DIR or ~/.cache/mjx_fable/jax)")
     sub = p.add_subparsers(dest="command", required=True)
 
-    def common(sp):
-        sp.add_argument("--config", type=Path, default=None, help="YAML config (default: the embedded paper config)")
-        sp.add_argument("overrides", nargs="*", help="section.key=value overrides, e.g. evolve.generations=4")
+    def common(sp, config_help: str, overrides_help: str):
+        sp.add_argument("--config", type=Path, default=None, help=config_help)
+        sp.add_argument("overrides", nargs="*", help=overrides_help)
+
+    run_config = ("YAML config (default: the config.yaml saved beside the genome, i.e. the run's own; the embedded "
+                  "paper config only for a genome file without one)")
 
     ev = sub.add_parser("evolve", help="evolve a gait with CMA-ES (default: the paper's adapt-after-evo run)")
-    common(ev)
+    common(ev, "YAML config or sweep file (default: the embedded paper config; with --resume the run's saved one)",
+           "section.key=value overrides, e.g. evolve.generations=4 evolve.population=20")
     ev.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>_<time>)")
     ev.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     ev.set_defaults(fn=cmd_evolve)
 
     ea = sub.add_parser("evaluate", help="evaluate a saved genome on a grid of robot variants")
     ea.add_argument("genome", help="best_genome.json, or the run folder holding it")
-    common(ea)
+    common(ea, run_config, "section.key=value overrides of the run's config, e.g. rollout.duration=20 "
+           "robot.backend=mjx; with --experiment also the study's, e.g. study.grid_robots=5 study.grid_repeats=2")
     ea.add_argument("--damping", default="0.15", help="hip damping per robot, comma-separated (N m s/rad)")
     ea.add_argument("--noise", default="0.0", help="encoder noise per robot (fraction), one or one per robot")
     ea.add_argument("--friction", default="1.0", help="ground frictions, comma-separated (every robot meets each)")
     ea.add_argument("--repeats", type=int, default=1, help="repetitions with fresh noise draws")
     ea.add_argument("--run", type=int, default=None, help="which run of a multi-run file (default: the best)")
-    ea.add_argument("--seed", type=int, default=0)
+    ea.add_argument("--seed", type=int, default=0, help="key of the repeats' encoder-noise draws (default 0)")
     ea.add_argument("--json", default=None, help="also write the results to this JSON file")
     ea.add_argument("--x64", action="store_true",
                     help="evaluate in float64: results do not depend on the batch (float32 ones do, chaotically)")
@@ -350,7 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run one of the paper's tests instead (with the cerebellum; study.key=value sets it, "
                          "e.g. study.grid_robots=15): base = nominal robot, grid = robots x frictions, "
                          "dynamic = friction 1 -> 0 -> 0.5")
-    ea.add_argument("--csv", default=None, help="with --experiment: write the per-rollout table to this CSV")
+    ea.add_argument("--csv", default=None, help="with --experiment: write the per-rollout table to this CSV (controller: "
+                    "ARM/runR, the genome's arm or run folder and its run, tested with the cerebellum; friction: the "
+                    "coefficient, or the schedule as t:mu,...)")
     ea.add_argument("--force", action="store_true",
                     help="let --json/--csv replace an existing file of a run or study (refused otherwise)")
     ea.set_defaults(fn=cmd_evaluate)
@@ -362,15 +466,17 @@ def build_parser() -> argparse.ArgumentParser:
                          "sizes applied on top of --config's (only overrides beat them); an existing study "
                          "continues at its own scale")
     rp.add_argument("--config", default=None, help="a sweep file with the arms adapt_after_evo/adapt_in_evo and a study section")
-    rp.add_argument("--redo", default=None, help="rerun this stage and every later one (evolve select base dynamic grid stats figures report)")
-    rp.add_argument("--until", default=None, help="stop after this stage (e.g. simulate on a GPU, analyse elsewhere)")
+    rp.add_argument("--redo", default=None, help="rerun this stage and every later one (" + " ".join(REPRODUCE_STAGES) + ")")
+    rp.add_argument("--until", default=None, help="stop after this stage (e.g. simulate on a GPU, analyse elsewhere; "
+                    "stages as for --redo)")
     rp.add_argument("--x64", action="store_true", help="run the tests after evolution in float64")
     rp.add_argument("overrides", nargs="*", help="overrides: study.grid_robots=30, evolve.n_runs=8, arms.adapt_in_evo.evolve.seed=1")
     rp.set_defaults(fn=cmd_reproduce)
 
     rd = sub.add_parser("render", help="a video of a gait (a saved genome evaluated now, or a reproduce trace replayed)")
     rd.add_argument("source", help="run folder or best_genome.json (evaluated), or a reproduce traces.npz (replayed)")
-    common(rd)
+    common(rd, run_config, "section.key=value overrides of the run's config, e.g. robot.backend=mjx "
+           "cerebellum.max_rfs=32 (--seconds, --controller and --friction set the rollout)")
     rd.add_argument("--trace", default=None, help="with a traces.npz: the trace to replay (its names are listed if omitted)")
     rd.add_argument("--controller", default=None, choices=["pid", "pid+cerebellum"],
                     help="controller of the evaluated rollout (default: the run's own)")
@@ -382,7 +488,8 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--size", default="640x480", help="WIDTHxHEIGHT in pixels")
     rd.add_argument("--run", type=int, default=None, help="which run of a multi-run file (default: the best)")
     rd.add_argument("--seed", type=int, default=0, help="encoder-noise key")
-    rd.add_argument("--out", default="gait.mp4", help="output video: .mp4 or .gif")
+    rd.add_argument("--out", default="gait.mp4", help="output video: .mp4 (H.264, every frame) or .gif (kept small: at "
+                    "most 12.5 frames/s, every k-th frame in real time, one 64-colour palette; ~0.2 MB for 2 s at 640x480)")
     rd.add_argument("--force", action="store_true", help="let --out replace an existing file of a run or study")
     rd.set_defaults(fn=cmd_render)
 
@@ -395,7 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--native-threads", type=int, default=None, help="native MuJoCo threads (default: MJX_FABLE_NATIVE_THREADS, else the cores this process may use)")
     be.add_argument("--gen-population", type=int, default=10,
                     help="population of the timed evolve.make_generation call (0: skip it)")
-    be.add_argument("--seed", type=int, default=0)
+    be.add_argument("--seed", type=int, default=0, help="key of the benchmarked genomes and noise draws (default 0)")
     be.add_argument("--show", default=None, help="print the table of a saved bench JSON and run nothing")
     be.add_argument("--markdown", action="store_true", help="print the table as markdown (for BENCHMARKS.md)")
     be.add_argument("--part", default="throughput",

@@ -16,13 +16,15 @@ an ulp, which this chaotic system amplifies into a different walk).
 
 Outputs (in the run folder): `config.yaml` (resolved config), `generations.jsonl` (one line per
 generation), `best_genome.json` (readable physical parameters), `checkpoint.npz` (strategy states,
-key and generation count, replaced atomically after every generation; `resume=True` continues from it).
+key and generation count, replaced atomically after every generation; `resume=True` continues from it),
+and, once the run ends, `fitness.png` + `fitness.csv` (each run's best and mean per generation).
 """
 
 
 import dataclasses
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -367,6 +369,7 @@ class Result:
     best_distance: np.ndarray  # (S,)
     best_genome: list[dict[str, float]]  # per run
     wall_s: float
+    best_generation: list = dataclasses.field(default_factory=list)  # (S,) where each run's best was scored, or None
 
 
 def _num(x) -> float | None:
@@ -673,6 +676,7 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
         if progress is not None:
             progress(g + 1, generations, rows)
 
+    histories = {a.name: write_fitness_figure(a.folder, a.name or a.cfg.name) for a in arms}
     wall = time.perf_counter() - t0
     return {
         a.name: Result(
@@ -681,9 +685,60 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
             best_distance=np.asarray(states[a.name].best_distance),
             best_genome=_best_genome_doc(problems[a.name], states[a.name], generations - 1)["runs"],
             wall_s=wall,
+            best_generation=best_generations(histories[a.name]),
         )
         for a in arms
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# The summary of a finished evolution (read back from its logs, so a resumed run's covers every generation)
+
+
+FITNESS_FIGURE = "fitness"  # fitness.png + fitness.csv in each run or arm folder
+
+
+def fitness_history(folder: str | Path) -> dict[str, np.ndarray]:
+    """Per logged generation of a run (or arm) folder: "generation" (G,) and each run's "best" and "mean"
+    score over its population (S, G; the score is the fitness, a distance; an invalid individual counts 0
+    as in the log). From individuals.jsonl where it covers every generation of generations.jsonl, else from
+    generations.jsonl (the best per run; the mean there is over all runs, so per run only for one run)."""
+    folder = Path(folder)
+    rows = files.read_jsonl(folder / "generations.jsonl", "log", keys=("generation", "best_distance", "mean_distance"))
+    gens = np.asarray([r["generation"] for r in rows], int)
+    num = lambda v: np.nan if v is None else float(v)  # noqa: E731
+    if (folder / INDIVIDUALS_FILE).is_file():
+        ind = load_individuals(folder)
+        if ind["generation"].tolist() == gens.tolist():
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN run: NaN, a gap
+                return {"generation": gens, "best": np.nanmax(ind["distance"], axis=2).T,
+                        "mean": np.nanmean(ind["distance"], axis=2).T}
+    if rows and "best_distance_per_run" in rows[0]:
+        best = np.asarray([[num(v) for v in r["best_distance_per_run"]] for r in rows], np.float64).T
+        return {"generation": gens, "best": best, "mean": np.full_like(best, np.nan)}
+    return {"generation": gens, "best": np.asarray([[num(r["best_distance"]) for r in rows]]),
+            "mean": np.asarray([[num(r["mean_distance"]) for r in rows]])}
+
+
+def best_generations(history: dict[str, np.ndarray]) -> list[int | None]:
+    """Per run: the first generation whose best score is the run's best (None: no generation walked)."""
+    out = []
+    for b in history["best"]:
+        ok = np.isfinite(b) & (b > 0)
+        out.append(int(history["generation"][np.argmax(np.where(ok, b, -np.inf))]) if ok.any() else None)
+    return out
+
+
+def write_fitness_figure(folder: str | Path, title: str) -> dict[str, np.ndarray]:
+    """fitness.png + fitness.csv in `folder` (plots.evolution_fitness of fitness_history); returns the history."""
+    from mjx_fable import plots  # matplotlib: only once an evolution has finished
+
+    history = fitness_history(folder)
+    if history["generation"].size:
+        plots.evolution_fitness(history["generation"], history["best"], history["mean"], Path(folder) / FITNESS_FIGURE,
+                                title=title)
+    return history
 
 
 def run(

@@ -200,7 +200,7 @@ def check_test_size(test: str, n: int, duration: float, trace_every: int, contro
     memory.check(keys[0], f"the {test} test", n, per, True, " or ".join(keys))
 
 
-def _study_sizes(study: config_lib.StudyConfig, n_controllers: int) -> dict[str, tuple[int, float, tuple[str, ...]]]:
+def study_test_sizes(study: config_lib.StudyConfig, n_controllers: int) -> dict[str, tuple[int, float, tuple[str, ...]]]:
     """Per test after the selection: (rollouts, horizon s, keys that set its size)."""
     return {
         "base": (n_controllers * study.base_repeats, study.base_duration, ("study.base_repeats",)),
@@ -227,12 +227,12 @@ def check_study_sizes(study: config_lib.Study, x64: bool = False) -> None:
     dt = after.robot.control_period
     n, trace_every = _select_size(after, st, n_runs * st.select_top)
     check_test_size("selection", n, after.rollout.duration, trace_every, dt, x64, ("study.select_top", "study.select_repeats"))
-    for test, (n, duration, keys) in _study_sizes(st, 2 * n_runs).items():
+    for test, (n, duration, keys) in study_test_sizes(st, 2 * n_runs).items():
         check_test_size(test, n, duration, st.trace_every, dt, x64, keys)
 
 
 def _check_study_test(test: str, controllers: list, study: config_lib.StudyConfig, x64: bool) -> None:
-    n, duration, keys = _study_sizes(study, len(controllers))[test]
+    n, duration, keys = study_test_sizes(study, len(controllers))[test]
     check_test_size(test, n, duration, study.trace_every, controllers[0].cfg.robot.control_period, x64, keys)
 
 

@@ -34,6 +34,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+from matplotlib.ticker import MaxNLocator
 
 from mjx_fable.robot import LEGS
 
@@ -358,6 +359,7 @@ def evolution_fitness(generation, best, mean, stem, title: str = "", ylabel: str
              Line2D([], [], color="0.3", lw=1.0, ls="--", label="mean of the population")]
     ax.legend(handles=ax.get_legend_handles_labels()[0] + style, loc="best", fontsize="small")
     ax.set_xlabel("generation")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title)
