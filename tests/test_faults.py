@@ -110,11 +110,47 @@ def test_a_kill_at_any_write_resumes_to_the_uninterrupted_result(point, referenc
     kill_at(f"{point}@2")  # in the second generation that reaches it
     with pytest.raises(Killed):
         evolve.run(cfg, out)
+    # What the kill left is whole: the best genome the last completed write put there, never part of one
+    # (generation 0's when killed in generation 1's write of it or before it; `checkpoint:previous` is
+    # reached only from generation 2 on, the first checkpoint having no predecessor).
+    doc = files.read_json(out / "best_genome.json", "genome file", keys=("generation", "runs"))
+    assert doc["generation"] == {"best_genome:replaced": 1, "checkpoint:previous": 2}.get(
+        point, 1 if point.startswith("checkpoint:") else 0)
     monkeypatch.delenv(files.FAULT_ENV)
     evolve.run(cfg, out, resume=True)
     assert content(out) == content(reference)  # logs, best genome, checkpoints; no temporary file left
     if point == "checkpoint:previous":  # the newest was not in place: the previous one was used, and said so
         assert "using the previous one" in capsys.readouterr().err
+
+
+def _write_doc(fmt: str, path: Path, version: int) -> None:
+    """Version `version` of a document of format `fmt`, through the writer the tool uses for it."""
+    if fmt == "json":
+        files.write_json(path, {"generation": version, "runs": [{"run": 0, "distance_m": float(version)}]})
+    elif fmt == "yaml":
+        files.atomic_write(path, config.dump(config.load(None, [f"evolve.seed={version}", "name=kill"])))
+    elif fmt == "csv":
+        reproduce.write_table(path, {c: np.full(3, version) for c in reproduce.TABLE_COLUMNS})
+    else:  # a JSON-lines log rewritten whole (a log trimmed on resume)
+        files.write_lines(path, [{"generation": g, "version": version} for g in range(version + 1)])
+
+
+@pytest.mark.parametrize("stage", ["partial", "written"])
+@pytest.mark.parametrize("fmt, name", [("json", "best_genome.json"), ("yaml", "config.yaml"), ("csv", "table.csv"),
+                                       ("jsonl", "generations.jsonl")])
+def test_a_kill_in_mid_write_leaves_the_previous_complete_file(fmt, name, stage, tmp_path, monkeypatch, kill_at):
+    # A kill with half the new bytes written (partial), or with the new file complete but not yet in place
+    # (written), must leave the old file exactly as it was: a file written in place would be cut short.
+    path = tmp_path / name
+    _write_doc(fmt, path, 1)
+    before = path.read_bytes()
+    kill_at(f"{files.kind_of(path)}:{stage}")
+    with pytest.raises(Killed):
+        _write_doc(fmt, path, 2)
+    assert path.read_bytes() == before
+    monkeypatch.delenv(files.FAULT_ENV)
+    _write_doc(fmt, path, 3)  # the next write replaces it whole, and leaves no temporary file behind
+    assert path.read_bytes() != before and [p.name for p in tmp_path.iterdir()] == [name]
 
 
 def test_a_real_sigkill_in_mid_checkpoint_resumes_exactly(reference, tmp_path):
