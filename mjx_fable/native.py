@@ -120,12 +120,14 @@ class Stepper:
         return models
 
     def step(self, bits: np.ndarray, ctrl: np.ndarray, damping: np.ndarray, friction: np.ndarray):
-        """bits (..., 2 nstate) uint32, ctrl (..., nu), damping (...), friction (...) -> (bits, qpos, qvel)."""
-        batch_shape = ctrl.shape[:-1]
+        """bits (..., 2 nstate) uint32, ctrl (..., nu) held over the substeps or (..., substeps * nu) one
+        per substep, damping (...), friction (...) -> (bits, qpos, qvel)."""
+        batch_shape = bits.shape[:-1]
         b = int(np.prod(batch_shape, dtype=np.int64))
         x = np.ascontiguousarray(bits, dtype=np.uint32).reshape(b, 2 * self.nstate).view(np.float64)
-        u = np.ascontiguousarray(ctrl, dtype=np.float64).reshape(b, 1, -1)
-        u = np.broadcast_to(u, (b, self.substeps, u.shape[-1]))
+        nu = self.m.nu
+        u = np.ascontiguousarray(ctrl, dtype=np.float64).reshape(b, -1, nu)  # (b, 1 or substeps, nu)
+        u = np.broadcast_to(u, (b, self.substeps, nu))
         damp = np.asarray(damping, np.float64).reshape(b)
         mu = np.asarray(friction, np.float64).reshape(b)
         with self._lock:
@@ -179,7 +181,8 @@ def initial_state(stepper: Stepper, dtype) -> NativeState:
 
 
 def step(stepper: Stepper, state: NativeState, torque: jax.Array, damping: jax.Array, friction: jax.Array) -> NativeState:
-    """`substeps` native physics steps with `torque` held (pure from JAX's side; one callback per batch).
+    """`substeps` native physics steps with `torque` (nu,) held, or `torque` (substeps, nu) one row per
+    substep (pure from JAX's side; one callback per batch).
 
     Everything crosses the callback as one `uint32` array each way (state bits, then the torque, damping
     and friction, or qpos and qvel, as the raw bits of the rollout's dtype): JAX converts every callback
@@ -191,6 +194,7 @@ def step(stepper: Stepper, state: NativeState, torque: jax.Array, damping: jax.A
     width = np.dtype(dtype).itemsize // 4  # uint32 words per number
     m = stepper.m
     n_bits = state.bits.shape[-1]
+    torque = torque.reshape(-1)
     packed = jnp.concatenate([state.bits, _to_words(torque.astype(dtype)),
                               _to_words(jnp.stack([damping, friction]).astype(dtype))])
     out_shape = jax.ShapeDtypeStruct((n_bits + (m.nq + m.nv) * width,), jnp.uint32)

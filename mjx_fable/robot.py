@@ -22,6 +22,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from mjx_fable import actuator as actuator_lib
+
 MODEL_PATH = Path(__file__).parent / "models" / "fable_quadruped.xml"
 LEGS = ("lf", "rf", "lh", "rh")  # Table 1 order: legs 1..4
 HIP_JOINTS = tuple(f"{leg}_hip" for leg in LEGS)
@@ -34,6 +36,16 @@ MIN_FRICTION = 1e-4  # floor on the friction written into MJX (0 itself gives Na
 
 HIP_CONVENTIONS = ("nrp", "uniform")
 FEET_SHAPES = ("box", "sphere")
+COLLISIONS = ("feet", "sdf_boxes")
+# The NRP model's collision meshes as boxes (stolu/DTU_Neurorobotics fable_model/4_legs_model.sdf and its
+# meshes' bounding boxes, measured from the .dae vertices): each leg link's top.dae spans 7.4 x 7.4 cm
+# across the leg and from 1.2 cm above the hip to 5.66 cm below it (the 1 cm foot box, 6 cm below,
+# protrudes 0.9 cm beyond it); each module's base.dae, lumped into the body, spans 8.6 x 10.6 x 8.6 cm
+# outward from the body's side at x = +-0.055.
+LEG_BLOCK_POS = (0.0, 0.0, -0.0223)  # m, in the leg body's frame (hip at the origin, foot at -0.06 z)
+LEG_BLOCK_HALF = (0.037, 0.037, 0.0343)
+BASE_BLOCK_POS = (0.055, 0.103, 0.0)  # m, in the torso's frame, mirrored to every corner
+BASE_BLOCK_HALF = (0.043, 0.053, 0.043)
 BACKENDS = ("auto", "mjx", "native")
 LEG_INERTIALS = ("offset", "sdf")
 LEG_MASS = 0.1  # kg, the top (leg) link of a Fable module (SDF)
@@ -77,6 +89,12 @@ class RobotConfig:
     backend: who steps the physics — "mjx" (MJX, on the JAX device: a GPU pays at large batches),
     "native" (C MuJoCo on the host's cores through one callback per control step, mjx_fable.native) or
     "auto" (`resolve_backend`: native on a CPU, MJX on an accelerator). It changes nothing in the model.
+    collision: what touches the floor besides the torso box: "feet" (the 1 cm foot boxes) or
+    "sdf_boxes" (as well, the bounding boxes of the NRP model's collision meshes: a 7.4 cm block on each
+    leg and the four module bases on the body; LEG_BLOCK_*, BASE_BLOCK_*).
+    actuator: what reaches a hip from the command (mjx_fable.actuator): "direct" (held over the
+    control period) or "gazebo_effort" (Gazebo's apply_joint_effort jobs of `effort_duration` s each,
+    one per control period, summed, each truncated to the motor limit). effort_duration: s.
     torso_contact: whether the torso box collides with the floor (off, a flipped robot sinks through
     it; the fall is still detected from the torso's orientation). Hip damping and ground friction are per-robot quantities:
     they live in `Variant` (the MJCF's 0.15 N m s/rad and friction 1 are the nominal robot).
@@ -96,6 +114,9 @@ class RobotConfig:
     foot: str = "box"
     torso_contact: bool = True
     backend: str = "auto"
+    actuator: str = "direct"
+    effort_duration: float = 0.08
+    collision: str = "feet"
 
     def __post_init__(self):
         _check(0.0 < self.timestep <= 0.01, "timestep", f"must lie in (0, 0.01] s, got {self.timestep}")
@@ -124,6 +145,16 @@ class RobotConfig:
         )
         _check(self.backend in BACKENDS, "backend", f"must be one of {list(BACKENDS)}, got {self.backend!r}")
         _check(self.foot in FEET_SHAPES, "foot", f"must be one of {list(FEET_SHAPES)}, got {self.foot!r}")
+        _check(self.collision in COLLISIONS, "collision", f"must be one of {list(COLLISIONS)}, got {self.collision!r}")
+        _check(self.actuator in actuator_lib.ACTUATORS, "actuator",
+               f"must be one of {list(actuator_lib.ACTUATORS)}, got {self.actuator!r}")
+        _check(self.timestep - 1e-9 <= self.effort_duration <= 10.0, "effort_duration",
+               f"must lie in [timestep={self.timestep}, 10] s, got {self.effort_duration}")
+
+    @property
+    def actuator_weights(self) -> np.ndarray:
+        """The actuator's (substeps, J) weights over the last J commands (mjx_fable.actuator)."""
+        return actuator_lib.weights(self.actuator, self.effort_duration, self.control_period, self.timestep)
 
     @property
     def substeps(self) -> int:
@@ -280,6 +311,22 @@ def load_spec(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -
             geom = spec.geom(name)
             geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
             geom.size = [FOOT_HALF, 0.0, 0.0]
+    if cfg.collision == "sdf_boxes":
+        def block(body, pos, half):
+            g = body.add_geom()
+            g.type, g.pos, g.size = mujoco.mjtGeom.mjGEOM_BOX, list(pos), list(half)
+            g.contype, g.conaffinity, g.condim = 1, 2, 3  # the MJCF's "collide" class
+            g.density = 0.0  # collision only: the SDF's masses stay where they are
+        for leg in LEGS:
+            block(spec.body(f"{leg}_leg"), LEG_BLOCK_POS, LEG_BLOCK_HALF)
+        for sx in (1.0, -1.0):
+            for sy in (1.0, -1.0):
+                x, y, z = BASE_BLOCK_POS
+                block(spec.body("torso"), (sx * x, sy * y, z), BASE_BLOCK_HALF)
+    # Overlapping effort jobs sum past one command's limit; MuJoCo's ctrlrange must let them through.
+    reach = actuator_lib.peak_gain(cfg.actuator_weights) * MOTOR_LIMIT
+    for name in HIP_JOINTS:
+        spec.actuator(name).ctrlrange = [-reach, reach]
     if not cfg.torso_contact:
         torso = spec.geom("torso")
         torso.contype = 0

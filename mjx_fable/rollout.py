@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import cerebellum, controller, cpg, native, pid, robot
+from mjx_fable import actuator, cerebellum, controller, cpg, native, pid, robot
 
 # Any velocity component (m/s or rad/s, free joint included) above this, or a non-finite state,
 # marks a rollout as exploded.
@@ -108,6 +108,8 @@ class Metrics(NamedTuple):
 
     distance: jax.Array  # m, |xy displacement| of the torso over the window
     forward: jax.Array  # m, x displacement of the torso over the window
+    distance_until_fall: jax.Array  # m, |xy displacement| over the window up to the step the torso first
+    # flipped (= distance if it never did; 0 if it flipped before the window): evolve.fitness_fall
     rmse: jax.Array  # rad, tracking RMSE of all hips over the whole run (true angle vs reference)
     rmse_legs: jax.Array  # shape=(4,), rad
     rmse_window: jax.Array  # rad, tracking RMSE of all hips from rollout.rmse_window_start to the end
@@ -115,7 +117,9 @@ class Metrics(NamedTuple):
     share_window: jax.Array  # shape=(3,): the same over the RMSE window
     n_rfs_max: jax.Array  # shape=(4,), int32: most receptive fields a leg had (0 under `pid`)
     n_overflow: jax.Array  # shape=(4,), int32, per leg: updates that wanted a new field while all K slots were full
-    mean_abs_torque: jax.Array  # N m, mean |torque| over hips and time
+    mean_abs_torque: jax.Array  # N m, mean |command| over hips and time
+    max_abs_u_pl: jax.Array  # N m, largest |u_pl| of any hip at any step (0 under `pid`)
+    max_abs_applied: jax.Array  # N m, largest |torque applied| at any substep (robot.actuator)
     min_up: jax.Array  # lowest z-component of the torso's up axis (< 0: flipped)
     fallen: jax.Array  # bool, the torso flipped at some point
     invalid: jax.Array  # bool, non-finite or exploded state
@@ -127,7 +131,8 @@ class Trace(NamedTuple):
     t: jax.Array  # s
     theta_ref: jax.Array  # (N, 4) rad
     q: jax.Array  # (N, 4) rad, true hip angle
-    torque: jax.Array  # (N, 4) N m
+    torque: jax.Array  # (N, 4) N m, the command sent (clipped to the motor limit)
+    applied: jax.Array  # (N, 4) N m, the torque applied, averaged over the step's substeps (robot.actuator)
     u_fb: jax.Array  # (N, 4) N m
     u_lwpr: jax.Array  # (N, 4) N m, Eq. 7 (zeros under `pid`)
     u_pl: jax.Array  # (N, 4) N m, Eq. 8 (zeros under `pid`)
@@ -143,12 +148,16 @@ class Trace(NamedTuple):
 class _Acc(NamedTuple):
     xy_start: jax.Array
     xy_end: jax.Array
+    xy_fall: jax.Array  # torso xy when it first flipped (or at the window's end, whichever came first)
+    fell_at: jax.Array  # int32: control steps done when the torso first flipped (n_steps + 1: never)
     sq_err: jax.Array  # (4,)
     sq_err_win: jax.Array  # (4,), over the RMSE window
     abs_u: jax.Array  # (3,) sum of |u_fb|, |u_lwpr|, |u_pl| over legs and steps
     abs_u_win: jax.Array  # (3,), over the RMSE window
     abs_u_block: jax.Array  # (3,), since the last trace record
     abs_torque: jax.Array
+    max_u_pl: jax.Array
+    max_applied: jax.Array
     min_up: jax.Array
     n_rfs_max: jax.Array  # (4,) int32
     n_overflow: jax.Array  # (4,) int32
@@ -187,6 +196,7 @@ class _Carry(NamedTuple):
     data: Any  # mjx.Data (backend mjx) or native.NativeState (backend native): both have qpos, qvel
     cpg: cpg.CPGState
     ctrl: Any  # the controller's own state (controller.Controller.init)
+    sent: jax.Array  # (J, 4) the last J commands, newest first (actuator.step)
     acc: _Acc
     k: jax.Array  # control steps done
 
@@ -307,6 +317,8 @@ def rollout(
     low = jnp.asarray(idx.joint_low, dtype)
     high = jnp.asarray(idx.joint_high, dtype)
     scheduled = variant.n_segments > 1
+    act = spec.robot_cfg.actuator_weights  # (substeps, J), static
+    held = spec.robot_cfg.actuator == "direct"
 
     data0 = native.initial_state(spec.stepper, dtype) if native_physics else spec.data0
     zeros3 = jnp.zeros(3, dtype)
@@ -314,15 +326,20 @@ def rollout(
         data=data0,
         cpg=cpg.init(params.cpg, spec.cfg.cpg_r0),
         ctrl=ctrl.init(dtype),
+        sent=actuator.init(act, dtype),
         acc=_Acc(
             xy_start=data0.qpos[:2],
             xy_end=data0.qpos[:2],
+            xy_fall=data0.qpos[:2],
+            fell_at=jnp.asarray(spec.n_steps + 1, jnp.int32),
             sq_err=jnp.zeros(4, dtype),
             sq_err_win=jnp.zeros(4, dtype),
             abs_u=zeros3,
             abs_u_win=zeros3,
             abs_u_block=zeros3,
             abs_torque=jnp.zeros((), dtype),
+            max_u_pl=jnp.zeros((), dtype),
+            max_applied=jnp.zeros((), dtype),
             min_up=jnp.ones((), dtype),
             n_rfs_max=jnp.zeros(4, jnp.int32),
             n_overflow=jnp.zeros(4, jnp.int32),
@@ -344,11 +361,16 @@ def rollout(
         # The segment in force during this step: looked up at the step's midpoint, so a switch time
         # that is a multiple of dt applies from that step on despite float rounding of k * dt.
         friction = robot.floor_friction(robot.friction_at(variant, t + 0.5 * dt))
+        sent, applied = actuator.step(act, c.sent, torque)  # applied: (substeps, 4)
         if native_physics:
-            d = native.step(spec.stepper, c.data, torque, variant.hip_damping, friction)
+            d = native.step(spec.stepper, c.data, torque if held else applied, variant.hip_damping, friction)
         else:
             m = robot.set_friction(model, idx, friction) if scheduled else model
-            d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), c.data.replace(ctrl=torque), None, length=n_sub)
+            if held:
+                d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), c.data.replace(ctrl=torque), None,
+                                    length=n_sub)
+            else:
+                d, _ = jax.lax.scan(lambda d, u: (mjx.step(m, d.replace(ctrl=u)), None), c.data, applied)
 
         k1 = c.k + 1
         xy = d.qpos[:2]
@@ -360,23 +382,29 @@ def rollout(
         sq = (theta_ref - q_after) ** 2  # reference and angle at the same time t + dt
         in_win = c.k >= k_rmse
         abs_u = jnp.stack([jnp.sum(jnp.abs(u)) for u in (out.u_fb, out.u_lwpr, out.u_pl)])
+        up = _up_z(d.qpos)
+        first_fall = (up < 0.0) & (a.fell_at > k1)
         acc = _Acc(
             xy_start=jnp.where(k1 == k_start, xy, a.xy_start),
             xy_end=jnp.where(k1 == k_end, xy, a.xy_end),
+            xy_fall=jnp.where((k1 <= k_end) & (a.fell_at > k1) & (first_fall | (k1 == k_end)), xy, a.xy_fall),
+            fell_at=jnp.where(first_fall, k1, a.fell_at),
             sq_err=a.sq_err + sq,
             sq_err_win=a.sq_err_win + jnp.where(in_win, sq, 0.0),
             abs_u=a.abs_u + abs_u,
             abs_u_win=a.abs_u_win + jnp.where(in_win, abs_u, 0.0),
             abs_u_block=a.abs_u_block + abs_u,
             abs_torque=a.abs_torque + jnp.mean(jnp.abs(torque)),
-            min_up=jnp.minimum(a.min_up, _up_z(d.qpos)),
+            max_u_pl=jnp.maximum(a.max_u_pl, jnp.max(jnp.abs(out.u_pl))),
+            max_applied=jnp.maximum(a.max_applied, jnp.max(jnp.abs(applied))),
+            min_up=jnp.minimum(a.min_up, up),
             n_rfs_max=jnp.maximum(a.n_rfs_max, out.n_rfs),
             n_overflow=out.n_overflow,
             invalid=a.invalid | bad,
         )
-        record = Trace(t + dt, theta_ref, q_after, torque, out.u_fb, out.u_lwpr, out.u_pl,
+        record = Trace(t + dt, theta_ref, q_after, torque, jnp.mean(applied, axis=0), out.u_fb, out.u_lwpr, out.u_pl,
                        _share(acc.abs_u_block), out.n_rfs, d.qpos[2], d.qvel[2], friction, xy, d.qpos)
-        return _Carry(d, cpg_state, ctrl_state, acc, k1), record
+        return _Carry(d, cpg_state, ctrl_state, sent, acc, k1), record
 
     if spec.cfg.trace_every:
         def block(c, _):
@@ -400,6 +428,8 @@ def rollout(
     metrics = Metrics(
         distance=jnp.where(invalid, 0.0, jnp.linalg.norm(disp)),
         forward=jnp.where(invalid, 0.0, disp[0]),
+        distance_until_fall=jnp.where(invalid | (a.fell_at <= k_start), 0.0,
+                                      jnp.linalg.norm(a.xy_fall - a.xy_start)),
         rmse=jnp.sqrt(jnp.mean(a.sq_err) / n),
         rmse_legs=rmse_legs,
         rmse_window=jnp.sqrt(jnp.mean(a.sq_err_win) / n_win),
@@ -408,6 +438,8 @@ def rollout(
         n_rfs_max=a.n_rfs_max,
         n_overflow=a.n_overflow,
         mean_abs_torque=a.abs_torque / n,
+        max_abs_u_pl=a.max_u_pl,
+        max_abs_applied=a.max_applied,
         min_up=a.min_up,
         fallen=a.min_up < 0.0,
         invalid=invalid,
