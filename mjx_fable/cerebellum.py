@@ -6,22 +6,23 @@ PID's torque u_fb,i (N m)::
 
     p_k      = exp(-1/2 (x - c_k)^T D_k (x - c_k))             activations of the LWPR fields  (Eq. 5)
     u_lwpr   = sum_k p_k y_k(x) / sum_k p_k                     LWPR prediction                 (Eq. 7)
-    u_pl     = sum_k r_k p_k                                    Purkinje layer                  (Eq. 8)
     r_k     += beta u_fb p_k                                    climbing-fibre teaching signal  (Eq. 9)
-    u_t      = clip(u_fb + u_lwpr + u_pl, +-motor_limit)        command, u_im = u_lwpr + u_pl   (Eq. 10)
+    u_pl     = sum_k r_k p_k                                    Purkinje layer                  (Eq. 8)
+    u_t      = u_fb + u_lwpr + u_pl                             command, u_im = u_lwpr + u_pl   (Eq. 10)
     LWPR    <- update(x, u_t)                                   efference copy of the command
 
-Order inside one control step, and why:
-  1. ``lwpr.predict`` at x with the model as it stands: u_lwpr and the activations p_k. The command
-     must not depend on a model that has already seen this step's target.
-  2. u_pl with the current r (Eq. 8), then r += beta u_fb p_k (Eq. 9): the teaching signal u_fb is
-     the PID's output of this same step, available before the command is formed. u_pl uses the
-     weights from before the update, as a prediction made before the error is known would.
-  3. u_t from Eq. 10, clipped to the motor limit: the torque the motor actually applies.
-  4. ``lwpr.update`` on (x, u_t): the LWPR is taught the applied command (what the paper calls the
-     global motor command), so its target never exceeds what the motor can do. Creation and pruning
-     happen here; the Purkinje weights then follow their fields (``lwpr.update_with_origin``): a new
-     field starts with r = 0, a pruned field's r is dropped, a moved field keeps its r.
+Order inside one control step (the defaults are the DTU group's own code, docs/decisions.md cites it):
+  1. ``lwpr.predict_weights`` at x with the model as it stands: u_lwpr and the p_k of the fields that
+     entered the prediction (trustworthy ones; ``purkinje_fields="all"``: every active field).
+  2. r += beta u_fb p_k (Eq. 9) with this step's PID output, then u_pl from the updated r (Eq. 8;
+     ``purkinje_order="before"``: from the r before the update). ``purkinje_output="dcn"`` scales u_pl
+     by the authors' deep-nuclear weight.
+  3. u_t from Eq. 10: the command, sent clipped to the motor limit (what happens to it after that is
+     robot.actuator's business).
+  4. ``lwpr.update`` on (x, u_fb + u_lwpr + u_pl) unclipped, as Eq. 10 writes it and the authors' code
+     trains (``lwpr_target="clipped"``: the clipped command). Creation and pruning happen here; the
+     Purkinje weights then follow their fields (``lwpr.update_with_origin``): a new field starts with
+     r = 0, a pruned field's r is dropped, a moved field keeps its r.
 
 Pure functions over a typed state, vmapped over the four legs (never a Python loop over legs)::
 
@@ -44,10 +45,22 @@ N_LEGS = 4
 N_IN = 1 + N_LEGS  # this leg's reference angle and the four measured hip angles
 
 
+LWPR_TARGETS = ("unclipped", "clipped")
+PURKINJE_ORDERS = ("after", "before")
+PURKINJE_FIELDS = ("trusted", "all")
+PURKINJE_OUTPUTS = ("pl", "dcn")
+
+# The DCN weight of the DTU group's code (LWPRandC_class.py L36-38): LTP and LTD rates, exponent 1.
+DCN_LTP = 1e-5
+DCN_LTD = 1e-4
+
+
 @dataclasses.dataclass(frozen=True)
 class CerebellumConfig:
     """The `cerebellum` config section. LWPR parameters under the library's names (§2.4, Table 2);
-    every other LWPR parameter stays at the library's default (``lwpr.LWPRConfig``).
+    every other LWPR parameter stays at the library's default (``lwpr.LWPRConfig``). The defaults of the
+    loop's choices follow the DTU group's own code where the paper is silent or departs from it
+    (docs/decisions.md, "Cerebellum as its authors' code runs it", cites each file and line).
 
     max_rfs: receptive-field capacity K per leg (fields beyond it are counted as overflow).
     init_D: distance metric of a new field, times the identity (1/rad^2).
@@ -55,6 +68,16 @@ class CerebellumConfig:
     w_gen: create a field where no activation exceeds this.
     add_threshold: MSE ratio for adding a projection direction.
     beta: Purkinje learning rate of Eq. 9 (0 turns the Purkinje layer off).
+    update_D, diag_only, meta: the LWPR's distance-metric learning (off / diagonal / no meta learning
+      in the authors' code; the library's default learns D).
+    lwpr_target: what the LWPR is trained on: "unclipped" u_fb + u_lwpr + u_pl (Eq. 10 and the
+      authors' code) or "clipped" (the command clipped to the motor limit).
+    purkinje_order: "after": u_pl from the weights r just updated by Eq. 9 (the authors' code);
+      "before": from the weights before it.
+    purkinje_fields: the p_k of Eqs. 8-9: "trusted" the activations of the fields that enter the
+      LWPR's prediction (trustworthy ones; the modified library's predict weights), or "all" fields.
+    purkinje_output: "pl" the Purkinje sum of Eq. 8 goes into the command; "dcn" it is scaled by the
+      authors' deep-nuclear weight (LTP/LTD rule of LWPRandC_class.py L88-95) first.
     """
 
     max_rfs: int = 128
@@ -64,10 +87,21 @@ class CerebellumConfig:
     add_threshold: float = 0.95
     beta: float = 0.07
     update_chunk: int = 0  # lwpr.LWPRConfig.update_chunk: 0 every slot per update, m > 0 the gated ones, m at a time
+    update_D: bool = False
+    diag_only: bool = True
+    meta: bool = False
+    lwpr_target: str = "unclipped"
+    purkinje_order: str = "after"
+    purkinje_fields: str = "trusted"
+    purkinje_output: str = "pl"
 
     def __post_init__(self):
         if not self.beta >= 0.0:
             raise ValueError(f"cerebellum.beta: must be >= 0, got {self.beta}")
+        for key, allowed in (("lwpr_target", LWPR_TARGETS), ("purkinje_order", PURKINJE_ORDERS),
+                             ("purkinje_fields", PURKINJE_FIELDS), ("purkinje_output", PURKINJE_OUTPUTS)):
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"cerebellum.{key}: must be one of {list(allowed)}, got {getattr(self, key)!r}")
         # The LWPR config checks the rest; its message names the LWPR field, which is ours too.
         try:
             self.lwpr_config()
@@ -77,20 +111,28 @@ class CerebellumConfig:
     def lwpr_config(self) -> lwpr.LWPRConfig:
         return lwpr.LWPRConfig(n_in=N_IN, max_rfs=self.max_rfs, init_D=self.init_D,
                                init_alpha=self.init_alpha, w_gen=self.w_gen,
-                               add_threshold=self.add_threshold, update_chunk=self.update_chunk)
+                               add_threshold=self.add_threshold, update_chunk=self.update_chunk,
+                               update_D=self.update_D, diag_only=self.diag_only, meta=self.meta)
 
 
 @dataclasses.dataclass(frozen=True)
 class CerebellumSpec:
-    """Static description read at trace time: the LWPR config, beta, the motor limit (N m)."""
+    """Static description read at trace time: the LWPR config, beta, the motor limit (N m) and the
+    loop's choices (CerebellumConfig)."""
 
     lwpr: lwpr.LWPRConfig
     beta: float
     motor_limit: float
+    lwpr_target: str = "unclipped"
+    purkinje_order: str = "after"
+    purkinje_fields: str = "trusted"
+    purkinje_output: str = "pl"
 
 
 def make_spec(cfg: CerebellumConfig, motor_limit: float) -> CerebellumSpec:
-    return CerebellumSpec(lwpr=cfg.lwpr_config(), beta=float(cfg.beta), motor_limit=float(motor_limit))
+    return CerebellumSpec(lwpr=cfg.lwpr_config(), beta=float(cfg.beta), motor_limit=float(motor_limit),
+                          lwpr_target=cfg.lwpr_target, purkinje_order=cfg.purkinje_order,
+                          purkinje_fields=cfg.purkinje_fields, purkinje_output=cfg.purkinje_output)
 
 
 class ULMState(NamedTuple):
@@ -98,6 +140,8 @@ class ULMState(NamedTuple):
 
     lwpr: lwpr.LWPRState
     r: jax.Array  # shape=(K,), N m: Purkinje weight of the field in each slot (0 in empty slots)
+    w_dcn: jax.Array  # shape=(): the deep-nuclear weight (purkinje_output "dcn"; stays 0 under "pl")
+    dcn: jax.Array  # shape=(), N m: the last deep-nuclear output (purkinje_output "dcn")
 
 
 class Output(NamedTuple):
@@ -105,14 +149,15 @@ class Output(NamedTuple):
 
     u_lwpr: jax.Array  # N m, Eq. 7
     u_pl: jax.Array  # N m, Eq. 8
-    u_t: jax.Array  # N m, the applied (clipped) command of Eq. 10
+    u_t: jax.Array  # N m, the command of Eq. 10 as sent (clipped to the motor limit)
     n_rfs: jax.Array  # int32, active receptive fields after the step
     n_overflow: jax.Array  # int32, updates so far that wanted a new field while all K slots were full
 
 
 def init(spec: CerebellumSpec, dtype=jnp.float32) -> ULMState:
     """Four empty ULMs (no field, all r = 0)."""
-    one = ULMState(lwpr=lwpr.init(spec.lwpr, dtype), r=jnp.zeros((spec.lwpr.max_rfs,), dtype))
+    zero = jnp.zeros((), dtype)
+    one = ULMState(lwpr=lwpr.init(spec.lwpr, dtype), r=jnp.zeros((spec.lwpr.max_rfs,), dtype), w_dcn=zero, dcn=zero)
     return jax.tree.map(lambda a: jnp.broadcast_to(a, (N_LEGS,) + a.shape), one)
 
 
@@ -174,18 +219,39 @@ def hyper(spec: CerebellumSpec, beta=None, w_gen=None, init_D=None, init_alpha=N
     return jax.tree.map(lambda a: a.reshape(shape + a.shape[1:]), out)
 
 
+def _dcn(w_dcn, dcn, c):
+    """The DTU group's deep-nuclear weight (LWPRandC_class.py L88-95, exponent alpha = 1): with the
+    Purkinje sum c, unless c is 0 or -1, w += LTP c (1 - 1/(dcn + 1)) - LTD (1 - c); the output is c w.
+    At dcn = -1 the rule divides by zero, as there: the step then leaves w as it is."""
+    den = dcn + 1.0
+    ok = (c != 0.0) & (c != -1.0) & (den != 0.0)
+    dw = DCN_LTP * c * (1.0 - 1.0 / jnp.where(den != 0.0, den, 1.0)) - DCN_LTD * (1.0 - c)
+    w_dcn = jnp.where(ok, w_dcn + dw, w_dcn)
+    return w_dcn, c * w_dcn
+
+
 def ulm_step(spec: CerebellumSpec, state: ULMState, x: jax.Array, u_fb: jax.Array, hyper: Hyper | None = None):
     """One leg: x shape (5,) rad, u_fb shape () N m -> (state, (u_lwpr, u_pl, u_t)), in the module's order.
     `hyper` (per-rollout arrays) replaces the spec's beta and LWPR creation parameters."""
     beta = spec.beta if hyper is None else hyper.beta
-    u_lwpr, p = lwpr.predict(spec.lwpr, state.lwpr, x)  # 1.
-    u_pl = jnp.sum(state.r * p)  # 2. Eq. 8
-    r = state.r + beta * u_fb * p  # Eq. 9
-    u_t = jnp.clip(u_fb + u_lwpr + u_pl, -spec.motor_limit, spec.motor_limit)  # 3. Eq. 10
-    model, _, _, origin = lwpr.update_with_origin(spec.lwpr, state.lwpr, x, u_t,
+    # 1. Eq. 7 and the p_k of Eq. 5: every active field's, or those that entered the prediction.
+    if spec.purkinje_fields == "trusted":
+        u_lwpr, p = lwpr.predict_weights(spec.lwpr, state.lwpr, x)
+    else:
+        u_lwpr, p = lwpr.predict(spec.lwpr, state.lwpr, x)
+    r = state.r + beta * u_fb * p  # 2. Eq. 9
+    u_pl = jnp.sum((r if spec.purkinje_order == "after" else state.r) * p)  # Eq. 8
+    w_dcn, dcn = state.w_dcn, state.dcn
+    if spec.purkinje_output == "dcn":
+        w_dcn, dcn = _dcn(state.w_dcn, state.dcn, u_pl)
+        u_pl = dcn
+    u_raw = u_fb + u_lwpr + u_pl  # Eq. 10
+    u_t = jnp.clip(u_raw, -spec.motor_limit, spec.motor_limit)  # 3. what the motor is sent
+    target = u_raw if spec.lwpr_target == "unclipped" else u_t
+    model, _, _, origin = lwpr.update_with_origin(spec.lwpr, state.lwpr, x, target,
                                                   None if hyper is None else hyper.lwpr)  # 4.
     r = jnp.where(origin >= 0, r[jnp.maximum(origin, 0)], 0.0)
-    return ULMState(lwpr=model, r=r), (u_lwpr, u_pl, u_t)
+    return ULMState(lwpr=model, r=r, w_dcn=w_dcn, dcn=dcn), (u_lwpr, u_pl, u_t)
 
 
 def step(spec: CerebellumSpec, state: ULMState, theta_ref: jax.Array, q_meas: jax.Array,

@@ -28,7 +28,7 @@ from mjx_fable.robot import MOTOR_LIMIT
 class ControlOutput(NamedTuple):
     """What a controller hands the rollout each step; each shape (4,)."""
 
-    torque: jax.Array  # N m, the applied, clipped command u_t
+    torque: jax.Array  # N m, the command u_t as sent, clipped to the motor limit (robot.actuator applies it)
     u_fb: jax.Array  # N m, PID output (unclipped)
     u_lwpr: jax.Array  # N m, Eq. 7 (zeros under `pid`)
     u_pl: jax.Array  # N m, Eq. 8 (zeros under `pid`)

@@ -17,6 +17,7 @@ Pure functions over a typed state, in the style of an optax ``init``/``update`` 
     state, y_fit, w_max, origin = lwpr.update_with_origin(config, state, x, y)  # + where fields went
     y, activations = lwpr.predict(config, state, x)              # Eq. 7 and the p_k of Eq. 5
     y, conf = lwpr.predict_conf(config, state, x)
+    y, weights = lwpr.predict_weights(config, state, x)          # the modified library's (y, weights)
 
 None of them branches on data or calls ``jit``: wrap them in one ``jax.jit`` at the outer boundary, and
 ``vmap`` over models (a batched ``state``) or inputs as needed. ``config`` is static (hashable) and is
@@ -647,6 +648,14 @@ def _predict_parts(config: LWPRConfig, state: LWPRState, x, cutoff):
     return w, yp_rf, s, used, r_used, contributes
 
 
+def _predict(config: LWPRConfig, state: LWPRState, x, cutoff):
+    """(y, every active slot's activation, the activations of the slots that entered y)."""
+    w, yp_rf, _, _, _, contributes = _predict_parts(config, state, x, cutoff)
+    wc = jnp.where(contributes, w, 0.0)
+    y = _safe_div(jnp.sum(wc * yp_rf), jnp.sum(wc))
+    return y * config.norm_out, w, wc
+
+
 def predict(config: LWPRConfig, state: LWPRState, x, cutoff=0.0):
     """Prediction ``(y, activations)`` at one input x, shape (N,) (``lwpr_predict``, §4).
 
@@ -655,10 +664,19 @@ def predict(config: LWPRConfig, state: LWPRState, x, cutoff=0.0):
     Gaussian (or BiSquare) weights p_k(x) of Eq. 5 of all K slots, 0 in inactive slots, whatever the
     cutoff and trust: what a Purkinje layer (u = Σ r_k p_k) needs. Shape (K,).
     """
-    w, yp_rf, _, _, _, contributes = _predict_parts(config, state, x, cutoff)
-    wc = jnp.where(contributes, w, 0.0)
-    y = _safe_div(jnp.sum(wc * yp_rf), jnp.sum(wc))
-    return y * config.norm_out, w
+    y, w, _ = _predict(config, state, x, cutoff)
+    return y, w
+
+
+def predict_weights(config: LWPRConfig, state: LWPRState, x, cutoff=0.0):
+    """Prediction ``(y, weights)`` as the DTU group's modified library returns it (LWPR.zip,
+    ``python/lwprmodule.c:PyLWPR_predict`` L622-643 over ``src/lwpr_aux.c:lwpr_aux_predict_one_T``
+    L1159-1187): y as in `predict`, and per slot the activation of the RFs that entered y (trustworthy,
+    activation above ``cutoff``), 0 elsewhere. Shape (K,). What that group's Purkinje layer multiplies by
+    its weights (``LWPRandC_class.py`` L71-86), where `predict`'s activations keep every active RF.
+    """
+    y, _, wc = _predict(config, state, x, cutoff)
+    return y, wc
 
 
 def predict_conf(config: LWPRConfig, state: LWPRState, x, cutoff=0.0):

@@ -50,33 +50,83 @@ _run_jit = jax.jit(_run, static_argnums=0)
 _ulm_jit = jax.jit(cerebellum.ulm_step, static_argnums=0)
 
 
-def test_ulm_step_equals_the_composition_by_hand():
+def _trained_leg():
     state = _run_jit(SPEC, cerebellum.init(SPEC), *_stream(jax.random.key(0), 300))
     leg = jax.tree.map(lambda a: a[1], state)  # leg 2's machine, trained on 300 steps
     assert int(leg.lwpr.n_rfs) >= 2
-    # A non-trivial Purkinje layer, so Eq. 8 is tested with weights that differ per field.
-    leg = leg._replace(r=jnp.where(jnp.arange(16) < leg.lwpr.n_rfs,
-                                   jnp.linspace(-0.3, 0.4, 16), 0.0))
-    x = jnp.array([0.3, -0.2, 0.4, 0.1, -0.5])
-    u_fb = jnp.float32(0.6)
-    new, (u_lwpr, u_pl, u_t) = _ulm_jit(SPEC, leg, x, u_fb)
+    # A non-trivial Purkinje layer, so Eq. 8 is tested with weights that differ per field, large enough
+    # that the command passes the motor limit (so the clipped and unclipped targets differ).
+    n = int(leg.lwpr.n_rfs)
+    # The newest field as if it had seen too few samples to be trustworthy (n_data <= 2 n_in), so the
+    # two choices of p_k differ at its centre.
+    rfs = leg.lwpr.rfs._replace(trustworthy=leg.lwpr.rfs.trustworthy.at[n - 1].set(False))
+    return leg._replace(lwpr=leg.lwpr._replace(rfs=rfs), r=jnp.where(jnp.arange(16) < n, jnp.linspace(1.0, 2.5, 16), 0.0),
+                        w_dcn=jnp.float32(-0.2), dcn=jnp.float32(0.3))
 
-    y, p = lwpr.predict(SPEC.lwpr, leg.lwpr, x)  # Eq. 7 and the p_k of Eq. 5
-    r, p64 = np.asarray(leg.r, np.float64), np.asarray(p, np.float64)
-    u_pl_hand = np.sum(r * p64)  # Eq. 8
-    r_hand = r + 0.07 * 0.6 * p64  # Eq. 9 with beta = 0.07
-    u_t_hand = np.clip(0.6 + float(y) + u_pl_hand, -1.56, 1.56)  # Eq. 10
-    model, _, _ = lwpr.update(SPEC.lwpr, leg.lwpr, x, jnp.float32(u_t_hand))  # efference copy
-    # float32 sums of <= 16 terms of size <= 1: rounding well below 1e-5.
+
+def _by_hand(spec, leg, x, u_fb):
+    """One ULM step in float64 NumPy from lwpr's prediction, per the spec's choices (cerebellum module)."""
+    y, p_all = lwpr.predict(spec.lwpr, leg.lwpr, x)  # Eq. 7 and every active field's p_k (Eq. 5)
+    _, p_trusted = lwpr.predict_weights(spec.lwpr, leg.lwpr, x)  # the fields that entered y
+    p = np.asarray(p_trusted if spec.purkinje_fields == "trusted" else p_all, np.float64)
+    r = np.asarray(leg.r, np.float64)
+    r_new = r + spec.beta * u_fb * p  # Eq. 9
+    c = np.sum((r_new if spec.purkinje_order == "after" else r) * p)  # Eq. 8
+    if spec.purkinje_output == "dcn":  # LWPRandC_class.py L88-95, alpha = 1
+        w, prev = float(leg.w_dcn), float(leg.dcn)
+        w += cerebellum.DCN_LTP * c * (1 - 1 / (prev + 1)) - cerebellum.DCN_LTD * (1 - c)
+        c = c * w
+    u_raw = u_fb + float(y) + c  # Eq. 10
+    u_t = np.clip(u_raw, -1.56, 1.56)
+    target = u_raw if spec.lwpr_target == "unclipped" else u_t
+    model, _, _ = lwpr.update(spec.lwpr, leg.lwpr, x, jnp.float32(target))
+    return float(y), c, u_t, r_new, model, p_all, p_trusted
+
+
+@pytest.mark.parametrize("choices", [
+    {},  # the defaults: the authors' code
+    {"purkinje_order": "before"}, {"purkinje_fields": "all"}, {"lwpr_target": "clipped"},
+    {"purkinje_output": "dcn"},
+    {"purkinje_order": "before", "purkinje_fields": "all", "lwpr_target": "clipped"},  # main before issue 17
+])
+def test_ulm_step_equals_the_composition_by_hand(choices):
+    spec = dataclasses.replace(SPEC, **choices)
+    leg = _trained_leg()
+    # x at the newest (untrusted) field's centre, where the two choices of p_k differ.
+    newest = int(leg.lwpr.n_rfs) - 1
+    x = leg.lwpr.rfs.c[newest]
+    u_fb = jnp.float32(0.6)
+    new, (u_lwpr, u_pl, u_t) = _ulm_jit(spec, leg, x, u_fb)
+    y, c, u_t_hand, r_hand, model, p_all, p_trusted = _by_hand(spec, leg, x, 0.6)
+    assert np.any(np.asarray(p_all) != np.asarray(p_trusted))  # the premise of the "fields" choice
+    assert abs(0.6 + y + c) > 1.56 or spec.purkinje_output == "dcn"  # the premise of the "target" choice
+    # float32 sums of <= 16 terms of size <= 3: rounding well below 1e-5.
     np.testing.assert_allclose(u_lwpr, y, atol=1e-6)
-    np.testing.assert_allclose(u_pl, u_pl_hand, atol=1e-5)
+    np.testing.assert_allclose(u_pl, c, atol=1e-5)
     np.testing.assert_allclose(u_t, u_t_hand, atol=1e-5)
     for a, b in zip(jax.tree.leaves(new.lwpr), jax.tree.leaves(model)):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
-    # The step created no field here (x is near trained data) or created one with r = 0.
+    # The step created no field here (x is a field's centre) or created one with r = 0.
     n_old = int(leg.lwpr.n_rfs)
     np.testing.assert_allclose(new.r[:n_old], r_hand[:n_old], atol=1e-6)
     assert np.all(np.asarray(new.r[n_old:]) == 0.0)
+    if spec.purkinje_output == "dcn":
+        np.testing.assert_allclose(new.dcn, c, atol=1e-6)
+    else:
+        assert float(new.w_dcn) == float(leg.w_dcn) and float(new.dcn) == float(leg.dcn)
+
+
+def test_the_choices_change_the_step():
+    """Each choice, flipped alone from the defaults, changes the command or the model (no dead option)."""
+    leg = _trained_leg()
+    x = leg.lwpr.rfs.c[int(leg.lwpr.n_rfs) - 1]
+    base_state, base_out = _ulm_jit(SPEC, leg, x, jnp.float32(0.6))
+    for change in ({"purkinje_order": "before"}, {"purkinje_fields": "all"}, {"lwpr_target": "clipped"},
+                   {"purkinje_output": "dcn"}):
+        state, out = _ulm_jit(dataclasses.replace(SPEC, **change), leg, x, jnp.float32(0.6))
+        moved = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+                    for a, b in zip(jax.tree.leaves((state, out)), jax.tree.leaves((base_state, base_out))))
+        assert moved > 1e-4, change
 
 
 def test_purkinje_weights_follow_their_fields_through_creation_and_pruning():
@@ -84,12 +134,12 @@ def test_purkinje_weights_follow_their_fields_through_creation_and_pruning():
     spec = PRUNING
     theta, q, u = _stream(jax.random.key(1), 300, PRUNING_BOX)
     leg = jax.tree.map(lambda a: a[0], cerebellum.init(spec))
-    predict = jax.jit(lambda s, x: lwpr.predict(spec.lwpr, s, x))
+    predict = jax.jit(lambda s, x: lwpr.predict_weights(spec.lwpr, s, x))
     created = pruned = 0
     for t in range(theta.shape[0]):
         x = cerebellum.inputs(theta[t], q[t])[0]
         _, p = predict(leg.lwpr, x)
-        r_taught = np.asarray(leg.r + spec.beta * u[t, 0] * p)  # Eq. 9 before any move
+        r_taught = np.asarray(leg.r + spec.beta * u[t, 0] * p)  # Eq. 9 before any move (trusted p_k)
         c_old, n_old = np.asarray(leg.lwpr.rfs.c), int(leg.lwpr.n_rfs)
         leg, _ = _ulm_jit(spec, leg, x, u[t, 0])
         c_new, n_new = np.asarray(leg.lwpr.rfs.c), int(leg.lwpr.n_rfs)
@@ -189,6 +239,12 @@ def test_overflow_is_counted_not_fatal():
     ("cerebellum.init_alpha=0.0", "cerebellum.init_alpha"),
     ("cerebellum.add_threshold=0.0", "cerebellum.add_threshold"),
     ("cerebellum.w_prune=0.5", "cerebellum.w_prune"),
+    ("cerebellum.lwpr_target=applied", "cerebellum.lwpr_target"),
+    ("cerebellum.purkinje_order=during", "cerebellum.purkinje_order"),
+    ("cerebellum.purkinje_fields=some", "cerebellum.purkinje_fields"),
+    ("cerebellum.purkinje_output=dcm", "cerebellum.purkinje_output"),
+    ("cerebellum.update_D=maybe", "cerebellum.update_D"),
+    ("robot.actuator=servo", "robot.actuator"),
     ("rollout.controller=lqr", "rollout.controller"),
     ("rollout.rmse_window_start=0.005", "rollout.rmse_window_start"),
     ("rollout.rmse_window_start=130.0", "rollout.rmse_window_start"),
@@ -205,8 +261,13 @@ def test_paper_hyper_parameters():
     assert (lc.w_gen, lc.add_threshold, CFG.beta) == (0.6, 0.95, 0.07)
     defaults = lwpr.LWPRConfig(n_in=5)
     for name in ("w_prune", "init_lambda", "final_lambda", "tau_lambda", "penalty", "meta", "diag_only",
-                 "update_D", "kernel", "norm_in", "norm_out", "init_S2"):
+                 "kernel", "norm_in", "norm_out", "init_S2"):
         assert getattr(lc, name) == getattr(defaults, name), name
+    # The authors' code (LWPRandC_class.py L48-50): diag_only on, meta off (the library's defaults) and
+    # update_D off (the library learns D by default).
+    assert defaults.update_D and not lc.update_D and lc.diag_only and not lc.meta
+    assert (CFG.lwpr_target, CFG.purkinje_order, CFG.purkinje_fields, CFG.purkinje_output) == (
+        "unclipped", "after", "trusted", "pl")
 
 
 # ------------------------------------------------------------------------------------------ rollouts
