@@ -96,10 +96,11 @@ def test_evaluate_command_on_saved_genome(runs, tmp_path, capsys):
 def test_invalid_rollouts_rank_worst():
     m = rollout.Metrics(
         distance=jnp.array([[1.0], [jnp.nan], [0.5], [2.0]]),
-        forward=jnp.zeros((4, 1)), rmse=jnp.zeros((4, 1)), rmse_legs=jnp.zeros((4, 1, 4)),
+        forward=jnp.zeros((4, 1)), distance_until_fall=jnp.array([[1.0], [jnp.nan], [0.5], [2.0]]), rmse=jnp.zeros((4, 1)), rmse_legs=jnp.zeros((4, 1, 4)),
         rmse_window=jnp.zeros((4, 1)), share=jnp.zeros((4, 1, 3)), share_window=jnp.zeros((4, 1, 3)),
         n_rfs_max=jnp.zeros((4, 1, 4), jnp.int32), n_overflow=jnp.zeros((4, 1, 4), jnp.int32),
-        mean_abs_torque=jnp.zeros((4, 1)), min_up=jnp.ones((4, 1)), fallen=jnp.zeros((4, 1), bool),
+        mean_abs_torque=jnp.zeros((4, 1)), max_abs_u_pl=jnp.zeros((4, 1)), max_abs_applied=jnp.zeros((4, 1)),
+        min_up=jnp.ones((4, 1)), fallen=jnp.zeros((4, 1), bool),
         invalid=jnp.array([[False], [False], [False], [True]]),
     )
     fitness, distance, invalid = evolve._fitness(m)

@@ -491,9 +491,30 @@ def test_a_selection_candidate_with_an_invalid_rollout_ranks_below_every_valid_o
 
     def fake_run_test(labelled, *args, **kwargs):
         table = {"controller": np.asarray([c.label for c in labelled for _ in range(2)]),
-                 "distance": np.asarray([3.0, 0.0, 1.0, 1.0]), "invalid": np.asarray([False, True, False, False])}
+                 "distance": np.asarray([3.0, 0.0, 1.0, 1.0]), "invalid": np.asarray([False, True, False, False]),
+                 "fallen": np.zeros(4, bool)}
         return table, None
 
     monkeypatch.setattr(experiments, "run_test", fake_run_test)
     _, best = experiments.select_after_evo(cands, config.StudyConfig())
     assert best == {0: 1}
+
+
+def test_a_selection_candidate_that_falls_ranks_below_one_that_stays_upright(monkeypatch):
+    # Three candidates: 0 walks farthest but flips in one repetition, 1 flips in both, 2 walks least and
+    # never flips; 2 must be chosen. Among candidates that all fall, the farther one wins (0 over 1).
+    cfg = config.load()
+    x = np.zeros(17, np.float32)
+
+    def fake(distance, fallen):
+        def run(labelled, *args, **kwargs):
+            return {"controller": np.asarray([c.label for c in labelled for _ in range(2)]),
+                    "distance": np.asarray(distance), "invalid": np.zeros(len(distance), bool),
+                    "fallen": np.asarray(fallen)}, None
+        return run
+
+    cands = [experiments.Controller("after", "adapt_after_evo", 0, cfg, x) for _ in range(3)]
+    monkeypatch.setattr(experiments, "run_test", fake([3.0, 2.0, 2.5, 2.5, 0.5, 0.4], [False, True, True, True, False, False]))
+    assert experiments.select_after_evo(cands, config.StudyConfig())[1] == {0: 2}
+    monkeypatch.setattr(experiments, "run_test", fake([3.0, 2.0, 2.5, 2.5, 0.5, 0.4], [False, True, True, True, True, False]))
+    assert experiments.select_after_evo(cands, config.StudyConfig())[1] == {0: 0}

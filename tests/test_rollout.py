@@ -321,3 +321,51 @@ def test_a_robot_turned_round_walks_a_negative_forward_distance():
     assert disp[0] < -0.01 and not bool(met.invalid)
     np.testing.assert_allclose(float(met.forward), disp[0], rtol=0, atol=1e-6)
     np.testing.assert_allclose(float(met.distance), np.linalg.norm(disp), rtol=0, atol=1e-6)
+
+
+def test_distance_until_fall_is_read_from_the_trace_at_the_first_flip():
+    """evolve.fitness_fall's metric: the window's displacement up to the control step on which the torso
+    first flipped, recomputed from the traced torso position and orientation. The adapt-after-evo winner of
+    the committed paper-scale study flips within about 2 s on the nominal robot (measured: 1.7-2.1 s
+    under every actuator and cerebellum setting of docs/fidelity.md); 3 s of it cover the fall."""
+    import json
+    from pathlib import Path
+
+    from mjx_fable import cerebellum
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "reproduce_paper_cpu_native" / "select" / "winners.json"
+    params17 = json.loads(path.read_text())["winners"][0]["params"]
+    rc = robot.RobotConfig(control_period=0.02)
+    rcfg = rollout.RolloutConfig(duration=3.0, controller="pid+cerebellum", trace_every=1, window_start=1.0)
+    m = robot.load_model(rc)
+    spec = rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=16))
+    g17 = genome.genome_spec(evolve_pid=True)
+    c, p = genome.decode(g17, jnp.asarray(genome.from_dict(g17, params17), jnp.float32), fixed_pid=genome.FIXED_PID,
+                         coupling=rcfg.coupling, gamma=rcfg.gamma)
+    v = robot.make_variant()
+    met, tr = jax.jit(lambda: rollout.rollout(spec, robot.apply_variant(mjx.put_model(m), spec.index, v), v,
+                                              rollout.Params(c, p), jax.random.key(0)))()
+    up = _torso_up_z(np.asarray(tr.qpos))  # record i: the state after control step i + 1
+    assert up.min() < 0.0  # the premise: it flips
+    first = int(np.argmax(up < 0.0))
+    k_start = int(round(1.0 / rc.control_period))
+    assert first + 1 > k_start  # after the window opened
+    xy = np.asarray(tr.xy, np.float64)
+    want = np.linalg.norm(xy[first] - xy[k_start - 1])
+    np.testing.assert_allclose(float(met.distance_until_fall), want, atol=1e-6)
+    np.testing.assert_allclose(float(met.distance), np.linalg.norm(xy[-1] - xy[k_start - 1]), atol=1e-6)
+    assert abs(float(met.distance) - want) > 1e-3  # the two metrics differ here: a wrong one cannot pass
+
+
+def test_fitness_fall_scores_a_fallen_rollout_by_its_distance_until_the_fall():
+    zeros = jnp.zeros((2, 3))
+    metrics = rollout.Metrics(*([None] * len(rollout.Metrics._fields)))._replace(
+        distance=jnp.asarray([[1.0, 2.0, 3.0], [2.0, 2.0, 2.0]]),
+        distance_until_fall=jnp.asarray([[1.0, 0.5, 3.0], [2.0, 2.0, 2.0]]),
+        invalid=zeros.astype(bool))
+    _, plain, _ = evolve._fitness(metrics, config.EvolveConfig())
+    _, until, _ = evolve._fitness(metrics, config.EvolveConfig(fitness_fall="until_fall"))
+    np.testing.assert_allclose(plain, [2.0, 2.0])
+    np.testing.assert_allclose(until, [1.5, 2.0])
+    with pytest.raises(config.ConfigError, match="evolve.fitness_fall"):
+        config.load(overrides=["evolve.fitness_fall=penalty"])
