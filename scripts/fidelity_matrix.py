@@ -1,0 +1,190 @@
+"""The learning loop's choices, alone and together, on saved and random gaits (issue 17; docs/fidelity.md).
+
+Every setting is one jitted, vmapped call over genomes x noise draws on the nominal robot (hip damping
+0.15, ground friction 1): the winners of the two committed paper-scale studies (benchmarks/
+reproduce_paper_cpu_native and reproduce_paper_cpu_h200: adapt-in-evo's best genome and the selected
+adapt-after-evo genome), the paper's two Table 1 "result" genomes (with Table 2's gains; study_fidelity.py),
+and --random generation-0 adapt-in-evo genomes (CMA-ES's first samples: N(Table 1 initial, 0.3^2) in the
+normalised search space, fixed PID). Reported per rollout and as mean ± std over draws per genome:
+RMSE after learning (rollout.rmse_window_start .. end), distance and forward displacement in the 30-50 s
+window, fields per leg, overflow, max |u_pl|, max applied torque, falls.
+
+A setting is a name, robot / cerebellum overrides and the controller; SETTINGS lists them, `--settings`
+picks some (comma-separated names). The JSON is written after every setting.
+
+    python scripts/fidelity_matrix.py --out docs/fidelity/matrix_cpu.json                 # all, 60 s
+    python scripts/fidelity_matrix.py --settings authors --duration 120 --noise 0.05 --draws 4 \
+        --random 12 --max-rfs 128 --out docs/fidelity/capacity.json                       # capacity
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import mjx_fable  # noqa: F401  (first: quiet mjx import, jaxlib XLA:CPU workaround)
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from mjx_fable import cerebellum, genome, robot, rollout
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDIES = ("reproduce_paper_cpu_native", "reproduce_paper_cpu_h200")
+
+# Table 1 "Results" columns (the paper's two winners), as in scripts/study_fidelity.py.
+_CPG_AFTER = dict(
+    mu_front=1.04, mu_hind=0.69, omega=4.9, phase_12=1.19, phase_23=5.9, phase_34=1.4,
+    duty_1=0.88, duty_2=0.57, duty_3=0.84, duty_4=0.9,
+    offset_lf_deg=-12.73, offset_rf_deg=36.58, offset_lh_deg=57.24, offset_rh_deg=8.64,
+)
+_CPG_IN = dict(
+    mu_front=1.46, mu_hind=0.71, omega=8.57, phase_12=0.38, phase_23=3.42, phase_34=3.32,
+    duty_1=0.29, duty_2=0.73, duty_3=0.28, duty_4=0.69,
+    offset_lf_deg=22.3, offset_rf_deg=-10.9, offset_lh_deg=52.47, offset_rh_deg=26.79,
+)
+
+# What main had before issue 17, and what the DTU group's code does (docs/decisions.md cites each).
+OLD_CB = dict(update_D=True, lwpr_target="clipped", purkinje_order="before", purkinje_fields="all")
+AUTHORS_CB = dict(update_D=False, lwpr_target="unclipped", purkinje_order="after", purkinje_fields="trusted")
+OLD_ROBOT = dict(control_period=0.01, actuator="direct")
+GAZEBO = dict(control_period=0.02, actuator="gazebo_effort", effort_duration=0.08)
+
+SETTINGS = {
+    # PID alone under each actuator / period.
+    "pid_10ms": (OLD_ROBOT, {}, "pid"),
+    "pid_20ms": (dict(control_period=0.02, actuator="direct"), {}, "pid"),
+    "pid_gazebo": (GAZEBO, {}, "pid"),
+    # The cerebellum: main before, then each of the authors' choices alone, then together.
+    "old": (OLD_ROBOT, OLD_CB, "pid+cerebellum"),
+    "old+update_D_off": (OLD_ROBOT, {**OLD_CB, "update_D": False}, "pid+cerebellum"),
+    "old+unclipped": (OLD_ROBOT, {**OLD_CB, "lwpr_target": "unclipped"}, "pid+cerebellum"),
+    "old+after": (OLD_ROBOT, {**OLD_CB, "purkinje_order": "after"}, "pid+cerebellum"),
+    "old+trusted": (OLD_ROBOT, {**OLD_CB, "purkinje_fields": "trusted"}, "pid+cerebellum"),
+    "old+20ms": (dict(control_period=0.02, actuator="direct"), OLD_CB, "pid+cerebellum"),
+    "old+gazebo": (GAZEBO, OLD_CB, "pid+cerebellum"),
+    "authors_cb_10ms": (OLD_ROBOT, AUTHORS_CB, "pid+cerebellum"),
+    "authors_cb_20ms": (dict(control_period=0.02, actuator="direct"), AUTHORS_CB, "pid+cerebellum"),
+    "authors": (GAZEBO, AUTHORS_CB, "pid+cerebellum"),
+    "authors+dcn": (GAZEBO, {**AUTHORS_CB, "purkinje_output": "dcn"}, "pid+cerebellum"),
+}
+
+
+def load_genomes(n_random: int, seed: int) -> list[tuple[str, bool, dict]]:
+    """(name, evolve_pid, physical parameters) of every genome the matrix runs."""
+    out = []
+    for study in STUDIES:
+        folder = ROOT / "benchmarks" / study
+        rec = json.loads((folder / "evolution" / "adapt_in_evo" / "best_genome.json").read_text())
+        out.append((f"{study}:adapt_in_evo", False, {**rec["runs"][0]["params"], **rec["pid"]}))
+        win = json.loads((folder / "select" / "winners.json").read_text())["winners"][0]
+        out.append((f"{study}:adapt_after_evo", True, dict(win["params"])))
+    out.append(("paper_table1:adapt_in_evo", False, {**_CPG_IN, **genome.TABLE2_INITIAL}))
+    out.append(("paper_table1:adapt_after_evo", True, {**_CPG_AFTER, "kp": 0.86, "ki": 0.005, "kd": 0.022}))
+    g14 = genome.genome_spec(evolve_pid=False)
+    z = genome.initial_search(g14) + 0.3 * jax.random.normal(jax.random.key(seed), (n_random, g14.size))  # CMA-ES gen 0
+    for i in range(n_random):
+        x = np.asarray(genome.to_physical(g14, z[i]))
+        out.append((f"random_gen0_{i}", False, {**genome.as_dict(g14, x), **genome.TABLE2_INITIAL}))
+    return out
+
+
+def params_of(genomes, rcfg: rollout.RolloutConfig) -> rollout.Params:
+    g17 = genome.genome_spec(evolve_pid=True)
+    rows = []
+    for _, _, p in genomes:
+        x = jnp.asarray(genome.from_dict(g17, p), jnp.float32)  # every genome as 17-D (PID explicit)
+        c, g = genome.decode(g17, x, fixed_pid=genome.FIXED_PID, coupling=rcfg.coupling, gamma=rcfg.gamma)
+        rows.append(rollout.Params(c, g))
+    return jax.tree.map(lambda *a: jnp.stack(a), *rows)
+
+
+def run_setting(name, genomes, args) -> dict:
+    rob_over, cb_over, controller = SETTINGS[name]
+    rc = robot.RobotConfig(**rob_over)
+    cb = cerebellum.CerebellumConfig(max_rfs=args.max_rfs, **cb_over)
+    short = args.duration < 50.0  # a smoke run: the window and learning phase scale with it
+    rcfg = rollout.RolloutConfig(duration=args.duration, window_start=0.6 * args.duration if short else 30.0,
+                                 window_end=args.duration if short else 50.0, controller=controller,
+                                 rmse_window_start=args.duration / 3 if short else 20.0)
+    m = robot.load_model(rc)
+    spec = rollout.make_spec(rc, rcfg, m, cb)
+    n_g, n_d = len(genomes), args.draws
+    params = jax.tree.map(lambda a: jnp.repeat(a, n_d, axis=0), params_of(genomes, rcfg))  # genome-major
+    variants = robot.stack_variants([robot.make_variant(robot.NOMINAL_DAMPING, args.noise, 1.0)] * (n_g * n_d))
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(args.seed), i))(jnp.tile(jnp.arange(n_d), n_g))
+    spec = rollout.for_call(spec, n_g * n_d)
+    t0 = time.time()
+    with robot.physics_device(spec.backend):
+        fn = rollout.make_evaluate_flat(spec)
+        met, _ = fn(*robot.to_physics_device(spec.backend, (mjx.put_model(m), variants, params, keys)))
+        met = jax.tree.map(np.asarray, met)
+    wall = time.time() - t0
+    per = {
+        "rmse_window": met.rmse_window, "distance": met.distance, "forward": met.forward,
+        "fields_max": np.max(met.n_rfs_max, axis=-1), "overflow": np.sum(met.n_overflow, axis=-1),
+        "max_abs_u_pl": met.max_abs_u_pl, "max_abs_applied": met.max_abs_applied,
+        "fallen": met.fallen.astype(float), "invalid": met.invalid.astype(float),
+    }
+    rows = {}
+    for gi, (gname, _, _) in enumerate(genomes):
+        sl = slice(gi * n_d, (gi + 1) * n_d)
+        rows[gname] = {k: {"mean": float(np.mean(v[sl])), "std": float(np.std(v[sl])),
+                           "values": [float(a) for a in v[sl]]} for k, v in per.items()}
+        rows[gname]["fields_per_leg_max"] = np.max(met.n_rfs_max[sl], axis=0).tolist()
+    groups = {"winners": [g for g, *_ in genomes if g.startswith("reproduce")],
+              "paper_table1": [g for g, *_ in genomes if g.startswith("paper")],
+              "random_gen0": [g for g, *_ in genomes if g.startswith("random")]}
+    summary = {}
+    for grp, names in groups.items():
+        idx = np.concatenate([np.arange(i * n_d, (i + 1) * n_d) for i, (g, *_) in enumerate(genomes) if g in names]) \
+            if names else np.zeros(0, int)
+        if idx.size:
+            summary[grp] = {k: {"mean": float(np.mean(v[idx])), "std": float(np.std(v[idx]))} for k, v in per.items()}
+            summary[grp]["falls"] = int(np.sum(per["fallen"][idx]))
+            summary[grp]["rollouts"] = int(idx.size)
+    return {"robot": dataclasses.asdict(rc), "cerebellum": dataclasses.asdict(cb), "controller": controller,
+            "backend": spec.backend, "wall_s": wall, "genomes": rows, "summary": summary}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated names of SETTINGS")
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--noise", type=float, default=0.02, help="encoder noise of every rollout (fraction)")
+    ap.add_argument("--draws", type=int, default=3, help="noise draws per genome")
+    ap.add_argument("--random", type=int, default=8, help="random generation-0 adapt-in-evo genomes")
+    ap.add_argument("--max-rfs", type=int, default=128)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    names = [s for s in args.settings.split(",") if s]
+    unknown = [s for s in names if s not in SETTINGS]
+    if unknown:
+        ap.error(f"--settings: unknown {unknown}; known: {list(SETTINGS)}")
+    genomes = load_genomes(args.random, args.seed)
+    doc = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "jax_backend": jax.default_backend(),
+                       "devices": [str(d) for d in jax.devices()]},
+           "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+           "genomes": [{"name": n, "evolve_pid": e, "params": p} for n, e, p in genomes], "settings": {}}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        doc["settings"][name] = run_setting(name, genomes, args)
+        args.out.write_text(json.dumps(doc, indent=1))
+        s = doc["settings"][name]["summary"]
+        line = " | ".join(f"{g}: rmse {v['rmse_window']['mean']:.3f}±{v['rmse_window']['std']:.3f} "
+                          f"d {v['distance']['mean']:.2f} fields {v['fields_max']['mean']:.0f} "
+                          f"ovf {v['overflow']['mean']:.0f} upl {v['max_abs_u_pl']['mean']:.2f} falls {v['falls']}/{v['rollouts']}"
+                          for g, v in s.items())
+        print(f"{name:18s} {doc['settings'][name]['wall_s']:6.1f}s  {line}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
