@@ -22,15 +22,26 @@ def _ms(values) -> str:
     return f"{np.mean(v):.2f} ± {np.std(v, ddof=1) if v.size > 1 else 0.0:.2f}"
 
 
-def _robot_means(df, run: int, arm: str, ground) -> np.ndarray:
+def _robot_means(df, run: int, arm: str, ground, column: str = "distance") -> np.ndarray:
     sub = df[(df["run"] == run) & (df["arm"] == arm) & (df["ground"] == ground)]
-    return sub.groupby("robot")["distance"].mean().to_numpy()
+    if column not in sub:  # a table written before the column existed
+        return np.zeros(0)
+    return sub.groupby("robot")[column].mean().to_numpy()
+
+
+def _col(sub, column: str):
+    """A column of a stage table, empty where a table of an older version lacks it (shown as –)."""
+    return sub[column] if column in sub else np.zeros(0)
 
 
 def _fmt_p(p) -> str:
     if p is None or (isinstance(p, float) and not np.isfinite(p)):
         return "–"
     return "< 0.0005" if p < 0.0005 else f"{p:.3g}"
+
+
+FORWARD_NOTE = ("distance: the torso's |xy| displacement over the window (the paper's D, the fitness); forward: its "
+                "signed x displacement (the robot starts facing +x; negative: it walked backwards).")
 
 
 def stage_device(stage: dict) -> str:
@@ -105,13 +116,14 @@ def render(ctx, paper: dict) -> str:
     base = reproduce.read_table(out / "base" / "table.csv")
     w = st.base_window
     lines += ["", f"## Base comparison (nominal robot, {st.base_repeats} x {st.base_duration:g} s, distance {w[0]:g}-{w[1]:g} s)", "",
-              "| controller | paper distance | distance | RMSE | RMSE after learning |", "|---|---:|---:|---:|---:|"]
+              "| controller | paper distance | distance | forward | RMSE | RMSE after learning |", "|---|---:|---:|---:|---:|---:|"]
     for run in range(n_runs):
         for arm in reversed(ARMS):
             sub = base[(base["run"] == run) & (base["arm"] == arm)]
             pm, ps = paper["base"][arm]
             lines.append(f"| {ctx.label(arm, run)} | {pm:.2f} ± {ps:.2f} | {_ms(sub['distance'])} | "
-                         f"{_ms(sub['rmse'])} | {_ms(sub['rmse_window'])} |")
+                         f"{_ms(_col(sub, 'forward'))} | {_ms(sub['rmse'])} | {_ms(sub['rmse_window'])} |")
+    lines += ["", FORWARD_NOTE]
     if st.base_noise == 0.0:
         lines += ["", "The nominal robot has no encoder noise and this simulator is deterministic, so its repetitions "
                   "are identical (std 0); Gazebo's run-to-run spread has no counterpart here (docs/decisions.md)."]
@@ -121,9 +133,13 @@ def render(ctx, paper: dict) -> str:
     w = st.grid_window
     lines += ["", f"## Robustness grid ({st.grid_robots} robots x {len(st.grid_frictions)} frictions x "
               f"{st.grid_repeats} repetitions x {st.grid_duration:g} s, distance {w[0]:g}-{w[1]:g} s)", "",
-              "Mean ± std over robots of each robot's mean over its repetitions (the ANOVA's cells).", "",
-              "| run | friction | paper in-evo | in-evo | paper after-evo | after-evo | paper p | p (simple effect) |",
-              "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "Mean ± std over robots of each robot's mean over its repetitions (the ANOVA's cells); forward: "
+              "the same of the signed forward displacement. p: the simple effect of the controller at that "
+              f"friction (paired t-test over the robots), Holm-corrected across the {len(st.grid_frictions)} frictions "
+              "(`stats/anova_run<S>.md` gives the uncorrected p beside it).", "",
+              "| run | friction | paper in-evo | in-evo | in-evo forward | paper after-evo | after-evo | after-evo forward "
+              "| paper p | p (simple effect, Holm) |",
+              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     order_hits, order_total = 0, 0
     for run in range(n_runs):
         anova = reproduce.read_anova(out, run)
@@ -135,10 +151,12 @@ def render(ctx, paper: dict) -> str:
             order_total += 1
             order_hits += int(np.mean(cin) > np.mean(caf))
             e = effects.get(float(mu), {})
+            fin = _robot_means(grid, run, "adapt_in_evo", mu, "forward")
+            faf = _robot_means(grid, run, "adapt_after_evo", mu, "forward")
             lines.append(
                 f"| {run} | {mu:g} | {'–' if pin is None else f'{pin[0][0]:.2f} ± {pin[0][1]:.2f}'} | {_ms(cin)} | "
-                f"{'–' if pin is None else f'{pin[1][0]:.2f} ± {pin[1][1]:.2f}'} | {_ms(caf)} | "
-                f"{'–' if pin is None else pin[2]} | {_fmt_p(e.get('p'))} |"
+                f"{_ms(fin)} | {'–' if pin is None else f'{pin[1][0]:.2f} ± {pin[1][1]:.2f}'} | {_ms(caf)} | "
+                f"{_ms(faf)} | {'–' if pin is None else pin[2]} | {_fmt_p(e.get('p_holm'))} |"
             )
     lines += ["", "### Two-way repeated-measures ANOVA, controller x ground (robots as subjects)", ""]
     pi, pm = paper["interaction"], paper["mauchly"]
@@ -187,13 +205,14 @@ def render(ctx, paper: dict) -> str:
     w = st.dynamic_window
     sched = " -> ".join(f"{mu:g} at {t:g} s" for t, mu in st.dynamic_schedule)
     lines += ["", f"## Dynamic friction ({sched}; {st.dynamic_repeats} x {st.dynamic_duration:g} s, distance {w[0]:g}-{w[1]:g} s)", "",
-              "| controller | paper distance | distance | paper RMSE | RMSE | fallen |", "|---|---:|---:|---:|---:|---:|"]
+              "| controller | paper distance | distance | forward | paper RMSE | RMSE | fallen |", "|---|---:|---:|---:|---:|---:|---:|"]
     for run in range(n_runs):
         for j, arm in enumerate(ARMS):
             sub = dyn[(dyn["run"] == run) & (dyn["arm"] == arm)]
             pd_, ps = paper["dynamic"][arm]
             lines.append(f"| {ctx.label(arm, run)} | {pd_:.2f} ± {ps:.2f} | {_ms(sub['distance'])} | "
-                         f"{paper['dynamic']['rmse'][j]} | {_ms(sub['rmse'])} | {int(sub['fallen'].sum())} |")
+                         f"{_ms(_col(sub, 'forward'))} | {paper['dynamic']['rmse'][j]} | {_ms(sub['rmse'])} | "
+                         f"{int(sub['fallen'].sum())} |")
 
     # Orderings across runs
     def better(df, run):

@@ -2,12 +2,16 @@
 skipping finished stages on a rerun, redoing from a stage, and refusing a different study in its folder."""
 
 import json
+import re
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 import yaml
 
 from mjx_fable import cli, config, files, reproduce
+from mjx_fable import report as reportlib
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -58,6 +62,16 @@ def test_bad_scale_and_stage_are_named(tmp_path):
         reproduce.run(config.load_study(), tmp_path, redo="nope")
 
 
+def _holm(p):
+    """Holm's step-down adjustment, by hand: the k-th smallest p times (m - k), made non-decreasing, capped at 1."""
+    p = np.asarray(p, np.float64)
+    adjusted, running = np.empty_like(p), 0.0
+    for k, i in enumerate(np.argsort(p)):
+        running = max(running, min(1.0, (len(p) - k) * p[i]))
+        adjusted[i] = running
+    return adjusted
+
+
 class Killed(BaseException):
     """SIGKILL, in-process (see test_faults.py)."""
 
@@ -80,6 +94,7 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     assert stages["stats"]["physics"] == [] and stages["report"]["physics"] == []
     log = capsys.readouterr().err
     assert "evolve: done" in log and "skipped" in log
+    assert log.rstrip().splitlines()[-1] == f"wrote {out / 'report.md'}" and f"wrote {out / 'grid'}/" in log
 
     for f in ("study.yaml", "report.md", "select/table.csv", "select/winners.json", "base/table.csv",
               "base/traces.npz", "grid/table.csv", "grid/traces.npz", "grid/representative.json",
@@ -106,6 +121,20 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     assert evolve_row.rstrip().endswith("| native |"), evolve_row
     anova = json.loads((out / "stats" / "anova_run0.json").read_text())
     assert anova["n_subjects"] == 3 and len(anova["simple_effects"]) == 3
+    # The grid's p per friction is the simple effect's Holm-corrected p (by hand from the uncorrected ones),
+    # in the report and in Figure 6, and the report says so; forward stands beside distance.
+    holm = dict(zip((float(e["ground"]) for e in anova["simple_effects"]), _holm([e["p"] for e in anova["simple_effects"]])))
+    rows = [ln.split("|") for ln in report.splitlines() if ln.startswith("| 0 | 0.3 |") or ln.startswith("| 0 | 0.5 |")
+            or ln.startswith("| 0 | 0.95 |")]
+    assert len(rows) == 3 and "p (simple effect, Holm)" in report and "Holm-corrected across the 3 frictions" in report
+    for cells in rows:
+        assert cells[-2].strip() == reportlib._fmt_p(holm[float(cells[2])]), cells
+    bars = pd.read_csv(out / "figures" / "fig6_grid_bars_run0.csv")
+    for g, p in zip(bars["ground"], bars["p"]):
+        assert p == pytest.approx(holm[float(g)], rel=1e-9), (g, p)
+    assert "| controller | paper distance | distance | forward | RMSE |" in report
+    assert "| controller | paper distance | distance | forward | paper RMSE |" in report
+    assert "| in-evo forward |" in report and "| after-evo forward |" in report
 
     # A rerun skips every stage and rewrites nothing.
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
@@ -145,6 +174,12 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
                      "--csv", str(csv)]) == 0
     one = reproduce.read_table(csv)
     assert len(one) == 3 * 3 * 2 and set(one["ground"]) == {0.3, 0.5, 0.95}
+    # Named by the genome's arm and run, not the config's name; progress per chunk of 4; what it wrote.
+    assert set(one["controller"]) == {"adapt_in_evo/run0"} and set(one["arm"]) == {"adapt_in_evo"}
+    err = capsys.readouterr().err
+    assert [ln.split("(")[0].strip() for ln in err.splitlines() if re.match(r"^ +\d+/18 rollouts \(", ln)] == \
+        [f"{n}/18 rollouts" for n in (4, 8, 12, 16, 18)], err
+    assert err.rstrip().splitlines()[-1] == f"wrote {csv}"
     assert cli.main(["evaluate", str(out / "evolution" / "adapt_in_evo"), "study.nope=1", "--experiment", "grid"]) == 2
 
 
