@@ -78,6 +78,9 @@ class CerebellumConfig:
       LWPR's prediction (trustworthy ones; the modified library's predict weights), or "all" fields.
     purkinje_output: "pl" the Purkinje sum of Eq. 8 goes into the command; "dcn" it is scaled by the
       authors' deep-nuclear weight (LTP/LTD rule of LWPRandC_class.py L88-95) first.
+    purkinje_antiwindup: skip Eq. 9 on a step whose command the motor limit clips while u_fb pushes
+      the same way (conditional integration; neither the paper nor the authors' code has it).
+    purkinje_leak: per-step fraction by which every r_k decays before Eq. 9 (0: none, as in the paper).
     """
 
     max_rfs: int = 128
@@ -94,10 +97,16 @@ class CerebellumConfig:
     purkinje_order: str = "after"
     purkinje_fields: str = "trusted"
     purkinje_output: str = "pl"
+    purkinje_antiwindup: bool = False
+    purkinje_leak: float = 0.0
 
     def __post_init__(self):
         if not self.beta >= 0.0:
             raise ValueError(f"cerebellum.beta: must be >= 0, got {self.beta}")
+        if not 0.0 <= self.purkinje_leak < 1.0:
+            raise ValueError(f"cerebellum.purkinje_leak: must lie in [0, 1), got {self.purkinje_leak}")
+        if not isinstance(self.purkinje_antiwindup, (bool, np.bool_)):
+            raise ValueError(f"cerebellum.purkinje_antiwindup: must be a bool, got {self.purkinje_antiwindup!r}")
         for key, allowed in (("lwpr_target", LWPR_TARGETS), ("purkinje_order", PURKINJE_ORDERS),
                              ("purkinje_fields", PURKINJE_FIELDS), ("purkinje_output", PURKINJE_OUTPUTS)):
             if getattr(self, key) not in allowed:
@@ -127,12 +136,15 @@ class CerebellumSpec:
     purkinje_order: str = "after"
     purkinje_fields: str = "trusted"
     purkinje_output: str = "pl"
+    purkinje_antiwindup: bool = False
+    purkinje_leak: float = 0.0
 
 
 def make_spec(cfg: CerebellumConfig, motor_limit: float) -> CerebellumSpec:
     return CerebellumSpec(lwpr=cfg.lwpr_config(), beta=float(cfg.beta), motor_limit=float(motor_limit),
                           lwpr_target=cfg.lwpr_target, purkinje_order=cfg.purkinje_order,
-                          purkinje_fields=cfg.purkinje_fields, purkinje_output=cfg.purkinje_output)
+                          purkinje_fields=cfg.purkinje_fields, purkinje_output=cfg.purkinje_output,
+                          purkinje_antiwindup=bool(cfg.purkinje_antiwindup), purkinje_leak=float(cfg.purkinje_leak))
 
 
 class ULMState(NamedTuple):
@@ -239,8 +251,14 @@ def ulm_step(spec: CerebellumSpec, state: ULMState, x: jax.Array, u_fb: jax.Arra
         u_lwpr, p = lwpr.predict_weights(spec.lwpr, state.lwpr, x)
     else:
         u_lwpr, p = lwpr.predict(spec.lwpr, state.lwpr, x)
-    r = state.r + beta * u_fb * p  # 2. Eq. 9
-    u_pl = jnp.sum((r if spec.purkinje_order == "after" else state.r) * p)  # Eq. 8
+    r_old = (1.0 - spec.purkinje_leak) * state.r if spec.purkinje_leak else state.r
+    teach = beta * u_fb * p  # 2. Eq. 9
+    if spec.purkinje_antiwindup:
+        # The command the weights would make, and whether the limit clips it the way u_fb pushes.
+        u_try = u_fb + u_lwpr + jnp.sum(((r_old + teach) if spec.purkinje_order == "after" else r_old) * p)
+        teach = jnp.where((jnp.abs(u_try) > spec.motor_limit) & (u_fb * u_try > 0.0), 0.0, teach)
+    r = r_old + teach
+    u_pl = jnp.sum((r if spec.purkinje_order == "after" else r_old) * p)  # Eq. 8
     w_dcn, dcn = state.w_dcn, state.dcn
     if spec.purkinje_output == "dcn":
         w_dcn, dcn = _dcn(state.w_dcn, state.dcn, u_pl)

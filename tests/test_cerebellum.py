@@ -69,8 +69,13 @@ def _by_hand(spec, leg, x, u_fb):
     y, p_all = lwpr.predict(spec.lwpr, leg.lwpr, x)  # Eq. 7 and every active field's p_k (Eq. 5)
     _, p_trusted = lwpr.predict_weights(spec.lwpr, leg.lwpr, x)  # the fields that entered y
     p = np.asarray(p_trusted if spec.purkinje_fields == "trusted" else p_all, np.float64)
-    r = np.asarray(leg.r, np.float64)
-    r_new = r + spec.beta * u_fb * p  # Eq. 9
+    r = (1.0 - spec.purkinje_leak) * np.asarray(leg.r, np.float64)  # the leak, before Eq. 9
+    teach = spec.beta * u_fb * p  # Eq. 9
+    if spec.purkinje_antiwindup:  # no teaching while the limit clips the command the way u_fb pushes
+        u_try = u_fb + float(y) + np.sum(((r + teach) if spec.purkinje_order == "after" else r) * p)
+        if abs(u_try) > 1.56 and u_fb * u_try > 0:
+            teach = 0.0 * teach
+    r_new = r + teach
     c = np.sum((r_new if spec.purkinje_order == "after" else r) * p)  # Eq. 8
     if spec.purkinje_output == "dcn":  # LWPRandC_class.py L88-95, alpha = 1
         w, prev = float(leg.w_dcn), float(leg.dcn)
@@ -86,7 +91,8 @@ def _by_hand(spec, leg, x, u_fb):
 @pytest.mark.parametrize("choices", [
     {},  # the defaults: the authors' code
     {"purkinje_order": "before"}, {"purkinje_fields": "all"}, {"lwpr_target": "clipped"},
-    {"purkinje_output": "dcn"},
+    {"purkinje_output": "dcn"}, {"purkinje_leak": 0.01}, {"purkinje_antiwindup": True},
+    {"purkinje_antiwindup": True, "purkinje_order": "before"},
     {"purkinje_order": "before", "purkinje_fields": "all", "lwpr_target": "clipped"},  # main before issue 17
 ])
 def test_ulm_step_equals_the_composition_by_hand(choices):
@@ -122,7 +128,7 @@ def test_the_choices_change_the_step():
     x = leg.lwpr.rfs.c[int(leg.lwpr.n_rfs) - 1]
     base_state, base_out = _ulm_jit(SPEC, leg, x, jnp.float32(0.6))
     for change in ({"purkinje_order": "before"}, {"purkinje_fields": "all"}, {"lwpr_target": "clipped"},
-                   {"purkinje_output": "dcn"}):
+                   {"purkinje_output": "dcn"}, {"purkinje_leak": 0.01}, {"purkinje_antiwindup": True}):
         state, out = _ulm_jit(dataclasses.replace(SPEC, **change), leg, x, jnp.float32(0.6))
         moved = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
                     for a, b in zip(jax.tree.leaves((state, out)), jax.tree.leaves((base_state, base_out))))
@@ -243,6 +249,7 @@ def test_overflow_is_counted_not_fatal():
     ("cerebellum.purkinje_order=during", "cerebellum.purkinje_order"),
     ("cerebellum.purkinje_fields=some", "cerebellum.purkinje_fields"),
     ("cerebellum.purkinje_output=dcm", "cerebellum.purkinje_output"),
+    ("cerebellum.purkinje_leak=1.0", "cerebellum.purkinje_leak"),
     ("cerebellum.update_D=maybe", "cerebellum.update_D"),
     ("robot.actuator=servo", "robot.actuator"),
     ("rollout.controller=lqr", "rollout.controller"),
