@@ -1,8 +1,11 @@
 """Tests of mjx_fable.lwpr against the reference LWPR C library (1.2.6) and ALGORITHM.md.
 
-Reference data (tests/data/lwpr, copied from shared/lwpr/reference): the library's outputs on the 2-D
-"cross" benchmark for three settings: per-update return values, field counts, full state snapshots,
-test-grid predictions and confidence bounds.
+Reference data (tests/data/lwpr; docs/lwpr.md, "Reference data"): the library's outputs on the 2-D
+"cross" benchmark for five settings: per-update return values, field counts, full state snapshots,
+test-grid predictions and confidence bounds. Three (distance-metric learning on) are copied from
+shared/lwpr/reference; the two `noD*` settings (update_D off, as the paper's authors ran LWPR) were
+made with scripts/lwpr_reference from the authors' modified library, whose update is the published
+one's and whose `predict` also returns the fields' weights (`test_weights_*`).
 """
 
 import mjx_fable  # noqa: F401  (first: sets the jaxlib 0.10.2 XLA:CPU workaround before jax computes)
@@ -22,11 +25,15 @@ from mjx_fable import lwpr  # noqa: E402
 DATA = pathlib.Path(__file__).parent / "data" / "lwpr"
 K_CROSS = 64  # capacity for the cross runs: the library needs at most 47 fields there
 
-# The three reference settings (shared/lwpr/reference/README.md); everything else at library defaults.
+# The reference settings (docs/lwpr.md "Reference data"); everything else at library defaults.
 SETTINGS = {
     "default": {},
     "lib_example": dict(init_D=50.0, init_alpha=250.0, w_gen=0.2),
     "fullD_meta": dict(init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=False, meta=True),
+    # distance-metric learning off: library defaults, and the cerebellum's setting on the 2-D data
+    "noD": dict(update_D=False),
+    "noD_cerebellum": dict(init_D=0.7, init_alpha=500.0, w_gen=0.6, add_threshold=0.95,
+                           update_D=False, diag_only=True, meta=False),
 }
 
 # Tolerances for float64 parity. The library itself moves its per-update predictions by up to 6e-10
@@ -136,10 +143,11 @@ def test_float64_state_snapshots_match_library(reference_runs, setting):
 # float32 (what runs inside MJX)
 
 # float32 vs float64 test nMSE on the cross grid, measured (relative): after 10,000 updates -0.47 %,
-# -0.34 %, +1.68 % (default, lib_example, fullD_meta); worst over the checkpoints from 100 updates on
-# 0.47 %, 1.0 %, 4.8 %. The first checkpoints (25, 50 updates) are left out: there the library itself
-# extrapolates wildly (float64 nMSE 157 after 25 updates for lib_example) and float32 exp underflow
-# zeroes some far-field weights.
+# -0.34 %, +1.68 %, -0.001 %, +0.004 % (default, lib_example, fullD_meta, noD, noD_cerebellum); worst
+# over the checkpoints from 100 updates on 0.47 %, 1.0 %, 4.8 %, 0.008 %, 0.02 % (without distance-
+# metric learning float32 keeps the field count equal at every update). The first checkpoints (25, 50
+# updates) are left out: there the library itself extrapolates wildly (float64 nMSE 157 after 25
+# updates for lib_example) and float32 exp underflow zeroes some far-field weights.
 F32_NMSE_REL = 0.10
 F32_FINAL_NMSE_REL = 0.03
 
@@ -158,6 +166,53 @@ def test_float32_accuracy_close_to_float64(reference_runs, cross, setting):
     np.testing.assert_allclose(e32[-1], e64[-1], rtol=F32_FINAL_NMSE_REL)
     # Field counts may drift in float32 (ALGORITHM.md §5.3 item 4); measured: never by more than 1.
     assert np.max(np.abs(r32.num_rfs - trace["num_rfs"])) <= 2
+
+
+# ---------------------------------------------------------------------------------------------------
+# predict_weights: the modified library's (y, weights)
+
+
+@pytest.mark.parametrize("setting", ["noD", "noD_cerebellum"])
+def test_predict_weights_match_modified_library(reference_runs, cross, setting):
+    """(y, weights) on the 1681-point grid equal the modified library's lwpr_predict with a weights
+    buffer (what its Python predict returns): a field's activation where it entered y (trustworthy,
+    w > cutoff), else exactly 0, and 0 in the empty slots. After the last update every field is
+    trusted; after update 10 of noD_cerebellum 2 of its 4 fields are not, so their weights are 0."""
+    trace, _, checkpoints, r64, _ = reference_runs[setting]
+    config = lwpr.LWPRConfig(n_in=2, max_rfs=K_CROSS, **SETTINGS[setting])
+    cases = [("final", r64.state, trace["test_weights_final"], trace["test_pred"][-1])]
+    if "test_weights_at" in trace:
+        row = checkpoints.index(int(trace["weights_at_n"][0]))
+        # The library's y is recorded only at the trace checkpoints: here y is checked against our
+        # predict_conf at that step (itself checked against the library at the checkpoints).
+        cases.append((f"after update {checkpoints[row]}",
+                      jax.tree.map(lambda a: a[row], r64.checkpoint_states), trace["test_weights_at"],
+                      r64.test_pred[row]))
+    with jax.enable_x64(True):
+        X = jnp.asarray(cross["X_test"], jnp.float64)
+        grid = jax.jit(jax.vmap(lambda s, x, c: lwpr.predict_weights(config, s, x, c),
+                                in_axes=(None, 0, None)))
+        for name, state, ref_w, ref_y in cases:
+            state = jax.tree.map(jnp.asarray, state)
+            n = int(state.n_rfs)
+            assert n == ref_w.shape[1], name
+            y, w = (np.asarray(a) for a in grid(state, X, 0.0))
+            assert w.dtype == np.float64 and w.shape == (X.shape[0], K_CROSS)
+            np.testing.assert_array_equal(w[:, :n] == 0.0, ref_w == 0.0, err_msg=name)
+            np.testing.assert_allclose(w[:, :n], ref_w, rtol=0, atol=PRED_ATOL, err_msg=name)
+            np.testing.assert_array_equal(w[:, n:], 0.0, err_msg=name)
+            np.testing.assert_allclose(y, ref_y, rtol=0, atol=PRED_ATOL, err_msg=name)
+            # A cutoff keeps only the fields above it (the library's strict w > cutoff).
+            _, w_cut = (np.asarray(a) for a in grid(state, X, 0.001))
+            np.testing.assert_array_equal(w_cut[:, :n] == 0.0, ref_w <= 0.001, err_msg=name)
+            np.testing.assert_allclose(w_cut[:, :n], np.where(ref_w > 0.001, ref_w, 0.0), rtol=0,
+                                       atol=PRED_ATOL, err_msg=name)
+    # Not vacuous: noD's narrow fields fall below the cutoff on much of the grid (noD_cerebellum's
+    # wide ones never do), and an untrusted field has weight 0 everywhere.
+    if setting == "noD":
+        assert np.mean(trace["test_weights_final"] <= 0.001) > 0.5
+    if "test_weights_at" in trace:
+        assert np.any(np.all(trace["test_weights_at"] == 0.0, axis=0))
 
 
 def adversarial_streams(rng, n_steps, n_in):
