@@ -331,11 +331,19 @@ def cmd_reproduce(args) -> int:
     console.print(f"  tests: base {t.base_repeats} x {t.base_duration:g} s, grid {t.grid_robots} robots x "
                   f"{len(t.grid_frictions)} frictions x {t.grid_repeats} x {t.grid_duration:g} s, dynamic "
                   f"{t.dynamic_repeats} x {t.dynamic_duration:g} s")
+    new_study = not (out / reproduce.STUDY_FILE).is_file()
+    try:
+        before = reproduce.load_stages(out)
+    except files.FileError:  # reproduce.run names the bad file
+        before = {}
     stages = reproduce.run(study, out, redo=args.redo, x64=args.x64, log=console.print, until=args.until)
     total = sum(s["wall_s"] for k, s in stages.items() if k != "machine")
     console.print(f"done: {total:.1f} s of stages; report in {out / 'report.md'}")
-    _wrote(console, *(out / f for f in (reproduce.STUDY_FILE, reproduce.STAGES_FILE, "evolution", "select", "base",
-                                        "dynamic", "grid", "stats", "figures", "videos", "report.md")))
+    # What this invocation wrote: the study file when new, and the output of every stage it ran.
+    ran = [name for name in reproduce.STAGES if name in stages and stages[name] != before.get(name)]
+    where = {"evolve": "evolution", "report": "report.md"}
+    _wrote(console, *([out / reproduce.STUDY_FILE] if new_study else []), *([out / reproduce.STAGES_FILE] if ran else []),
+           *(out / where.get(name, name) for name in ran))
     return 0
 
 
@@ -410,7 +418,7 @@ def cmd_bench(args) -> int:
 
 
 # reproduce.STAGES, for the help (importing reproduce would import jax); tests/test_cli_output.py keeps them equal.
-REPRODUCE_STAGES = ("evolve", "select", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
+REPRODUCE_STAGES = ("evolve", "select", "budget", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -24,7 +24,7 @@ TINY = [
     "study.base_repeats=2", "study.base_duration=0.5", "study.base_window=[0.2,0.5]",
     "study.grid_robots=3", "study.grid_repeats=2", "study.grid_duration=0.5", "study.grid_window=[0.2,0.5]",
     "study.dynamic_repeats=2", "study.dynamic_duration=0.5", "study.dynamic_window=[0.2,0.5]",
-    "study.dynamic_schedule=[[0,1.0],[0.2,0.0],[0.35,0.5]]", "study.trace_every=5",
+    "study.dynamic_schedule=[[0,1.0],[0.2,0.0],[0.36,0.5]]", "study.trace_every=5",
 ]
 
 
@@ -85,7 +85,7 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     args = ["reproduce", "--scale", "quick", "--out", str(out), *TINY]
     assert cli.main(args + ["--until", "base"]) == 0
     stages = json.loads((out / "stages.json").read_text())
-    assert [s for s in reproduce.STAGES if s in stages] == ["evolve", "select", "base"]
+    assert [s for s in reproduce.STAGES if s in stages] == ["evolve", "select", "budget", "base"]
     assert cli.main(["reproduce", "--out", str(out)]) == 0  # continues from the saved study.yaml
     stages = json.loads((out / "stages.json").read_text())
     assert all(stages[s]["done"] for s in reproduce.STAGES)
@@ -138,8 +138,10 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
 
     # A rerun skips every stage and rewrites nothing.
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    capsys.readouterr()
     assert cli.main(["reproduce", "--out", str(out)]) == 0
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before
+    assert "wrote" not in capsys.readouterr().err  # and says it wrote nothing
     # --redo stats reruns stats, figures and report only.
     assert cli.main(["reproduce", "--out", str(out), "--redo", "stats"]) == 0
     after = json.loads((out / "stages.json").read_text())
