@@ -32,7 +32,9 @@ def _measured_rows():
 
 @pytest.mark.parametrize("row", list(_measured_rows()))
 def test_rollout_bytes_lies_above_what_xla_measured_and_within_3x(row):
-    over = ["robot.backend=mjx", f"rollout.controller={row['controller']}", f"rollout.duration={row['seconds']}",
+    # As measured: MJX, the control period of the time (10 ms), the row's controller, horizon and trace.
+    over = ["robot.backend=mjx", "robot.control_period=0.01", f"rollout.controller={row['controller']}",
+            f"rollout.duration={row['seconds']}",
             f"rollout.trace_every={row['trace_every']}", "evolve.evolve_pid=false"]
     if row["max_rfs"]:
         over.append(f"cerebellum.max_rfs={row['max_rfs']}")
