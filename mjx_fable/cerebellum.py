@@ -19,8 +19,9 @@ Order inside one control step (the defaults are the DTU group's own code, docs/d
      by the authors' deep-nuclear weight.
   3. u_t from Eq. 10: the command, sent clipped to the motor limit (what happens to it after that is
      robot.actuator's business).
-  4. ``lwpr.update`` on (x, u_fb + u_lwpr + u_pl) unclipped, as Eq. 10 writes it and the authors' code
-     trains (``lwpr_target="clipped"``: the clipped command). Creation and pruning happen here; the
+  4. ``lwpr.update`` on (x, u_t) clipped to the motor limit: the efference copy of what the motor can
+     do (``lwpr_target="unclipped"``: u_fb + u_lwpr + u_pl as Eq. 10 writes it and the authors' code
+     trains; measured worse here, docs/decisions.md). Creation and pruning happen here; the
      Purkinje weights then follow their fields (``lwpr.update_with_origin``): a new field starts with
      r = 0, a pruned field's r is dropped, a moved field keeps its r.
 
@@ -70,8 +71,9 @@ class CerebellumConfig:
     beta: Purkinje learning rate of Eq. 9 (0 turns the Purkinje layer off).
     update_D, diag_only, meta: the LWPR's distance-metric learning (off / diagonal / no meta learning
       in the authors' code; the library's default learns D).
-    lwpr_target: what the LWPR is trained on: "unclipped" u_fb + u_lwpr + u_pl (Eq. 10 and the
-      authors' code) or "clipped" (the command clipped to the motor limit).
+    lwpr_target: what the LWPR is trained on: "clipped" (the command clipped to the motor limit, the
+      efference copy of what the motor can do; the default, a measured departure) or "unclipped"
+      u_fb + u_lwpr + u_pl (Eq. 10 as written and the authors' code).
     purkinje_order: "after": u_pl from the weights r just updated by Eq. 9 (the authors' code);
       "before": from the weights before it.
     purkinje_fields: the p_k of Eqs. 8-9: "trusted" the activations of the fields that enter the
@@ -93,7 +95,7 @@ class CerebellumConfig:
     update_D: bool = False
     diag_only: bool = True
     meta: bool = False
-    lwpr_target: str = "unclipped"
+    lwpr_target: str = "clipped"
     purkinje_order: str = "after"
     purkinje_fields: str = "trusted"
     purkinje_output: str = "pl"
@@ -132,7 +134,7 @@ class CerebellumSpec:
     lwpr: lwpr.LWPRConfig
     beta: float
     motor_limit: float
-    lwpr_target: str = "unclipped"
+    lwpr_target: str = "clipped"
     purkinje_order: str = "after"
     purkinje_fields: str = "trusted"
     purkinje_output: str = "pl"

@@ -54,6 +54,34 @@ def stage_device(stage: dict) -> str:
     return device
 
 
+def budget_section(ctx, base, paper: dict) -> list[str]:
+    """Each winner's base-test RMSE after learning beside the floor of its reference (reproduce's budget
+    stage, mjx_fable.budget); empty for a study whose budget stage has not run."""
+    path = ctx.out / "budget" / "winners.json"
+    if not path.is_file():
+        return []
+    doc = files.read_json(path, "torque budget")
+    lo, hi = min(min(v) for v in paper["table3"].values()), max(max(v) for v in paper["table3"].values())
+    lines = ["", "### Tracking against the torque budget", "",
+             "The floor is the RMSE after learning of an ideal tracker (the reference's exact inverse dynamics "
+             "plus a stiff PD, recomputed every physics step) held to the limit: in the air (torso held up) and "
+             "on the floor. No controller held to that limit tracks the reference better (mjx_fable.budget; "
+             f"docs/fidelity.md). The paper's Table 3 reports {lo:.3f}-{hi:.3f} rad.", "",
+             "| controller | RMSE after learning | floor in the air, 1.56 N m | floor on the floor, 1.56 N m | "
+             "time the reference needs > 1.56 N m (air, legs' mean) | floor with no limit (air) |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for label, b in doc.items():
+        if not isinstance(b, dict):  # format_version
+            continue
+        sub = base[base["controller"] == label]
+        rmse = _ms(sub["rmse_window"]) if len(sub) else "–"
+        above = np.mean(b["swing"]["above"]["motor"])
+        lines.append(f"| {label} | {rmse} | {b['floor']['swing']['motor']['rmse']:.3f} | "
+                     f"{b['floor']['stance']['motor']['rmse']:.3f} | {100 * above:.1f} % | "
+                     f"{b['floor']['swing']['none']['rmse']:.4f} |")
+    return lines
+
+
 def render(ctx, paper: dict) -> str:
     from mjx_fable import reproduce
 
@@ -116,14 +144,18 @@ def render(ctx, paper: dict) -> str:
     base = reproduce.read_table(out / "base" / "table.csv")
     w = st.base_window
     lines += ["", f"## Base comparison (nominal robot, {st.base_repeats} x {st.base_duration:g} s, distance {w[0]:g}-{w[1]:g} s)", "",
-              "| controller | paper distance | distance | forward | RMSE | RMSE after learning |", "|---|---:|---:|---:|---:|---:|"]
+              "| controller | paper distance | distance | forward | RMSE | RMSE after learning | max abs u_pl (N m) | fallen |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for run in range(n_runs):
         for arm in reversed(ARMS):
             sub = base[(base["run"] == run) & (base["arm"] == arm)]
             pm, ps = paper["base"][arm]
+            upl = f"{sub['max_abs_u_pl'].max():.2f}" if "max_abs_u_pl" in sub else "–"
             lines.append(f"| {ctx.label(arm, run)} | {pm:.2f} ± {ps:.2f} | {_ms(sub['distance'])} | "
-                         f"{_ms(_col(sub, 'forward'))} | {_ms(sub['rmse'])} | {_ms(sub['rmse_window'])} |")
+                         f"{_ms(_col(sub, 'forward'))} | {_ms(sub['rmse'])} | {_ms(sub['rmse_window'])} | {upl} | "
+                         f"{int(sub['fallen'].sum())} / {len(sub)} |")
     lines += ["", FORWARD_NOTE]
+    lines += budget_section(ctx, base, paper)
     if st.base_noise == 0.0:
         lines += ["", "The nominal robot has no encoder noise and this simulator is deterministic, so its repetitions "
                   "are identical (std 0); Gazebo's run-to-run spread has no counterpart here (docs/decisions.md)."]

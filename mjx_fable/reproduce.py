@@ -24,6 +24,7 @@ the same batches, and the report says how often the paper's ordering holds acros
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import platform
 import time
@@ -35,7 +36,7 @@ import numpy as np
 from mjx_fable import config as config_lib
 from mjx_fable import evolve, experiments, files, genome, robot, rollout
 
-STAGES = ("evolve", "select", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
+STAGES = ("evolve", "select", "budget", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
 VIDEO_SIZE = (480, 352)  # px; every frame of a 60-120 s trace is rendered, so smaller than render's default
 STUDY_FILE = "study.yaml"
 STAGES_FILE = "stages.json"
@@ -235,6 +236,39 @@ def winners(ctx: Context) -> list[experiments.Controller]:
     return out
 
 
+def budget_limits(robot_cfg: robot.RobotConfig) -> dict[str, float]:
+    """The torque limits a winner's floor is computed for: one command's, the actuator's peak when it sums
+    several (robot.actuator gazebo_effort), and none."""
+    from mjx_fable import actuator
+
+    out = {"motor": robot.MOTOR_LIMIT}
+    gain = actuator.peak_gain(robot_cfg.actuator_weights)
+    if gain > 1.0:
+        out["actuator_peak"] = gain * robot.MOTOR_LIMIT
+    out["none"] = math.inf
+    return out
+
+
+def stage_budget(ctx: Context) -> dict:
+    """Each winner's reference against the motor (mjx_fable.budget): the torque it needs in free swing and
+    the tracking floor of an ideal tracker under each limit, over the base test's horizon and RMSE window."""
+    from mjx_fable import budget
+
+    st = ctx.study.study
+    doc = {}
+    for c in winners(ctx):
+        rc = c.cfg.robot
+        start = dataclasses.replace(c.cfg.rollout, duration=st.base_duration, window_start=0.0, window_end=None,
+                                    rmse_window_start=None).rmse_start
+        ctx.log(f"  budget: {c.label}")
+        params = experiments.controller_params(c)
+        doc[c.label] = budget.budget(rc, params.cpg, st.base_duration, start, budget_limits(rc),
+                                     r0=c.cfg.rollout.cpg_r0)
+    files.write_json(ctx.out / "budget" / "winners.json", doc)
+    return {label: {"floor_swing_motor": b["floor"]["swing"]["motor"]["rmse"],
+                    "floor_stance_motor": b["floor"]["stance"]["motor"]["rmse"]} for label, b in doc.items()}
+
+
 def _representatives_by_controller(table: dict, traces: dict) -> dict[str, dict]:
     """Per controller (one ground): the repetition closest to its mean distance."""
     out = {}
@@ -256,6 +290,7 @@ def _run_test_stage(ctx: Context, name: str, fn) -> dict:
                       "rmse_mean": float(np.mean(table["rmse"][m])), "rmse_window_mean": float(np.mean(table["rmse_window"][m])),
                       "fallen": int(np.sum(table["fallen"][m])), "invalid": int(np.sum(table["invalid"][m])),
                       "overflow": int(np.sum(table["overflow"][m])), "n_rfs_max": int(np.max(table["n_rfs_max"][m])),
+                      "max_abs_u_pl": float(np.max(table["max_abs_u_pl"][m])),
                       "rollouts": int(np.sum(m))}
     if traces is not None:
         if name == "grid":
@@ -383,7 +418,7 @@ def stage_report(ctx: Context) -> dict:
 
 
 STAGE_FNS = {
-    "evolve": stage_evolve, "select": stage_select, "base": stage_base, "grid": stage_grid,
+    "evolve": stage_evolve, "select": stage_select, "budget": stage_budget, "base": stage_base, "grid": stage_grid,
     "dynamic": stage_dynamic, "stats": stage_stats, "figures": stage_figures, "videos": stage_videos,
     "report": stage_report,
 }

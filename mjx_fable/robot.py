@@ -37,6 +37,7 @@ MIN_FRICTION = 1e-4  # floor on the friction written into MJX (0 itself gives Na
 HIP_CONVENTIONS = ("nrp", "uniform")
 FEET_SHAPES = ("box", "sphere")
 COLLISIONS = ("feet", "sdf_boxes")
+LEG_ORDERS = ("table1", "sdf")
 # The NRP model's collision meshes as boxes (stolu/DTU_Neurorobotics fable_model/4_legs_model.sdf and its
 # meshes' bounding boxes, measured from the .dae vertices): each leg link's top.dae spans 7.4 x 7.4 cm
 # across the leg and from 1.2 cm above the hip to 5.66 cm below it (the 1 cm foot box, 6 cm below,
@@ -92,6 +93,10 @@ class RobotConfig:
     collision: what touches the floor besides the torso box: "feet" (the 1 cm foot boxes) or
     "sdf_boxes" (as well, the bounding boxes of the NRP model's collision meshes: a 7.4 cm block on each
     leg and the four module bases on the body; LEG_BLOCK_*, BASE_BLOCK_*).
+    leg_order: where the genome's legs 1-4 stand: "table1" (Table 1's names: 1 left front, 2 right
+    front, 3 left hind, 4 right hind, with +x forward) or "sdf" (where the NRP model's leg1..leg4 are:
+    1 and 3 on the -y side, 2 and 4 on the +y side, i.e. left and right swapped), the hip axes following
+    each leg's side (`hip_axis`).
     actuator: what reaches a hip from the command (mjx_fable.actuator): "direct" (held over the
     control period) or "gazebo_effort" (Gazebo's apply_joint_effort jobs of `effort_duration` s each,
     one per control period, summed, each truncated to the motor limit). effort_duration: s.
@@ -101,7 +106,7 @@ class RobotConfig:
     """
 
     timestep: float = 0.002
-    control_period: float = 0.01
+    control_period: float = 0.02
     solver: str = "newton"
     cone: str = "elliptic"
     iterations: int = 8
@@ -117,6 +122,7 @@ class RobotConfig:
     actuator: str = "direct"
     effort_duration: float = 0.08
     collision: str = "feet"
+    leg_order: str = "table1"
 
     def __post_init__(self):
         _check(0.0 < self.timestep <= 0.01, "timestep", f"must lie in (0, 0.01] s, got {self.timestep}")
@@ -145,6 +151,7 @@ class RobotConfig:
         )
         _check(self.backend in BACKENDS, "backend", f"must be one of {list(BACKENDS)}, got {self.backend!r}")
         _check(self.foot in FEET_SHAPES, "foot", f"must be one of {list(FEET_SHAPES)}, got {self.foot!r}")
+        _check(self.leg_order in LEG_ORDERS, "leg_order", f"must be one of {list(LEG_ORDERS)}, got {self.leg_order!r}")
         _check(self.collision in COLLISIONS, "collision", f"must be one of {list(COLLISIONS)}, got {self.collision!r}")
         _check(self.actuator in actuator_lib.ACTUATORS, "actuator",
                f"must be one of {list(actuator_lib.ACTUATORS)}, got {self.actuator!r}")
@@ -298,12 +305,17 @@ def load_spec(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -
     spec.option.ls_iterations = cfg.ls_iterations
     spec.option.solver = _SOLVERS[cfg.solver]
     spec.option.cone = _CONES[cfg.cone]
+    if cfg.leg_order == "sdf":  # legs 1-4 where the SDF's leg1..leg4 stand: the sides swapped
+        for module in MODULES:
+            pos = list(spec.body(module).pos)
+            spec.body(module).pos = [pos[0], -pos[1], pos[2]]
+    side = {leg: ("l" if spec.body(module).pos[1] > 0 else "r") for leg, module in zip(LEGS, MODULES)}
     for leg, module in zip(LEGS, MODULES):
-        spec.body(module).quat = _module_quat(leg, cfg.fixed_joint_deg)
+        spec.body(module).quat = _module_quat(side[leg], cfg.fixed_joint_deg)
     for leg, name in zip(LEGS, HIP_JOINTS):
         _set_leg_inertial(spec.body(f"{leg}_leg"), cfg.leg_inertial)
         joint = spec.joint(name)
-        joint.axis = hip_axis(leg, cfg.hip_convention)
+        joint.axis = hip_axis(side[leg], cfg.hip_convention)
         joint.armature = cfg.armature
         joint.frictionloss = cfg.hip_frictionloss
     for name in FEET:

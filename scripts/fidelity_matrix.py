@@ -13,6 +13,7 @@ A setting is a name, robot / cerebellum overrides and the controller; SETTINGS l
 picks some (comma-separated names). The JSON is written after every setting.
 
     python scripts/fidelity_matrix.py --out docs/fidelity/matrix_cpu.json                 # all, 60 s
+    python scripts/fidelity_matrix.py --show docs/fidelity/matrix_cpu.json                # the markdown table
     python scripts/fidelity_matrix.py --settings authors --duration 120 --noise 0.05 --draws 4 \
         --random 12 --max-rfs 128 --out docs/fidelity/capacity.json                       # capacity
 """
@@ -54,13 +55,14 @@ _CPG_IN = dict(
 # What main had before issue 17, and what the DTU group's code does (docs/decisions.md cites each).
 OLD_CB = dict(update_D=True, lwpr_target="clipped", purkinje_order="before", purkinje_fields="all")
 AUTHORS_CB = dict(update_D=False, lwpr_target="unclipped", purkinje_order="after", purkinje_fields="trusted")
-OLD_ROBOT = dict(control_period=0.01, actuator="direct")
+OLD_ROBOT = dict(control_period=0.01, actuator="direct", collision="feet", leg_order="table1")
 GAZEBO = dict(control_period=0.02, actuator="gazebo_effort", effort_duration=0.08)
+DIRECT_20 = dict(control_period=0.02, actuator="direct")
 
 SETTINGS = {
     # PID alone under each actuator / period.
     "pid_10ms": (OLD_ROBOT, {}, "pid"),
-    "pid_20ms": (dict(control_period=0.02, actuator="direct"), {}, "pid"),
+    "pid_20ms": (DIRECT_20, {}, "pid"),
     "pid_gazebo": (GAZEBO, {}, "pid"),
     # The cerebellum: main before, then each of the authors' choices alone, then together.
     "old": (OLD_ROBOT, OLD_CB, "pid+cerebellum"),
@@ -68,12 +70,31 @@ SETTINGS = {
     "old+unclipped": (OLD_ROBOT, {**OLD_CB, "lwpr_target": "unclipped"}, "pid+cerebellum"),
     "old+after": (OLD_ROBOT, {**OLD_CB, "purkinje_order": "after"}, "pid+cerebellum"),
     "old+trusted": (OLD_ROBOT, {**OLD_CB, "purkinje_fields": "trusted"}, "pid+cerebellum"),
-    "old+20ms": (dict(control_period=0.02, actuator="direct"), OLD_CB, "pid+cerebellum"),
+    "old+20ms": (DIRECT_20, OLD_CB, "pid+cerebellum"),
     "old+gazebo": (GAZEBO, OLD_CB, "pid+cerebellum"),
     "authors_cb_10ms": (OLD_ROBOT, AUTHORS_CB, "pid+cerebellum"),
-    "authors_cb_20ms": (dict(control_period=0.02, actuator="direct"), AUTHORS_CB, "pid+cerebellum"),
+    "authors_cb_20ms": (DIRECT_20, AUTHORS_CB, "pid+cerebellum"),
     "authors": (GAZEBO, AUTHORS_CB, "pid+cerebellum"),
     "authors+dcn": (GAZEBO, {**AUTHORS_CB, "purkinje_output": "dcn"}, "pid+cerebellum"),
+    "authors+antiwindup": (GAZEBO, {**AUTHORS_CB, "purkinje_antiwindup": True}, "pid+cerebellum"),
+    # The shipped choice (authors' cerebellum, 20 ms, direct) and the Purkinje bounds and geometry on it.
+    "authors_cb_20ms+antiwindup": (DIRECT_20, {**AUTHORS_CB, "purkinje_antiwindup": True}, "pid+cerebellum"),
+    "authors_cb_20ms+leak": (DIRECT_20, {**AUTHORS_CB, "purkinje_leak": 1e-3}, "pid+cerebellum"),
+    "authors_cb_20ms+dcn": (DIRECT_20, {**AUTHORS_CB, "purkinje_output": "dcn"}, "pid+cerebellum"),
+    "authors_cb_20ms+sdf_boxes": ({**DIRECT_20, "collision": "sdf_boxes"}, AUTHORS_CB, "pid+cerebellum"),
+    "pid_20ms+sdf_boxes": ({**DIRECT_20, "collision": "sdf_boxes"}, {}, "pid"),
+    "authors_cb_20ms+clipped": (DIRECT_20, {**AUTHORS_CB, "lwpr_target": "clipped"}, "pid+cerebellum"),
+    "authors_cb_20ms+clipped+antiwindup": (DIRECT_20, {**AUTHORS_CB, "lwpr_target": "clipped",
+                                                       "purkinje_antiwindup": True}, "pid+cerebellum"),
+    "authors_cb_20ms+clipped+leak": (DIRECT_20, {**AUTHORS_CB, "lwpr_target": "clipped", "purkinje_leak": 1e-3},
+                                     "pid+cerebellum"),
+    "authors_cb_20ms+clipped+leg_order_sdf": ({**DIRECT_20, "leg_order": "sdf"}, {**AUTHORS_CB, "lwpr_target": "clipped"},
+                                              "pid+cerebellum"),
+    "pid_20ms+leg_order_sdf": ({**DIRECT_20, "leg_order": "sdf"}, {}, "pid"),
+    "pid_gazebo+leg_order_sdf": ({**GAZEBO, "leg_order": "sdf"}, {}, "pid"),
+    "pid_gazebo+sdf_boxes": ({**GAZEBO, "collision": "sdf_boxes"}, {}, "pid"),
+    "authors_cb_20ms+before": (DIRECT_20, {**AUTHORS_CB, "purkinje_order": "before"}, "pid+cerebellum"),
+    "authors_cb_20ms+all_fields": (DIRECT_20, {**AUTHORS_CB, "purkinje_fields": "all"}, "pid+cerebellum"),
 }
 
 
@@ -154,7 +175,24 @@ def run_setting(name, genomes, args) -> dict:
             "backend": spec.backend, "wall_s": wall, "genomes": rows, "summary": summary}
 
 
+def markdown(doc: dict) -> str:
+    """One row per setting and genome group: mean ± std over the group's rollouts, falls counted."""
+    lines = ["| setting | genomes | RMSE after 20 s (rad) | distance 30-50 s (m) | fields per leg (max) | overflow | "
+             "max abs u_pl (N m) | max applied (N m) | falls |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, st in doc["settings"].items():
+        for grp, v in st["summary"].items():
+            f = lambda k, d=2: f"{v[k]['mean']:.{d}f} ± {v[k]['std']:.{d}f}"  # noqa: E731
+            lines.append(f"| {name} | {grp} | {f('rmse_window', 3)} | {f('distance')} | {v['fields_max']['mean']:.0f} | "
+                         f"{v['overflow']['mean']:.0f} | {f('max_abs_u_pl', 1)} | {v['max_abs_applied']['mean']:.2f} | "
+                         f"{v['falls']}/{v['rollouts']} |")
+    return "\n".join(lines)
+
+
 def main():
+    if len(os.sys.argv) == 3 and os.sys.argv[1] == "--show":
+        for path in os.sys.argv[2].split(","):
+            print(markdown(json.loads(Path(path).read_text())))
+        return
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated names of SETTINGS")
     ap.add_argument("--duration", type=float, default=60.0)

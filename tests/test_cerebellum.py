@@ -89,8 +89,8 @@ def _by_hand(spec, leg, x, u_fb):
 
 
 @pytest.mark.parametrize("choices", [
-    {},  # the defaults: the authors' code
-    {"purkinje_order": "before"}, {"purkinje_fields": "all"}, {"lwpr_target": "clipped"},
+    {},  # the defaults: the authors' code but for the clipped target
+    {"purkinje_order": "before"}, {"purkinje_fields": "all"}, {"lwpr_target": "unclipped"},
     {"purkinje_output": "dcn"}, {"purkinje_leak": 0.01}, {"purkinje_antiwindup": True},
     {"purkinje_antiwindup": True, "purkinje_order": "before"},
     {"purkinje_order": "before", "purkinje_fields": "all", "lwpr_target": "clipped"},  # main before issue 17
@@ -127,7 +127,7 @@ def test_the_choices_change_the_step():
     leg = _trained_leg()
     x = leg.lwpr.rfs.c[int(leg.lwpr.n_rfs) - 1]
     base_state, base_out = _ulm_jit(SPEC, leg, x, jnp.float32(0.6))
-    for change in ({"purkinje_order": "before"}, {"purkinje_fields": "all"}, {"lwpr_target": "clipped"},
+    for change in ({"purkinje_order": "before"}, {"purkinje_fields": "all"}, {"lwpr_target": "unclipped"},
                    {"purkinje_output": "dcn"}, {"purkinje_leak": 0.01}, {"purkinje_antiwindup": True}):
         state, out = _ulm_jit(dataclasses.replace(SPEC, **change), leg, x, jnp.float32(0.6))
         moved = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
@@ -274,7 +274,7 @@ def test_paper_hyper_parameters():
     # update_D off (the library learns D by default).
     assert defaults.update_D and not lc.update_D and lc.diag_only and not lc.meta
     assert (CFG.lwpr_target, CFG.purkinje_order, CFG.purkinje_fields, CFG.purkinje_output) == (
-        "unclipped", "after", "trusted", "pl")
+        "clipped", "after", "trusted", "pl")  # the target: a measured departure (docs/decisions.md)
 
 
 # ------------------------------------------------------------------------------------------ rollouts

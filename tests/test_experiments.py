@@ -10,7 +10,7 @@ import pytest
 
 from mjx_fable import config, evolve, experiments, files, genome, robot
 
-DT = 0.01
+DT = robot.RobotConfig().control_period  # s, the default control period (trace records one per step)
 CHUNK_ATOL = 1e-6
 
 

@@ -148,3 +148,27 @@ def test_grid_is_robot_major_and_random_robots_in_paper_ranges():
 def test_missing_model_file_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="robot model not found"):
         robot.load_model(path=tmp_path / "nope.xml")
+
+
+def test_leg_order_sdf_puts_each_leg_where_the_nrp_model_has_it():
+    # 4_legs_model.sdf: leg1 (0.055, -0.1445), leg2 (0.055, 0.1445), leg3 (-0.055, -0.1445), leg4 (-0.055,
+    # 0.1445); with joint 1 at +90 deg its joint-2 axes are +y on the -y side and -y on the +y side (the
+    # model-frame axis (0, 0, -1) turned by joint 1), so a positive hip angle swings legs 1 and 3 towards -x
+    # and legs 2 and 4 towards +x. "table1" has the sides the other way round, the same rule per side.
+    for order, ys in (("sdf", (-1, 1, -1, 1)), ("table1", (1, -1, 1, -1))):
+        m = robot.load_model(robot.RobotConfig(leg_order=order))
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        mujoco.mj_forward(m, d)
+        idx = robot.robot_index(m)
+        feet = np.array([d.geom_xpos[m.geom(f).id].copy() for f in robot.FEET])
+        np.testing.assert_allclose(feet[:, :2], [[0.055, 0.1445 * ys[0]], [0.055, 0.1445 * ys[1]],
+                                                 [-0.055, 0.1445 * ys[2]], [-0.055, 0.1445 * ys[3]]], atol=1e-9)
+        d.qpos[idx.hip_qpos] = 0.3
+        mujoco.mj_forward(m, d)
+        dx = np.array([d.geom_xpos[m.geom(f).id][0] for f in robot.FEET]) - feet[:, 0]
+        # nrp: the +y side's feet forward, the -y side's backward, by 0.060 sin(0.3) m (the foot box sits
+        # 0.060 m below the hip it turns about)
+        np.testing.assert_allclose(dx, np.array(ys) * 0.060 * np.sin(0.3), atol=1e-9)
+    with pytest.raises(ValueError, match="robot.leg_order"):
+        robot.RobotConfig(leg_order="mirror")
