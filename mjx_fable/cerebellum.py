@@ -63,7 +63,9 @@ class CerebellumConfig:
     loop's choices follow the DTU group's own code where the paper is silent or departs from it
     (docs/decisions.md, "Cerebellum as its authors' code runs it", cites each file and line).
 
-    max_rfs: receptive-field capacity K per leg (fields beyond it are counted as overflow).
+    max_rfs: receptive-field capacity K per leg (fields beyond it are counted as overflow). 32: 1.5 x
+      the most fields any leg grew in scripts/measure_rf_capacity.py's 120 s runs (19 at 5 % encoder
+      noise, 20 at U(0, 10 %)), rounded up to a multiple of 8.
     init_D: distance metric of a new field, times the identity (1/rad^2).
     init_alpha: initial learning rate of the distance metric.
     w_gen: create a field where no activation exceeds this.
@@ -82,10 +84,14 @@ class CerebellumConfig:
       authors' deep-nuclear weight (LTP/LTD rule of LWPRandC_class.py L88-95) first.
     purkinje_antiwindup: skip Eq. 9 on a step whose command the motor limit clips while u_fb pushes
       the same way (conditional integration; neither the paper nor the authors' code has it).
-    purkinje_leak: per-step fraction by which every r_k decays before Eq. 9 (0: none, as in the paper).
+    purkinje_leak: per-step fraction by which every r_k decays before Eq. 9 (0: none, as in the paper
+      and the authors' code). Default 1e-3, a 20 s time constant at the 20 ms period: without it r
+      integrates u_fb for as long as the motor saturates and |u_pl| grows without bound (measured 34 ->
+      72 N m from 60 to 120 s); with it |u_pl| settles (11 -> 13 N m) and tracking is the best measured
+      (docs/decisions.md). A departure from the paper and the authors' code.
     """
 
-    max_rfs: int = 128
+    max_rfs: int = 32
     init_D: float = 0.7
     init_alpha: float = 500.0
     w_gen: float = 0.6
@@ -100,7 +106,7 @@ class CerebellumConfig:
     purkinje_fields: str = "trusted"
     purkinje_output: str = "pl"
     purkinje_antiwindup: bool = False
-    purkinje_leak: float = 0.0
+    purkinje_leak: float = 1e-3
 
     def __post_init__(self):
         if not self.beta >= 0.0:
@@ -139,7 +145,7 @@ class CerebellumSpec:
     purkinje_fields: str = "trusted"
     purkinje_output: str = "pl"
     purkinje_antiwindup: bool = False
-    purkinje_leak: float = 0.0
+    purkinje_leak: float = 1e-3
 
 
 def make_spec(cfg: CerebellumConfig, motor_limit: float) -> CerebellumSpec:

@@ -53,11 +53,14 @@ _CPG_IN = dict(
 )
 
 # What main had before issue 17, and what the DTU group's code does (docs/decisions.md cites each).
-OLD_CB = dict(update_D=True, lwpr_target="clipped", purkinje_order="before", purkinje_fields="all")
-AUTHORS_CB = dict(update_D=False, lwpr_target="unclipped", purkinje_order="after", purkinje_fields="trusted")
+# Every choice pinned, so that a setting means the same whatever the defaults become.
+OLD_CB = dict(update_D=True, lwpr_target="clipped", purkinje_order="before", purkinje_fields="all",
+              purkinje_output="pl", purkinje_leak=0.0, purkinje_antiwindup=False)
+AUTHORS_CB = dict(update_D=False, lwpr_target="unclipped", purkinje_order="after", purkinje_fields="trusted",
+                  purkinje_output="pl", purkinje_leak=0.0, purkinje_antiwindup=False)
 OLD_ROBOT = dict(control_period=0.01, actuator="direct", collision="feet", leg_order="table1")
-GAZEBO = dict(control_period=0.02, actuator="gazebo_effort", effort_duration=0.08)
-DIRECT_20 = dict(control_period=0.02, actuator="direct")
+GAZEBO = dict(control_period=0.02, actuator="gazebo_effort", effort_duration=0.08, collision="feet", leg_order="table1")
+DIRECT_20 = dict(control_period=0.02, actuator="direct", collision="feet", leg_order="table1")
 
 SETTINGS = {
     # PID alone under each actuator / period.
@@ -93,6 +96,8 @@ SETTINGS = {
     "pid_20ms+leg_order_sdf": ({**DIRECT_20, "leg_order": "sdf"}, {}, "pid"),
     "pid_gazebo+leg_order_sdf": ({**GAZEBO, "leg_order": "sdf"}, {}, "pid"),
     "pid_gazebo+sdf_boxes": ({**GAZEBO, "collision": "sdf_boxes"}, {}, "pid"),
+    # What ships (docs/decisions.md): the authors' loop with the clipped target and the leak, 20 ms, direct.
+    "shipped": (DIRECT_20, {**AUTHORS_CB, "lwpr_target": "clipped", "purkinje_leak": 1e-3}, "pid+cerebellum"),
     "authors_cb_20ms+before": (DIRECT_20, {**AUTHORS_CB, "purkinje_order": "before"}, "pid+cerebellum"),
     "authors_cb_20ms+all_fields": (DIRECT_20, {**AUTHORS_CB, "purkinje_fields": "all"}, "pid+cerebellum"),
 }

@@ -128,7 +128,7 @@ def test_the_choices_change_the_step():
     x = leg.lwpr.rfs.c[int(leg.lwpr.n_rfs) - 1]
     base_state, base_out = _ulm_jit(SPEC, leg, x, jnp.float32(0.6))
     for change in ({"purkinje_order": "before"}, {"purkinje_fields": "all"}, {"lwpr_target": "unclipped"},
-                   {"purkinje_output": "dcn"}, {"purkinje_leak": 0.01}, {"purkinje_antiwindup": True}):
+                   {"purkinje_output": "dcn"}, {"purkinje_leak": 0.0}, {"purkinje_antiwindup": True}):
         state, out = _ulm_jit(dataclasses.replace(SPEC, **change), leg, x, jnp.float32(0.6))
         moved = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
                     for a, b in zip(jax.tree.leaves((state, out)), jax.tree.leaves((base_state, base_out))))
@@ -275,6 +275,7 @@ def test_paper_hyper_parameters():
     assert defaults.update_D and not lc.update_D and lc.diag_only and not lc.meta
     assert (CFG.lwpr_target, CFG.purkinje_order, CFG.purkinje_fields, CFG.purkinje_output) == (
         "clipped", "after", "trusted", "pl")  # the target: a measured departure (docs/decisions.md)
+    assert (CFG.purkinje_leak, CFG.purkinje_antiwindup) == (1e-3, False)  # the leak: a measured departure
 
 
 # ------------------------------------------------------------------------------------------ rollouts
