@@ -4,7 +4,7 @@
 name: adapt_after_evo
 robot:
   timestep: 0.002
-  control_period: 0.01
+  control_period: 0.02  # the NRP transfer functions' period (docs/decisions.md)
   solver: newton
   cone: elliptic
   iterations: 8
@@ -17,6 +17,10 @@ robot:
   foot: box
   torso_contact: true
   backend: auto  # auto: native MuJoCo on a CPU, MJX on a GPU (mjx | native | auto)
+  actuator: direct        # direct | gazebo_effort (summed apply_joint_effort jobs, docs/decisions.md "Actuator")
+  effort_duration: 0.08   # s, each gazebo_effort job's duration
+  collision: feet         # feet | sdf_boxes (the NRP collision meshes' bounding boxes as well)
+  leg_order: table1       # table1 | sdf (legs 1-4 where the NRP model has them)
 rollout:
   duration: 120.0
   window_start: 0.0
@@ -32,13 +36,23 @@ pid:
   ki: 0.005
   kd: 0.04
 cerebellum:
-  max_rfs: 128
+  max_rfs: 32  # 1.5 x the most fields a leg grew in 120 s (scripts/measure_rf_capacity.py)
   init_D: 0.7
   init_alpha: 500.0
   w_gen: 0.6
   add_threshold: 0.95
   beta: 0.07
   update_chunk: 0       # 0: every field slot per LWPR update; 16: only the gated ones, 16 at a time (CPU: faster at B >= 64)
+  # The loop as the DTU group's code runs it (docs/decisions.md, "The cerebellum as its authors' code runs it"):
+  update_D: false         # no distance-metric learning (authors); diag_only and meta as the library's defaults
+  diag_only: true
+  meta: false
+  lwpr_target: clipped    # clipped | unclipped (the authors'; measured worse here)
+  purkinje_order: after   # Eq. 8 from the r Eq. 9 just updated (authors) | before
+  purkinje_fields: trusted  # p_k of the fields the prediction used (authors) | all
+  purkinje_output: pl     # pl (Eq. 8) | dcn (the authors' deep-nuclear weight; diverges here)
+  purkinje_antiwindup: false
+  purkinje_leak: 0.001    # per-step decay of r: bounds |u_pl| (a measured departure)
 variants:
   hip_damping:
   - 0.15
@@ -64,5 +78,6 @@ evolve:
   seed: 0
   fitness: mean
   fitness_quantile: 0.25
+  fitness_fall: ignore  # ignore (the paper's plain distance) | until_fall (the distance when the torso flipped)
   learning_rate: 0.05  # Open_ES only (optax Adam on the mean)
   shard: false         # true: split the population over all devices

@@ -46,6 +46,6 @@ def test_overrides_and_round_trip(tmp_path):
 
 def test_paper_sweep_arms_are_the_two_protocol_files():
     sweep = config.load_sweep(CONFIGS / "paper_both.yaml")
-    strip = lambda c: dataclasses.replace(c, name="")
+    strip = lambda c: dataclasses.replace(c, name="arm")  # the names differ by design (and must name a folder)
     assert strip(sweep.arm("adapt_after_evo")) == strip(config.load(CONFIGS / "adapt_after_evo.yaml"))
     assert strip(sweep.arm("adapt_in_evo")) == strip(config.load(CONFIGS / "adapt_in_evo.yaml"))
