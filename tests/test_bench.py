@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from mjx_fable import bench, cli
+from mjx_fable import robot, bench, cli
 from mjx_fable import config as config_lib
 
 
@@ -24,8 +24,9 @@ def test_bench_writes_json(tmp_path):
     assert {"schema", "meta", "config", "results", "generation", "latency_b1"} <= doc.keys()
     assert {"jax_backend", "device_kind", "cpu_count", "versions", "native_threads"} <= doc["meta"].keys()
     c = doc["config"]
-    assert (c["steps"], c["substeps"], c["timestep"]) == (2, 5, 0.002)
-    assert c["physics_steps"] == 10 and c["batches"] == [1, 2]
+    rc = robot.RobotConfig()  # the bench runs the default robot
+    assert (c["steps"], c["substeps"], c["timestep"]) == (2, rc.substeps, rc.timestep)
+    assert c["physics_steps"] == 2 * rc.substeps and c["batches"] == [1, 2]
     assert [r["batch"] for r in doc["results"]] == [1, 2]
     for r in doc["results"]:
         native = r["native"]

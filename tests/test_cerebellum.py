@@ -145,7 +145,7 @@ def test_purkinje_weights_follow_their_fields_through_creation_and_pruning():
     for t in range(theta.shape[0]):
         x = cerebellum.inputs(theta[t], q[t])[0]
         _, p = predict(leg.lwpr, x)
-        r_taught = np.asarray(leg.r + spec.beta * u[t, 0] * p)  # Eq. 9 before any move (trusted p_k)
+        r_taught = np.asarray((1 - spec.purkinje_leak) * leg.r + spec.beta * u[t, 0] * p)  # leak, Eq. 9, before any move
         c_old, n_old = np.asarray(leg.lwpr.rfs.c), int(leg.lwpr.n_rfs)
         leg, _ = _ulm_jit(spec, leg, x, u[t, 0])
         c_new, n_new = np.asarray(leg.lwpr.rfs.c), int(leg.lwpr.n_rfs)

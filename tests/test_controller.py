@@ -48,7 +48,8 @@ def test_the_command_is_eq_10_at_every_step(traced):
         assert not np.any(u_lwpr) and not np.any(u_pl)
         return
     # Not vacuous: both cerebellar terms act, and leaving either out changes the command somewhere.
-    assert np.max(np.abs(u_lwpr)) > 0.05 and np.max(np.abs(u_pl)) > 0.05
+    # (u_pl is small this early: the Purkinje layer reads only trustworthy fields, > 10 samples each.)
+    assert np.max(np.abs(u_lwpr)) > 0.05 and np.max(np.abs(u_pl)) > 0.01
     for dropped in (u_lwpr, u_pl):
         without = np.clip(u_fb + u_lwpr + u_pl - dropped, -robot.MOTOR_LIMIT, robot.MOTOR_LIMIT)
         assert np.max(np.abs(without - expected)) > 100 * ATOL

@@ -10,14 +10,14 @@ import pytest
 
 from mjx_fable import config, evolve, experiments, files, genome, robot
 
-DT = robot.RobotConfig().control_period  # s, the default control period (trace records one per step)
+DT = 0.01  # s, the control period these tests are written for (pinned in _controllers; the default is 20 ms)
 CHUNK_ATOL = 1e-6
 
 
 def _controllers(max_rfs=8):
     """Two adapt-in-evo controllers: Table 1's initial gait and a slightly changed one."""
     cfg = config.load(overrides=["evolve.evolve_pid=false", "rollout.controller=pid+cerebellum",
-                                 f"cerebellum.max_rfs={max_rfs}"])
+                                 f"cerebellum.max_rfs={max_rfs}", f"robot.control_period={DT}"])
     x = np.asarray(genome.genome_spec(evolve_pid=False).initial, np.float32)
     x2 = x.copy()
     x2[2] *= np.float32(1.05)  # omega

@@ -397,7 +397,7 @@ def _study_folder(tmp_path: Path) -> Path:
     out.mkdir()
     (out / reproduce.STUDY_FILE).write_text(config.dump_study(study))
     done = {"done": True, "wall_s": 1.0, "finished": "2026-12-16 00:00:00", "machine": {}, "summary": {}}
-    files.write_json(out / reproduce.STAGES_FILE, {"machine": {}, **{s: done for s in ("evolve", "select", "base", "dynamic", "grid")}})
+    files.write_json(out / reproduce.STAGES_FILE, {"machine": {}, **{s: done for s in ("evolve", "select", "budget", "base", "dynamic", "grid")}})
     files.write_json(out / "select" / "winners.json", {"winners": [], "candidates": []})
     reproduce.write_table(out / "grid" / "table.csv", {c: np.zeros(2) for c in reproduce.TABLE_COLUMNS})
     return out

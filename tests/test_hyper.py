@@ -40,7 +40,7 @@ def test_lwpr_update_with_the_config_hyper_equals_the_static_update():
 
 
 def _setup(controller_cfg):
-    rc = robot.RobotConfig(backend="native")  # deterministic and independent of the batch
+    rc = robot.RobotConfig(backend="native", control_period=0.01)  # deterministic, independent of the batch; 50 steps
     m = robot.load_model(rc)
     spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, controller="pid+cerebellum"), m,
                              controller_cfg)
@@ -50,7 +50,7 @@ def _setup(controller_cfg):
     return spec, rollout.Params(cpg=c, pid=p)
 
 
-GRID = dict(beta=[0.0, 0.07, 0.3], w_gen=[0.6, 0.3, 0.6], init_D=[0.7, 2.0, 20.0], init_alpha=[500.0, 500.0, 50.0],
+GRID = dict(beta=[0.0, 0.07, 0.3], w_gen=[0.6, 0.5, 0.6], init_D=[0.7, 8.0, 20.0], init_alpha=[500.0, 500.0, 50.0],
             capacity=[16, 16, 3])
 
 

@@ -46,7 +46,8 @@ def test_rollout_bytes_lies_above_what_xla_measured_and_within_3x(row):
 
 
 def test_the_host_estimate_of_a_test_bounds_what_it_keeps():
-    cfg = config.load(None, ["evolve.evolve_pid=false", "rollout.controller=pid+cerebellum", "cerebellum.max_rfs=8"])
+    cfg = config.load(None, ["evolve.evolve_pid=false", "rollout.controller=pid+cerebellum", "cerebellum.max_rfs=8",
+                             "robot.control_period=0.01"])  # the schedule's switches are whole 10 ms steps
     x = np.asarray(genome.genome_spec(evolve_pid=False).initial, np.float32)
     ctrl = experiments.Controller("a_long_controller_label/run12", "adapt_in_evo", 0, cfg, x)
     sched = ((0.0, 1.0), (0.04, 0.0), (0.07, 0.5))

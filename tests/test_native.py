@@ -127,8 +127,9 @@ def test_native_rollout_replays_in_mj_step_with_its_damping_and_friction_schedul
         met, tr = jax.block_until_ready(jax.jit(lambda k: rollout.rollout(spec, None, v, _gait(True), k))(jax.random.key(3)))
         torque, friction, qpos = (np.asarray(a, np.float64) for a in (tr.torque, tr.friction, tr.qpos))
     assert not bool(met.invalid)
-    np.testing.assert_allclose(friction[:20], 1.0)
-    np.testing.assert_allclose(friction[20:], robot.MIN_FRICTION)
+    k_switch = int(round(0.2 / rc.control_period))  # the schedule switches at 0.2 s
+    np.testing.assert_allclose(friction[:k_switch], 1.0)
+    np.testing.assert_allclose(friction[k_switch:], robot.MIN_FRICTION)
     want = _mj_step_loop(m, torque, 0.25, friction, rc.substeps)
     np.testing.assert_allclose(qpos, want, atol=WARMSTART_ATOL)
     # Not vacuous: the nominal damping and constant friction give another trajectory.

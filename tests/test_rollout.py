@@ -10,6 +10,7 @@ from mujoco import mjx
 
 from mjx_fable import config, controller, evolve, genome, pid, robot, rollout
 
+DT = 0.01  # s, the control period these tests are written for (pinned: the default is 20 ms)
 DURATION = 0.4  # s: 40 control steps, enough for the legs to move and the noise to matter
 # The vmap-vs-loop comparison runs in float64: batched and single rollouts run the same operations in
 # another layout, so they differ by rounding only, which the contact solver amplifies (in float32 it
@@ -24,7 +25,7 @@ BACKENDS = ("mjx", "native")  # every test below runs on both physics backends
 
 
 def _setup(x64: bool, backend: str):
-    rc = robot.RobotConfig(backend=backend)
+    rc = robot.RobotConfig(backend=backend, control_period=DT)
     m = robot.load_model(rc)
     spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=TRACE_EVERY), m)
     mx = mjx.put_model(m)
@@ -91,9 +92,9 @@ def test_second_call_does_not_recompile(setup):
 def test_metrics_and_trace_shapes_and_sanity(setup):
     met, tr = setup["metrics"], setup["trace"]
     assert met.distance.shape == (4, 2) and met.rmse_legs.shape == (4, 2, 4)
-    n_records = int(round(DURATION / 0.01)) // TRACE_EVERY
+    n_records = int(round(DURATION / DT)) // TRACE_EVERY
     assert tr.q.shape == (4, 2, n_records, 4) and tr.com_z.shape == (4, 2, n_records)
-    np.testing.assert_allclose(tr.t[0, 0], 0.01 * TRACE_EVERY * np.arange(1, n_records + 1), atol=1e-5)
+    np.testing.assert_allclose(tr.t[0, 0], DT * TRACE_EVERY * np.arange(1, n_records + 1), atol=1e-5)
     assert not bool(jnp.any(met.invalid))
     assert bool(jnp.all(met.rmse > 0)) and bool(jnp.all(met.distance >= 0))
     # The whole-run distance is the torso's xy displacement from the keyframe to the last state.
@@ -105,7 +106,7 @@ def test_metrics_and_trace_shapes_and_sanity(setup):
 
 def test_friction_schedule_switches_at_its_step(setup):
     fr = np.asarray(setup["trace"].friction[0])  # (V, records); a record is the last step of its block
-    k_switch = int(round(SWITCH / 0.01))
+    k_switch = int(round(SWITCH / DT))
     record_steps = TRACE_EVERY * np.arange(1, fr.shape[-1] + 1) - 1  # 0-based step of each record
     before, after = record_steps < k_switch, record_steps >= k_switch
     assert record_steps[after][0] == k_switch  # the switch step itself is recorded
@@ -235,7 +236,7 @@ def test_pid_controller_carries_no_cerebellum(setup):
     np.testing.assert_allclose(met.share, np.broadcast_to([1.0, 0.0, 0.0], met.share.shape), atol=1e-6)
     np.testing.assert_allclose(tr.share[..., 0], 1.0, atol=1e-6)
     # The RMSE window defaults to min(20 s, duration / 2); its error is part of the whole run's.
-    assert setup["spec"].rmse_window_start == int(round(DURATION / 2 / 0.01))
+    assert setup["spec"].rmse_window_start == int(round(DURATION / 2 / DT))
     assert np.all(np.asarray(met.rmse_window) > 0)
 
 
@@ -256,7 +257,7 @@ def test_rmse_window_is_that_of_the_traced_steps_from_the_window_start(setup):
     tr, met = setup["trace"], setup["metrics"]
     k_rmse = setup["spec"].rmse_window_start
     assert 0 < k_rmse < tr.q.shape[2]  # a proper part of the run, so a wrong step count changes the value
-    np.testing.assert_allclose(np.asarray(tr.t[0, 0, k_rmse]), (k_rmse + 1) * 0.01, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(tr.t[0, 0, k_rmse]), (k_rmse + 1) * DT, rtol=1e-6)
     err = np.asarray(tr.theta_ref, np.float64)[:, :, k_rmse:] - np.asarray(tr.q, np.float64)[:, :, k_rmse:]
     np.testing.assert_allclose(met.rmse_window, np.sqrt(np.mean(err**2, axis=(2, 3))), rtol=1e-5)
 
@@ -326,8 +327,8 @@ def test_a_robot_turned_round_walks_a_negative_forward_distance():
 def test_distance_until_fall_is_read_from_the_trace_at_the_first_flip():
     """evolve.fitness_fall's metric: the window's displacement up to the control step on which the torso
     first flipped, recomputed from the traced torso position and orientation. The adapt-after-evo winner of
-    the committed paper-scale study flips within about 2 s on the nominal robot (measured: 1.7-2.1 s
-    under every actuator and cerebellum setting of docs/fidelity.md); 3 s of it cover the fall."""
+    the committed paper-scale study flips within about 2 s on the nominal robot under main's loop before
+    issue 17 (measured 2.07 s); 3 s of it cover the fall."""
     import json
     from pathlib import Path
 
@@ -335,10 +336,13 @@ def test_distance_until_fall_is_read_from_the_trace_at_the_first_flip():
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "reproduce_paper_cpu_native" / "select" / "winners.json"
     params17 = json.loads(path.read_text())["winners"][0]["params"]
-    rc = robot.RobotConfig(control_period=0.02)
+    rc = robot.RobotConfig(control_period=DT)
     rcfg = rollout.RolloutConfig(duration=3.0, controller="pid+cerebellum", trace_every=1, window_start=1.0)
     m = robot.load_model(rc)
-    spec = rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=16))
+    # The loop main had before issue 17 (docs/fidelity.md "old"), under which this gait flips at 2.1 s.
+    old = cerebellum.CerebellumConfig(max_rfs=32, update_D=True, lwpr_target="clipped", purkinje_order="before",
+                                      purkinje_fields="all", purkinje_leak=0.0)
+    spec = rollout.make_spec(rc, rcfg, m, old)
     g17 = genome.genome_spec(evolve_pid=True)
     c, p = genome.decode(g17, jnp.asarray(genome.from_dict(g17, params17), jnp.float32), fixed_pid=genome.FIXED_PID,
                          coupling=rcfg.coupling, gamma=rcfg.gamma)
