@@ -10,10 +10,14 @@ dynamics (``mj_inverse``) on the Fable model with its torso welded in place:
 
 **The tracking floor.** An ideal tracker: tau = clip(tau_id + Kp (theta_ref - q) + Kd (dtheta_ref - dq),
 +-limit) recomputed at every physics step (no sampling, no noise, the swing model's exact inverse
-dynamics as feed-forward; Kp = 20 N m/rad, Kd = 0.5 N m s/rad). Its RMSE after `rmse_start` s is the
-floor for each limit asked (one command's 1.56 N m, the overlapping Gazebo efforts' peak, none):
+dynamics as feed-forward; Kp = 20 N m/rad, Kd = 0.5 N m s/rad). Its RMSE after `rmse_start` s, for each
+limit asked (one command's 1.56 N m, the overlapping Gazebo efforts' peak, none), is the scale of what
+the limit costs this reference. It is not a strict lower bound: a controller that anticipates the
+saturation can do better (the shipped cerebellum tracked one paper-scale winner at 0.185 rad where this
+tracker gets 0.223, docs/fidelity.md §4). The share of time the reference needs more than the limit
+(``swing``) is the hard fact: the leg cannot follow those accelerations.
 
-* in ``swing`` (torso held up): no controller held to that limit tracks this reference better in the air;
+* in ``swing`` (torso held up): the legs alone;
 * in ``stance`` (the free robot on the floor, standing keyframe, nominal friction): the same tracker
   while the legs carry and push the body; the stiff PD supplies what the ground adds. With no limit its
   applied torque is what tracking on the ground takes (RMS, peak, share above each limit), and

@@ -64,9 +64,10 @@ def budget_section(ctx, base, paper: dict) -> list[str]:
     lo, hi = min(min(v) for v in paper["table3"].values()), max(max(v) for v in paper["table3"].values())
     lines = ["", "### Tracking against the torque budget", "",
              "The floor is the RMSE after learning of an ideal tracker (the reference's exact inverse dynamics "
-             "plus a stiff PD, recomputed every physics step) held to the limit: in the air (torso held up) and "
-             "on the floor. No controller held to that limit tracks the reference better (mjx_fable.budget; "
-             f"docs/fidelity.md). The paper's Table 3 reports {lo:.3f}-{hi:.3f} rad.", "",
+             "plus a stiff PD, recomputed every physics step) held to the limit, in the air (torso held up) and "
+             "on the floor: the scale of what the limit costs this reference, not a strict bound (a controller "
+             "that anticipates saturation can beat it). The share of time the reference needs more than "
+             f"1.56 N m is the hard fact (mjx_fable.budget; docs/fidelity.md). The paper's Table 3 reports {lo:.3f}-{hi:.3f} rad.", "",
              "| controller | RMSE after learning | floor in the air, 1.56 N m | floor on the floor, 1.56 N m | "
              "time the reference needs > 1.56 N m (air, legs' mean) | floor with no limit (air) |",
              "|---|---:|---:|---:|---:|---:|"]
