@@ -172,3 +172,26 @@ def test_leg_order_sdf_puts_each_leg_where_the_nrp_model_has_it():
         np.testing.assert_allclose(dx, np.array(ys) * 0.060 * np.sin(0.3), atol=1e-9)
     with pytest.raises(ValueError, match="robot.leg_order"):
         robot.RobotConfig(leg_order="mirror")
+
+
+def test_sdf_boxes_collide_where_the_nrp_collision_meshes_are():
+    # With every hip at 1.2 rad the leg block's lower corner hangs 0.0566 cos + 0.037 sin = 5.5 cm below the
+    # hip and the foot box only ~2.8 cm: torso centre at 0.0457 + 0.050 m, the blocks dip 5 mm into the
+    # floor while the feet and the torso box stay clear. Only the sdf_boxes model touches the floor, and
+    # through the four leg blocks.
+    import mujoco
+
+    for collision, want in (("feet", 0), ("sdf_boxes", 4)):
+        m = robot.load_model(robot.RobotConfig(collision=collision))
+        assert abs(mujoco.mj_getTotalmass(m) - 1.31) < 1e-9  # collision only: the SDF's masses stay
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        idx = robot.robot_index(m)
+        d.qpos[2] = 0.0457 + 0.050
+        d.qpos[idx.hip_qpos] = 1.2
+        mujoco.mj_forward(m, d)
+        floor = m.geom("floor").id
+        touching = {int(c.geom2 if c.geom1 == floor else c.geom1) for c in d.contact[:d.ncon]}
+        blocks = {g for g in touching if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+                  and np.allclose(m.geom_size[g], robot.LEG_BLOCK_HALF)}
+        assert len(blocks) == want and touching == blocks, (collision, touching)
