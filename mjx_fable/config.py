@@ -5,7 +5,8 @@ A config file is YAML with one section per component (`robot`, `rollout`, `pid`,
 plus `name`. The defaults of the dataclasses are the paper's adapt-after-evo protocol, so every command
 runs with no file at all; `configs/adapt_after_evo.yaml` writes the same values out. Overrides are
 `section.key=value` strings (values parsed as YAML). Unknown keys, wrong types and out-of-range
-values raise `ConfigError` naming the key. Traced code never sees these objects: the command layer
+values raise `ConfigError` naming the key (defined in mjx_fable.errors, so that lower modules raise it
+without importing this one; re-exported here). Traced code never sees these objects: the command layer
 turns them into params and static ints.
 """
 
@@ -24,13 +25,10 @@ import yaml
 
 from mjx_fable import files
 from mjx_fable.cerebellum import CerebellumConfig
+from mjx_fable.errors import ConfigError
 from mjx_fable.genome import TABLE2_INITIAL
 from mjx_fable.robot import RobotConfig, check_cone_friction
 from mjx_fable.rollout import RolloutConfig
-
-
-class ConfigError(ValueError):
-    """A configuration problem; the message names the key."""
 
 
 # evosax strategies usable by name in `evolve.strategy`: the distribution-based ones that take

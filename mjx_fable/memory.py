@@ -21,7 +21,7 @@ import os
 import jax
 import numpy as np
 
-from mjx_fable import config as config_lib
+from mjx_fable.errors import ConfigError
 
 # Peak memory of one rollout in the batched program ~ this many times its scan carry (see above).
 MEMORY_PER_CARRY = 3
@@ -99,6 +99,6 @@ def check(key: str, what: str, n: int, per_rollout: float, on_host: bool, lower:
     need = float(n) * float(per_rollout) + float(extra_bytes)
     free = available_bytes(on_host)
     if need > free:
-        raise config_lib.ConfigError(
+        raise ConfigError(
             f"{key}: {what} ({n:,} rollouts x {size(per_rollout)}) needs about {size(need)} of memory (estimated), "
             f"more than the {size(free)} free {where(on_host)}; lower {lower}")
