@@ -40,7 +40,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_fable import cpg, robot
+from mjx_fable import robot
+from mjx_fable.control import cpg
 
 IDEAL_KP = 20.0  # N m/rad: a bandwidth of ~125 rad/s on the leg (inertia + armature 1.25e-3 kg m^2)
 IDEAL_KD = 0.5  # N m s/rad: damping ratio ~1.6 there; stable at the 2 ms step (Kd dt / I = 0.8 < 2)

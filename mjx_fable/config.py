@@ -24,7 +24,7 @@ from typing import Any
 import yaml
 
 from mjx_fable import files
-from mjx_fable.cerebellum import CerebellumConfig
+from mjx_fable.control.cerebellum import CerebellumConfig
 from mjx_fable.errors import ConfigError
 from mjx_fable.genome import TABLE2_INITIAL
 from mjx_fable.robot import RobotConfig, check_cone_friction

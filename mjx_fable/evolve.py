@@ -36,7 +36,8 @@ from evosax import algorithms as evosax_algorithms
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
-from mjx_fable import files, genome, memory, pid, robot, rollout
+from mjx_fable import files, genome, memory, robot, rollout
+from mjx_fable.control import pid
 
 STRATEGIES = config_lib.STRATEGIES  # evosax class names usable in `evolve.strategy`
 INVALID_FITNESS = 1e6  # m of "negative distance"; worse than any walk

@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_fable import cpg
-from mjx_fable.pid import PIDParams
+from mjx_fable.control import cpg
+from mjx_fable.control.pid import PIDParams
 
 Array = jax.Array
 

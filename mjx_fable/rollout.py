@@ -8,13 +8,13 @@ Per control step k (period dt_c, `substeps` physics steps of `timestep` each):
 
     theta_ref = clip(CPG step, joint range)                         (cpg.py, Eqs. 1-4)
     q_meas    = q + noise_level * |q| * eps,  eps ~ N(0, 1) fresh     (encoder, "% of the signal")
-    torque    = controller(theta_ref, q_meas)                        (controller.py: `pid` is
+    torque    = controller(theta_ref, q_meas)                        (mjx_fable.control: `pid` is
                 clip(u_fb, +-1.56 N m); `pid+cerebellum` is Eq. 10, clip(u_fb + u_lwpr + u_pl))
     physics   = substeps x mjx.step with ctrl = torque, friction from the variant's schedule
                 (robot.backend: native -> the same substeps in native MuJoCo, mjx_fable.native)
 
 The controller is chosen by name (`RolloutConfig.controller`) and reached only through
-`controller.Controller`; its state is created afresh in every rollout, so a cerebellum learns from
+`control.Controller`; its state is created afresh in every rollout, so a cerebellum learns from
 zero in every evaluation, as in the paper.
 
 Contribution ratios (the paper's Fig. 5B/F, which does not define them further): the share of module
@@ -32,7 +32,9 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import actuator, cerebellum, controller, cpg, native, pid, robot
+from mjx_fable import actuator, native, robot
+from mjx_fable import control
+from mjx_fable.control import cerebellum, cpg, pid
 
 # Any velocity component (m/s or rad/s, free joint included) above this, or a non-finite state,
 # marks a rollout as exploded.
@@ -47,7 +49,7 @@ class RolloutConfig:
     measured (the paper uses the whole run as fitness and 30-50 s in the tests; window_end=None means
     duration). trace_every: record a decimated trace every this many control steps (0 = no trace).
     cpg_r0: initial CPG radius (rad); coupling and gamma: CPG constants (Eqs. 1-2).
-    controller: "pid" or "pid+cerebellum" (controller.CONTROLLERS).
+    controller: "pid" or "pid+cerebellum" (control.CONTROLLERS).
     rmse_window_start: the tracking RMSE is also measured from this time to the end, i.e. after the
     cerebellum has learnt (the paper's figures settle after ~20 s); None means min(20 s, duration / 2).
     """
@@ -81,8 +83,8 @@ class RolloutConfig:
             bad("coupling", f"must be >= 0, got {self.coupling}")
         if not self.gamma > 0:
             bad("gamma", f"must be > 0, got {self.gamma}")
-        if self.controller not in controller.CONTROLLERS:
-            bad("controller", f"must be one of {sorted(controller.CONTROLLERS)}, got {self.controller!r}")
+        if self.controller not in control.CONTROLLERS:
+            bad("controller", f"must be one of {sorted(control.CONTROLLERS)}, got {self.controller!r}")
         if self.rmse_window_start is not None and not 0.0 <= self.rmse_window_start < self.duration:
             bad("rmse_window_start", f"must lie in [0, duration={self.duration}), got {self.rmse_window_start}")
 
@@ -195,7 +197,7 @@ def for_call(spec: "RolloutSpec", batch: int, sharded: bool = False) -> "Rollout
 class _Carry(NamedTuple):
     data: Any  # mjx.Data (backend mjx) or native.NativeState (backend native): both have qpos, qvel
     cpg: cpg.CPGState
-    ctrl: Any  # the controller's own state (controller.Controller.init)
+    ctrl: Any  # the controller's own state (control.Controller.init)
     sent: jax.Array  # (J, 4) the last J commands, newest first (actuator.step)
     acc: _Acc
     k: jax.Array  # control steps done
@@ -209,7 +211,7 @@ class RolloutSpec:
     cfg: RolloutConfig
     index: robot.RobotIndex
     data0: mjx.Data
-    controller: controller.Controller
+    controller: control.Controller
     backend: str = "mjx"  # "mjx", "native" or "auto" (resolved per batch by `with_backend`)
     stepper: Any = None  # native.Stepper when the backend may be native
 
@@ -269,7 +271,7 @@ def make_spec(
     backend = robot_cfg.backend
     stepper = native.Stepper(m, index, robot_cfg.substeps) if backend in ("native", "auto") else None
     return RolloutSpec(robot_cfg=robot_cfg, cfg=cfg, index=index, data0=data0,
-                       controller=controller.make(cfg.controller, cerebellum_cfg),
+                       controller=control.make(cfg.controller, cerebellum_cfg),
                        backend=backend, stepper=stepper)
 
 
