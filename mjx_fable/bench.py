@@ -39,7 +39,8 @@ import numpy as np
 
 # config before evolve: config builds EvolveConfig() at import, which imports evolve's registry.
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, files, genome, native, robot, rollout
+from mjx_fable import evolve, files, genome, physics, robot, rollout
+from mjx_fable.physics import native
 
 SCHEMA = 1
 OPEN_LOOP_AMPLITUDE = 0.8  # N m, open-loop hip torque amplitude for mjx_step and native (limit 1.56)
@@ -634,9 +635,9 @@ def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -
     elif part == "sweep":
         seeds = _parse_batches(getattr(args, "seeds", None) or "1,10,100", "--seeds")
         backends = [b.strip() for b in (getattr(args, "backends", None) or "mjx,native").split(",") if b.strip()]
-        bad = [b for b in backends if b not in robot.BACKENDS]
+        bad = [b for b in backends if b not in physics.BACKENDS]
         if bad or not backends:
-            raise config_lib.ConfigError(f"--backends: each must be one of {list(robot.BACKENDS)}, got {backends}")
+            raise config_lib.ConfigError(f"--backends: each must be one of {list(physics.BACKENDS)}, got {backends}")
         horizon = getattr(args, "horizon", None)
         horizon = 12.0 if horizon is None else float(horizon)
         gens = getattr(args, "generations", None)

@@ -32,7 +32,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from mjx_fable import bench, files, native
+from mjx_fable import bench, files
+from mjx_fable.physics import native
 
 # name -> robot overrides. The first is today's default; the rest change one or two things at a time.
 SETTINGS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -231,11 +232,11 @@ def run_sweep(out: Path, seeds: list[int], horizon_s: float, generations: int, b
     per evaluation, timed one by one. The first generation's extra time over the second is its
     compile; the projection to the paper's protocol (16 generations x 120 s) is that compile plus 16
     times the second generation's wall scaled by 120 / horizon_s (a rollout's cost is linear in its
-    control steps: the scan does the same work every step). `auto` is what `robot.stage_backend` picks
+    control steps: the scan does the same work every step). `auto` is what `physics.choose` picks
     for that batch on this machine. `overrides` (section.key=value) apply to every arm, under the
     timing's own."""
     from mjx_fable import config as config_lib
-    from mjx_fable import evolve, robot
+    from mjx_fable import evolve, physics
 
     paper = config_lib.sweep_from_data(config_lib.PAPER_BOTH, [], "the embedded paper_both sweep", "paper_both")
     paper_h = paper.arms[0][1].rollout.duration
@@ -243,7 +244,7 @@ def run_sweep(out: Path, seeds: list[int], horizon_s: float, generations: int, b
     doc = {"schema": bench.SCHEMA, "part": "sweep", "meta": bench.metadata(native.default_threads()),
            "config": {"seeds": seeds, "horizon_s": horizon_s, "generations": generations, "backends": backends,
                       "paper_horizon_s": paper_h, "paper_generations": paper_g,
-                      "native_max_batch": robot.native_max_batch(), "overrides": list(overrides)},
+                      "native_max_batch": physics.native_max_batch(), "overrides": list(overrides)},
            "results": []}
     for s in seeds:
         for backend in backends:
@@ -253,7 +254,7 @@ def run_sweep(out: Path, seeds: list[int], horizon_s: float, generations: int, b
                                                "the embedded paper_both sweep", "paper_both")
             batch = sum(evolve.generation_batch(cfg) for _, cfg in sweep.arms)
             r = {"seeds_per_arm": s, "backend": backend, "batch": batch,
-                 "auto_picks": robot.stage_backend("auto", batch), "generation_wall_s": []}
+                 "auto_picks": physics.choose("auto", batch), "generation_wall_s": []}
             doc["results"].append(r)
             t0 = time.perf_counter()
             with tempfile.TemporaryDirectory() as tmp:

@@ -36,7 +36,7 @@ from evosax import algorithms as evosax_algorithms
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
-from mjx_fable import files, genome, memory, robot, rollout
+from mjx_fable import files, genome, memory, physics, robot, rollout
 from mjx_fable.control import pid
 
 STRATEGIES = config_lib.STRATEGIES  # evosax class names usable in `evolve.strategy`
@@ -64,8 +64,8 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
     if cfg.evolve.shard:
         spec = _sharded_backend(spec, "evolve.shard")
     # mjx.put_* commit to the default device; a native run on a GPU machine keeps everything on the host.
-    spec = dataclasses.replace(spec, data0=robot.to_physics_device(spec.backend, spec.data0))
-    mx = robot.to_physics_device(spec.backend, mjx.put_model(m))
+    spec = dataclasses.replace(spec, data0=physics.to_device(spec.backend, spec.data0))
+    mx = physics.to_device(spec.backend, mjx.put_model(m))
     v = cfg.variants
     damping, noise = v.robots()
     variants = robot.grid(damping, noise, v.friction)
@@ -582,7 +582,7 @@ def _run_arms(
     """
     t0 = time.perf_counter()
     backend = arms_backend(arms)
-    with robot.physics_device(backend):  # native on a GPU machine: the whole evolution on the host
+    with physics.device(backend):  # native on a GPU machine: the whole evolution on the host
         return _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend)
 
 
@@ -593,14 +593,14 @@ def generation_batch(cfg: config_lib.ExperimentConfig) -> int:
 
 
 def arms_backend(arms: list[_Arm]) -> str:
-    """The physics backend of a run of `arms` in one program: the stage rule (robot.stage_backend) for the
+    """The physics backend of a run of `arms` in one program: the stage rule (physics.choose) for the
     batch of all arms together where every arm says auto, else "mixed" (each arm keeps its own; the
     program stays on the default device)."""
     backends = {a.cfg.robot.backend for a in arms}
     if backends != {"auto"}:
         return backends.pop() if len(backends) == 1 else "mixed"
     sharded = any(a.cfg.evolve.shard for a in arms)
-    return robot.stage_backend("auto", sum(generation_batch(a.cfg) for a in arms), sharded)
+    return physics.choose("auto", sum(generation_batch(a.cfg) for a in arms), sharded)
 
 
 def _with_backend(cfg: config_lib.ExperimentConfig, backend: str) -> config_lib.ExperimentConfig:
@@ -620,7 +620,7 @@ def _check_memory(arms: list[_Arm], problems: dict[str, Problem], backend: str) 
     key = f"arms.{big.name}.evolve.population" if big.name else "evolve.population"
     others = sum(generation_batch(a.cfg) * per[a.name] for a in arms if a is not big)
     memory.check(key, "one generation" + (f" of arm {big.name} (with the other arms beside it)" if others else ""),
-                 generation_batch(big.cfg), per[big.name], robot.on_host(backend),
+                 generation_batch(big.cfg), per[big.name], physics.on_host(backend),
                  f"{key} (or evolve.n_runs, the variants)", extra_bytes=others)
 
 

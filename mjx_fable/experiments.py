@@ -23,7 +23,7 @@ import numpy as np
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, files, genome, memory, robot, rollout
+from mjx_fable import evolve, files, genome, memory, physics, robot, rollout
 
 
 def _enable_x64(on: bool):
@@ -86,16 +86,16 @@ def evaluate_genome(
         n_grid = len(vcfg.hip_damping) * len(vcfg.friction)
         call = rollout.for_call(spec, repeats * n_grid)  # one call: every rollout at once
         memory.check("--repeats", f"{repeats:,} repeats x {n_grid} robots x frictions in one call", repeats * n_grid,
-                     memory.rollout_bytes(call), robot.on_host(call.backend),
+                     memory.rollout_bytes(call), physics.on_host(call.backend),
                      "--repeats (or the robots and frictions: --damping, --noise, --friction)")
         base = robot.grid(vcfg.hip_damping, vcfg.noise_level, vcfg.friction)
         n_base = base.hip_damping.shape[0]
         variants = jax.tree.map(lambda a: jnp.concatenate([a] * repeats), base)  # repeat-major
         spec = rollout.for_call(spec, repeats * n_base)
         model_b, in_axes = robot.batch_model(mjx.put_model(m), spec.index, variants)
-        with robot.physics_device(spec.backend):
+        with physics.device(spec.backend):
             metrics, _ = rollout.make_evaluate(spec, in_axes)(
-                *robot.to_physics_device(spec.backend, (model_b, variants, params)), jax.random.key(seed))
+                *physics.to_device(spec.backend, (model_b, variants, params)), jax.random.key(seed))
         metrics = jax.tree.map(lambda a: np.asarray(a[0]).reshape((repeats, n_base) + a.shape[2:]), metrics)
 
     rows = []
@@ -281,10 +281,10 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     if shard:
         spec = evolve._sharded_backend(spec, "study.shard")
         rollout.note_backend(spec.backend)
-    else:  # auto: per chunk (robot.stage_backend); native on a GPU machine runs on the host
+    else:  # auto: per chunk (physics.choose); native on a GPU machine runs on the host
         spec = rollout.for_call(spec, chunk)
         # Copied to the host once (a no-op elsewhere), not chunk by chunk.
-        model, variants, params, keys = robot.to_physics_device(spec.backend, (model, variants, params, keys))
+        model, variants, params, keys = physics.to_device(spec.backend, (model, variants, params, keys))
     fn = _flat_evaluator(spec, None if cache_key is None else (cache_key, spec.backend))
     if shard:
         split, replicated = batch_shardings()
@@ -296,7 +296,7 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
         args = (jax.tree.map(take, variants), jax.tree.map(take, params), keys[idx])
         if shard:
             args = jax.device_put(args, split)
-        with robot.physics_device(spec.backend):
+        with physics.device(spec.backend):
             m, tr = fn(model, *args)
         outs.append(jax.device_get((m, tr)))
         if progress is not None:
@@ -309,7 +309,7 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
 
 def _check_chunk(spec: rollout.RolloutSpec, per_device: int, max_batch: int) -> None:
     """ConfigError unless a chunk of `per_device` rollouts fits the free memory of the device it runs on."""
-    on_host = robot.on_host(spec.backend)
+    on_host = physics.on_host(spec.backend)
     lower = ("study.max_batch (0: the largest chunk that fits)" if max_batch else
              "the test's duration or study.trace_every (one rollout does not fit)")
     memory.check("study.max_batch", f"a chunk of {per_device:,} rollouts per call", per_device,

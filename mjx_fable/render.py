@@ -259,7 +259,7 @@ def genome_trace(cfg, x: np.ndarray, *, damping: float, noise: float, schedule, 
     sets duration and trace_every) on one robot and friction schedule: (trace dict, metrics dict)."""
     import jax
 
-    from mjx_fable import evolve, genome, robot, rollout
+    from mjx_fable import evolve, genome, physics, robot, rollout
     from mujoco import mjx
 
     try:
@@ -273,9 +273,9 @@ def genome_trace(cfg, x: np.ndarray, *, damping: float, noise: float, schedule, 
     params = jax.tree.map(lambda a: a[None], evolve.physical_to_params(cfg, gspec, np.asarray(x, np.float32)))
     variants = robot.stack_variants([variant])
     spec = rollout.for_call(spec, 1)
-    with robot.physics_device(spec.backend):
+    with physics.device(spec.backend):
         metrics, trace = rollout.make_evaluate_flat(spec)(
-            *robot.to_physics_device(spec.backend, (mjx.put_model(m), variants, params)), jax.random.key(seed)[None])
+            *physics.to_device(spec.backend, (mjx.put_model(m), variants, params)), jax.random.key(seed)[None])
     trace = {k: np.asarray(v)[0] for k, v in trace._asdict().items()}
     metrics = {k: np.asarray(v)[0].tolist() for k, v in metrics._asdict().items()}
     return trace, metrics

@@ -46,7 +46,7 @@ FORWARD_NOTE = ("distance: the torso's |xy| displacement over the window (the pa
 
 def stage_device(stage: dict) -> str:
     """What a stage ran on, for the wall-time table: the machine's device, or its host CPU where the
-    stage stepped native physics beside an accelerator (robot.stage_backend)."""
+    stage stepped native physics beside an accelerator (physics.choose)."""
     mach = stage.get("machine", {})
     device = mach.get("device", "?")
     if stage.get("physics") == ["native"] and mach.get("backend") not in (None, "cpu"):

@@ -34,7 +34,7 @@ from typing import Callable
 import numpy as np
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, experiments, files, genome, robot, rollout
+from mjx_fable import evolve, experiments, files, genome, physics, robot, rollout
 
 STAGES = ("evolve", "select", "budget", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
 VIDEO_SIZE = (480, 352)  # px; every frame of a 60-120 s trace is rendered, so smaller than render's default
@@ -136,7 +136,7 @@ def machine() -> dict:
         "platform": platform.platform(),
         "python": platform.python_version(),
         "jax": jax.__version__,
-        "physics_auto": robot.resolve_backend("auto"),  # what robot.backend=auto steps with here, unsharded
+        "physics_auto": physics.resolve("auto"),  # what robot.backend=auto steps with here, unsharded
     }
 
 

@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from mjx_fable import _deprecated, physics
 from mjx_fable import actuator as actuator_lib
 
 MODEL_PATH = Path(__file__).parent / "models" / "fable_quadruped.xml"
@@ -47,7 +48,6 @@ LEG_BLOCK_POS = (0.0, 0.0, -0.0223)  # m, in the leg body's frame (hip at the or
 LEG_BLOCK_HALF = (0.037, 0.037, 0.0343)
 BASE_BLOCK_POS = (0.055, 0.103, 0.0)  # m, in the torso's frame, mirrored to every corner
 BASE_BLOCK_HALF = (0.043, 0.053, 0.043)
-BACKENDS = ("auto", "mjx", "native")
 LEG_INERTIALS = ("offset", "sdf")
 LEG_MASS = 0.1  # kg, the top (leg) link of a Fable module (SDF)
 # The SDF's leg link: centre of mass on the hip axis, inertia 2.45e-4 kg m^2 about that axis (its izz; the
@@ -87,9 +87,9 @@ class RobotConfig:
     (every foot forward); see `hip_axis`. foot: the contact shape of a foot — "box" (the SDF's 1 cm cube;
     MJX makes up to 4 contacts per foot) or "sphere" (radius FOOT_HALF at the same centre, so the
     standing height is the same; one contact per foot, the point foot of docs/physics.md's GPU table).
-    backend: who steps the physics — "mjx" (MJX, on the JAX device: a GPU pays at large batches),
-    "native" (C MuJoCo on the host's cores through one callback per control step, mjx_fable.native) or
-    "auto" (`resolve_backend`: native on a CPU, MJX on an accelerator). It changes nothing in the model.
+    backend: who steps the physics (mjx_fable.physics) — "mjx" (MJX, on the JAX device: a GPU pays at
+    large batches), "native" (C MuJoCo on the host's cores through one callback per control step) or
+    "auto" (`physics.choose`: native on a CPU, MJX on an accelerator). It changes nothing in the model.
     collision: what touches the floor besides the torso box: "feet" (the 1 cm foot boxes) or
     "sdf_boxes" (as well, the bounding boxes of the NRP model's collision meshes: a 7.4 cm block on each
     leg and the four module bases on the body; LEG_BLOCK_*, BASE_BLOCK_*).
@@ -149,7 +149,8 @@ class RobotConfig:
             "hip_convention",
             f"must be one of {list(HIP_CONVENTIONS)}, got {self.hip_convention!r}",
         )
-        _check(self.backend in BACKENDS, "backend", f"must be one of {list(BACKENDS)}, got {self.backend!r}")
+        _check(self.backend in physics.BACKENDS, "backend",
+               f"must be one of {list(physics.BACKENDS)}, got {self.backend!r}")
         _check(self.foot in FEET_SHAPES, "foot", f"must be one of {list(FEET_SHAPES)}, got {self.foot!r}")
         _check(self.leg_order in LEG_ORDERS, "leg_order", f"must be one of {list(LEG_ORDERS)}, got {self.leg_order!r}")
         _check(self.collision in COLLISIONS, "collision", f"must be one of {list(COLLISIONS)}, got {self.collision!r}")
@@ -167,79 +168,6 @@ class RobotConfig:
     def substeps(self) -> int:
         """Physics steps per control step."""
         return int(round(self.control_period / self.timestep))
-
-
-def resolve_backend(backend: str, batch: int = 1, sharded: bool = False) -> str:
-    """The physics backend a jitted evaluation of `batch` rollouts traces with: `backend` itself unless it
-    is "auto".
-
-    auto: on a CPU, native MuJoCo (8-30x faster than MJX there at every batch, BENCHMARKS.md); on an
-    accelerator, MJX (inside a program already placed on the accelerator the host is out of reach);
-    sharded runs (evolve.shard / study.shard) always MJX, the backend jax.sharding splits. The commands
-    choose per batch before they build a program, with `stage_backend`.
-    """
-    if backend != "auto":
-        return backend
-    if sharded:
-        return "mjx"
-    return "native" if jax.default_backend() == "cpu" else "mjx"
-
-
-# On an accelerator machine, auto runs a batch of at most this many rollouts per native thread on the
-# host (the JAX controller on the host CPU device, the physics in native MuJoCo) and larger batches in
-# MJX on the accelerator. `mjx-fable bench --part sweep` on an H200 machine (16 host threads, the
-# paper's two-arm sweep): B = 20 native 3.3x faster than MJX; B = 200 native 12.1 s a generation
-# against ~14 s for MJX from its measured latencies; B = 2000 native 104 s against ~21 s. The
-# crossover lies near B = 250, so 16 per thread (BENCHMARKS.md, "Backends on a GPU machine").
-# MJX_FABLE_NATIVE_MAX_BATCH overrides the product (rollouts per call).
-NATIVE_BATCH_PER_THREAD = 16
-
-
-def native_max_batch() -> int:
-    """The largest batch auto steps natively on an accelerator machine (see NATIVE_BATCH_PER_THREAD)."""
-    import os
-
-    from mjx_fable import config as config_lib  # (config imports this module)
-    from mjx_fable import native
-
-    env = os.environ.get("MJX_FABLE_NATIVE_MAX_BATCH")
-    if env is not None:
-        try:
-            return max(0, int(env))
-        except ValueError:
-            raise config_lib.ConfigError(f"MJX_FABLE_NATIVE_MAX_BATCH: expected an integer, got {env!r}") from None
-    return NATIVE_BATCH_PER_THREAD * native.default_threads()
-
-
-def stage_backend(backend: str, batch: int, sharded: bool = False) -> str:
-    """The backend a command (an evolution, a chunk of a test) uses for `batch` rollouts, chosen before its
-    program is built: `backend` unless "auto"; auto is native on a CPU machine, MJX when sharded, and on
-    an accelerator machine native up to `native_max_batch()` rollouts (run on the host, `physics_device`),
-    MJX above."""
-    if backend != "auto" or sharded or jax.default_backend() == "cpu":
-        return resolve_backend(backend, batch, sharded)
-    return "native" if batch <= native_max_batch() else "mjx"
-
-
-def on_host(backend: str) -> bool:
-    """Whether a program with this physics backend runs on the host CPU device rather than the default
-    one: native physics on an accelerator machine, so the controller and MuJoCo meet without a device
-    round trip per control step."""
-    return backend == "native" and jax.default_backend() != "cpu"
-
-
-def physics_device(backend: str):
-    """A context that makes JAX create arrays and run programs where `backend` should run: the host CPU
-    device for `on_host` backends, else the default device (a no-op)."""
-    import contextlib
-
-    return jax.default_device(jax.devices("cpu")[0]) if on_host(backend) else contextlib.nullcontext()
-
-
-def to_physics_device(backend: str, tree):
-    """`tree` moved onto the device `physics_device(backend)` runs on (unchanged where that is the default):
-    arrays built before the choice (an mjx.Model put on the accelerator) follow the program."""
-    return jax.device_put(tree, jax.devices("cpu")[0]) if on_host(backend) else tree
 
 
 def _module_quat(leg: str, fixed_joint_deg: float) -> np.ndarray:
@@ -527,3 +455,9 @@ def check_cone_friction(cone: str, frictions, key: str) -> None:
             f"{key}: friction {low[0]} <= {PYRAMIDAL_MIN_FRICTION} with robot.cone=pyramidal, which blows up "
             "there (docs/physics.md); use robot.cone=elliptic for low-friction grounds"
         )
+
+
+def __getattr__(name: str):
+    """The physics backend's choice and placement lived here until issue 19 (now mjx_fable.physics): the
+    old names keep working, with a DeprecationWarning, for one release."""
+    return _deprecated.moved_name(__name__, name, physics)

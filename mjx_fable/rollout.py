@@ -32,7 +32,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import actuator, native, robot
+from mjx_fable import actuator, physics, robot
+from mjx_fable.physics import native
 from mjx_fable import control
 from mjx_fable.control import cerebellum, cpg, pid
 
@@ -187,11 +188,11 @@ def backends_noted(clear: bool = False) -> list[str]:
 
 def for_call(spec: "RolloutSpec", batch: int, sharded: bool = False) -> "RolloutSpec":
     """`spec` for one call of `batch` rollouts from a command: the backend chosen by the stage rule
-    (robot.stage_backend), the initial state on the device that backend runs on, the choice noted.
-    Run the call inside `robot.physics_device(spec.backend)` with its inputs `robot.to_physics_device`d."""
-    backend = robot.stage_backend(spec.backend, batch, sharded)
+    (physics.choose), the initial state on the device that backend runs on, the choice noted.
+    Run the call inside `physics.device(spec.backend)` with its inputs `physics.to_device`d."""
+    backend = physics.choose(spec.backend, batch, sharded)
     note_backend(backend)
-    return dataclasses.replace(spec, backend=backend, data0=robot.to_physics_device(backend, spec.data0))
+    return dataclasses.replace(spec, backend=backend, data0=physics.to_device(backend, spec.data0))
 
 
 class _Carry(NamedTuple):
@@ -216,8 +217,8 @@ class RolloutSpec:
     stepper: Any = None  # native.Stepper when the backend may be native
 
     def with_backend(self, batch: int, sharded: bool = False) -> "RolloutSpec":
-        """This spec with "auto" resolved for a call of `batch` rollouts (robot.resolve_backend)."""
-        resolved = robot.resolve_backend(self.backend, batch, sharded)
+        """This spec with "auto" resolved for a call of `batch` rollouts (physics.resolve)."""
+        resolved = physics.resolve(self.backend, batch, sharded)
         return self if resolved == self.backend else dataclasses.replace(self, backend=resolved)
 
     @property

@@ -15,7 +15,7 @@ import pytest
 
 from mujoco import mjx
 
-from mjx_fable import config, evolve, experiments, native, robot, rollout
+from mjx_fable import config, evolve, experiments, native, physics, robot, rollout
 
 TINY = ["evolve.generations=1", "evolve.population=4", "rollout.duration=0.2", "cerebellum.max_rfs=8"]
 
@@ -90,13 +90,13 @@ def test_a_native_evolution_on_an_accelerator_machine_runs_on_the_host_and_equal
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "4")
     entered = []
-    real = robot.physics_device
+    real = physics.device
 
     def spy(backend):
         entered.append(backend)
         return real(backend)
 
-    monkeypatch.setattr(robot, "physics_device", spy)
+    monkeypatch.setattr(physics, "device", spy)
     host, used = _evolve(tmp_path, "host")
     assert used == ["native"] and entered == ["native"]
     np.testing.assert_array_equal(host.best_distance, ref.best_distance)

@@ -1,0 +1,96 @@
+"""Physics: the engines that step the robot, the rule that picks one, and where its program runs.
+
+Two engines, one module each: `mjx` (MuJoCo's JAX port, on the JAX device: a GPU pays at large
+batches) and `native` (C MuJoCo on the host's cores, through one callback per control step). The config
+names one in `robot.backend` (`BACKENDS`: "auto" or an engine).
+
+**The auto rule.** Inside a program already built, `resolve` turns "auto" into native on a CPU and MJX on
+an accelerator. A command chooses per call, before it builds its program, with `choose`: native on a
+CPU machine; MJX when the batch is sharded over devices; on an accelerator machine native up to
+`native_max_batch()` rollouts (run on the host) and MJX above. The chosen name is returned to the
+caller, which records it (reproduce's stages.json).
+
+**Placement.** `on_host` says whether a program with a given engine runs on the host CPU device rather
+than the default one (native physics on an accelerator machine, so that the controller and MuJoCo meet
+without a device round trip per control step); `device` is the context to build and run it in, and
+`to_device` moves arrays built before the choice.
+
+Nothing here knows the Fable robot: the engines take a MuJoCo model and the indices its per-rollout
+damping and friction go to.
+"""
+
+import contextlib
+import os
+
+import jax
+
+from mjx_fable.errors import ConfigError
+from mjx_fable.physics import native
+
+BACKENDS = ("auto", "mjx", "native")
+
+
+def resolve(backend: str, batch: int = 1, sharded: bool = False) -> str:
+    """The physics backend a jitted evaluation of `batch` rollouts traces with: `backend` itself unless it
+    is "auto".
+
+    auto: on a CPU, native MuJoCo (8-30x faster than MJX there at every batch, BENCHMARKS.md); on an
+    accelerator, MJX (inside a program already placed on the accelerator the host is out of reach);
+    sharded runs (evolve.shard / study.shard) always MJX, the backend jax.sharding splits. The commands
+    choose per batch before they build a program, with `choose`.
+    """
+    if backend != "auto":
+        return backend
+    if sharded:
+        return "mjx"
+    return "native" if jax.default_backend() == "cpu" else "mjx"
+
+
+# On an accelerator machine, auto runs a batch of at most this many rollouts per native thread on the
+# host (the JAX controller on the host CPU device, the physics in native MuJoCo) and larger batches in
+# MJX on the accelerator. `mjx-fable bench --part sweep` on an H200 machine (16 host threads, the
+# paper's two-arm sweep): B = 20 native 3.3x faster than MJX; B = 200 native 12.1 s a generation
+# against ~14 s for MJX from its measured latencies; B = 2000 native 104 s against ~21 s. The
+# crossover lies near B = 250, so 16 per thread (BENCHMARKS.md, "Backends on a GPU machine").
+# MJX_FABLE_NATIVE_MAX_BATCH overrides the product (rollouts per call).
+NATIVE_BATCH_PER_THREAD = 16
+
+
+def native_max_batch() -> int:
+    """The largest batch auto steps natively on an accelerator machine (see NATIVE_BATCH_PER_THREAD)."""
+    env = os.environ.get("MJX_FABLE_NATIVE_MAX_BATCH")
+    if env is not None:
+        try:
+            return max(0, int(env))
+        except ValueError:
+            raise ConfigError(f"MJX_FABLE_NATIVE_MAX_BATCH: expected an integer, got {env!r}") from None
+    return NATIVE_BATCH_PER_THREAD * native.default_threads()
+
+
+def choose(backend: str, batch: int, sharded: bool = False) -> str:
+    """The backend a command (an evolution, a chunk of a test) uses for `batch` rollouts, chosen before its
+    program is built: `backend` unless "auto"; auto is native on a CPU machine, MJX when sharded, and on
+    an accelerator machine native up to `native_max_batch()` rollouts (run on the host, `device`),
+    MJX above."""
+    if backend != "auto" or sharded or jax.default_backend() == "cpu":
+        return resolve(backend, batch, sharded)
+    return "native" if batch <= native_max_batch() else "mjx"
+
+
+def on_host(backend: str) -> bool:
+    """Whether a program with this physics backend runs on the host CPU device rather than the default
+    one: native physics on an accelerator machine, so the controller and MuJoCo meet without a device
+    round trip per control step."""
+    return backend == "native" and jax.default_backend() != "cpu"
+
+
+def device(backend: str):
+    """A context that makes JAX create arrays and run programs where `backend` should run: the host CPU
+    device for `on_host` backends, else the default device (a no-op)."""
+    return jax.default_device(jax.devices("cpu")[0]) if on_host(backend) else contextlib.nullcontext()
+
+
+def to_device(backend: str, tree):
+    """`tree` moved onto the device `device(backend)` runs on (unchanged where that is the default):
+    arrays built before the choice (an mjx.Model put on the accelerator) follow the program."""
+    return jax.device_put(tree, jax.devices("cpu")[0]) if on_host(backend) else tree
