@@ -82,10 +82,8 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
 
 def _sharded_backend(spec: rollout.RolloutSpec, key: str) -> rollout.RolloutSpec:
     """A sharded run steps its physics in MJX (what jax.sharding splits): auto resolves to it, and an
-    explicit robot.backend=native is refused."""
-    if spec.backend == "native":
-        raise config_lib.ConfigError(f"{key}=true needs robot.backend mjx or auto (the native backend runs on "
-                                     "the host's cores, not on the sharded devices)")
+    engine on the host's cores (robot.backend=native) is refused (physics.check_shardable)."""
+    physics.check_shardable(spec.backend, key)
     return spec.with_backend(0, sharded=True)
 
 

@@ -6,16 +6,17 @@ only on request, decimated.
 
 Per control step k (period dt_c, `substeps` physics steps of `timestep` each):
 
-    theta_ref = clip(CPG step, joint range)                         (cpg.py, Eqs. 1-4)
+    theta_ref = clip(CPG step, joint range)                         (control/cpg.py, Eqs. 1-4)
     q_meas    = q + noise_level * |q| * eps,  eps ~ N(0, 1) fresh     (encoder, "% of the signal")
     torque    = controller(theta_ref, q_meas)                        (mjx_fable.control: `pid` is
                 clip(u_fb, +-1.56 N m); `pid+cerebellum` is Eq. 10, clip(u_fb + u_lwpr + u_pl))
-    physics   = substeps x mjx.step with ctrl = torque, friction from the variant's schedule
-                (robot.backend: native -> the same substeps in native MuJoCo, mjx_fable.native)
+    physics   = one control step of the physics engine (mjx_fable.physics: substeps x mjx.step, or
+                the same substeps in native MuJoCo) with the torque, friction from the variant's schedule
 
 The controller is chosen by name (`RolloutConfig.controller`) and reached only through
 `control.Controller`; its state is created afresh in every rollout, so a cerebellum learns from
-zero in every evaluation, as in the paper.
+zero in every evaluation, as in the paper. The physics engine is chosen by name (`robot.backend`,
+resolved per call) and reached only through `physics.Engine`.
 
 Contribution ratios (the paper's Fig. 5B/F, which does not define them further): the share of module
 i in {fb, lwpr, pl} is sum |u_i| / sum_j |u_j|, sums over the four legs and the steps of an interval
@@ -33,7 +34,6 @@ import numpy as np
 from mujoco import mjx
 
 from mjx_fable import actuator, physics, robot
-from mjx_fable.physics import native
 from mjx_fable import control
 from mjx_fable.control import cerebellum, cpg, pid
 
@@ -196,7 +196,7 @@ def for_call(spec: "RolloutSpec", batch: int, sharded: bool = False) -> "Rollout
 
 
 class _Carry(NamedTuple):
-    data: Any  # mjx.Data (backend mjx) or native.NativeState (backend native): both have qpos, qvel
+    data: Any  # the engine's physics state (physics.Engine): has qpos, qvel
     cpg: cpg.CPGState
     ctrl: Any  # the controller's own state (control.Controller.init)
     sent: jax.Array  # (J, 4) the last J commands, newest first (actuator.step)
@@ -213,13 +213,21 @@ class RolloutSpec:
     index: robot.RobotIndex
     data0: mjx.Data
     controller: control.Controller
-    backend: str = "mjx"  # "mjx", "native" or "auto" (resolved per batch by `with_backend`)
-    stepper: Any = None  # native.Stepper when the backend may be native
+    backend: str = "mjx"  # an engine's name, or "auto" (resolved per batch by `with_backend`)
+    engines: Any = None  # {name: physics.Engine} for every engine `backend` may resolve to
 
     def with_backend(self, batch: int, sharded: bool = False) -> "RolloutSpec":
         """This spec with "auto" resolved for a call of `batch` rollouts (physics.resolve)."""
         resolved = physics.resolve(self.backend, batch, sharded)
         return self if resolved == self.backend else dataclasses.replace(self, backend=resolved)
+
+    @property
+    def engine(self) -> physics.Engine:
+        """The physics engine of a resolved spec (`with_backend`, `for_call`)."""
+        if self.backend not in (self.engines or {}):
+            raise ValueError(f"rollout spec: no {self.backend!r} physics engine (built for "
+                             f"{sorted(self.engines or {})}); resolve auto with with_backend or for_call")
+        return self.engines[self.backend]
 
     @property
     def n_steps(self) -> int:
@@ -270,10 +278,9 @@ def make_spec(
         out = jax.eval_shape(mjx.step, mjx.put_model(m), data0)
         data0 = jax.tree.map(lambda a, o: jnp.asarray(a, o.dtype), data0, out)
     backend = robot_cfg.backend
-    stepper = native.Stepper(m, index, robot_cfg.substeps) if backend in ("native", "auto") else None
     return RolloutSpec(robot_cfg=robot_cfg, cfg=cfg, index=index, data0=data0,
                        controller=control.make(cfg.controller, cerebellum_cfg),
-                       backend=backend, stepper=stepper)
+                       backend=backend, engines=physics.build(backend, m, index, robot_cfg.substeps, data0))
 
 
 def _share(abs_u: jax.Array) -> jax.Array:
@@ -299,7 +306,8 @@ def rollout(
 
     Args:
       spec: static description (closed over or passed via functools.partial).
-      model: the mjx.Model of this robot (already carrying the variant's damping and first friction).
+      model: the mjx.Model of this robot (already carrying the variant's damping and first friction);
+        None is allowed where the engine reads no model (native).
       variant: this robot's variant (noise level and friction schedule are read here).
       params: CPG and PID parameters of the individual (the controller's state starts fresh here).
       key: PRNG key for the encoder noise of this rollout.
@@ -309,10 +317,9 @@ def rollout(
       nothing per step is stored at all.
     """
     spec = spec.with_backend(1)  # a no-op when the evaluator resolved it for its batch
-    native_physics = spec.backend == "native"
+    engine = spec.engine
     idx = spec.index
     dt = spec.robot_cfg.control_period
-    n_sub = spec.robot_cfg.substeps
     k_start, k_end = spec.window
     k_rmse = spec.rmse_window_start
     ctrl = spec.controller
@@ -323,7 +330,7 @@ def rollout(
     act = spec.robot_cfg.actuator_weights  # (substeps, J), static
     held = spec.robot_cfg.actuator == "direct"
 
-    data0 = native.initial_state(spec.stepper, dtype) if native_physics else spec.data0
+    data0 = engine.initial_state(dtype)
     zeros3 = jnp.zeros(3, dtype)
     carry0 = _Carry(
         data=data0,
@@ -365,15 +372,10 @@ def rollout(
         # that is a multiple of dt applies from that step on despite float rounding of k * dt.
         friction = robot.floor_friction(robot.friction_at(variant, t + 0.5 * dt))
         sent, applied = actuator.step(act, c.sent, torque)  # applied: (substeps, 4)
-        if native_physics:
-            d = native.step(spec.stepper, c.data, torque if held else applied, variant.hip_damping, friction)
-        else:
-            m = robot.set_friction(model, idx, friction) if scheduled else model
-            if held:
-                d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), c.data.replace(ctrl=torque), None,
-                                    length=n_sub)
-            else:
-                d, _ = jax.lax.scan(lambda d, u: (mjx.step(m, d.replace(ctrl=u)), None), c.data, applied)
+        # The model carries the friction in force (for the engines that read it, MJX); a caller whose
+        # engine reads none (native) may pass model=None.
+        m = robot.set_friction(model, idx, friction) if scheduled and model is not None else model
+        d = engine.step(c.data, torque if held else applied, variant.hip_damping, friction, m)
 
         k1 = c.k + 1
         xy = d.qpos[:2]

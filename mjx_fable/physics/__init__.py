@@ -4,6 +4,19 @@ Two engines, one module each: `mjx` (MuJoCo's JAX port, on the JAX device: a GPU
 batches) and `native` (C MuJoCo on the host's cores, through one callback per control step). The config
 names one in `robot.backend` (`BACKENDS`: "auto" or an engine).
 
+**The interface.** An engine is a small immutable object; the rollout (mjx_fable.rollout) reaches the
+physics only through it, and never learns which one runs:
+
+    state = engine.initial_state(dtype)                          # the standing keyframe
+    state = engine.step(state, torque, damping, friction, model)  # one control step
+
+`state` has `qpos` and `qvel` (the rollout's dtype) and is the scan carry's physics part. `torque` is
+(nu,) N m held over the control step's substeps, or (substeps, nu) one row per substep (robot.actuator);
+`damping` (N m s/rad, the hips') and `friction` (the ground's, floored) are this rollout's, and `model`
+is its `mjx.Model`, which already carries both: each engine reads what it needs. A new engine (MJX-Warp,
+say) is one module with an `Engine` and a `build(m, index, substeps, data0)`, and one entry in
+`ENGINES`.
+
 **The auto rule.** Inside a program already built, `resolve` turns "auto" into native on a CPU and MJX on
 an accelerator. A command chooses per call, before it builds its program, with `choose`: native on a
 CPU machine; MJX when the batch is sharded over devices; on an accelerator machine native up to
@@ -21,13 +34,65 @@ damping and friction go to.
 
 import contextlib
 import os
+from typing import Any, Callable, NamedTuple, Protocol
 
 import jax
+import mujoco
+from mujoco import mjx as mjx_lib
 
 from mjx_fable.errors import ConfigError
-from mjx_fable.physics import native
+from mjx_fable.physics import mjx, native
 
-BACKENDS = ("auto", "mjx", "native")
+
+class Engine(Protocol):
+    """What the rollout calls (see the module docstring)."""
+
+    name: str
+
+    def initial_state(self, dtype) -> Any: ...
+
+    def step(self, state: Any, torque: jax.Array, damping: jax.Array, friction: jax.Array,
+             model: mjx_lib.Model) -> Any: ...
+
+
+class Kind(NamedTuple):
+    """A registered engine: how to build one, and where it runs."""
+
+    build: Callable[[mujoco.MjModel, Any, int, mjx_lib.Data], Engine]  # (model, index, substeps, data0)
+    host: bool  # steps on the host's cores: its program runs on the host CPU device (`on_host`), and
+    # jax.sharding cannot split it over devices
+
+
+ENGINES = {
+    mjx.NAME: Kind(build=mjx.build, host=False),
+    native.NAME: Kind(build=native.build, host=True),
+}
+BACKENDS = ("auto", *ENGINES)
+
+
+def candidates(backend: str) -> tuple[str, ...]:
+    """The engines `backend` may resolve to: every one for "auto", else itself."""
+    if backend == "auto":
+        return tuple(ENGINES)
+    if backend not in ENGINES:
+        raise ValueError(f"robot.backend: must be one of {list(BACKENDS)}, got {backend!r}")
+    return (backend,)
+
+
+def build(backend: str, m: mujoco.MjModel, index, substeps: int, data0: mjx_lib.Data) -> dict[str, Engine]:
+    """{name: engine} of model `m` for every engine `backend` may resolve to (`candidates`). `index` names
+    where per-rollout damping and friction go (`hip_dof`, `friction_geoms`: a robot.RobotIndex); data0 is
+    the initial `mjx.Data`."""
+    return {name: ENGINES[name].build(m, index, substeps, data0) for name in candidates(backend)}
+
+
+def check_shardable(backend: str, key: str) -> None:
+    """ConfigError naming `key` (evolve.shard, study.shard) unless jax.sharding can split `backend`'s
+    batch over the devices: "auto" (it resolves to MJX when sharded) or an engine that runs on them."""
+    if backend != "auto" and ENGINES[backend].host:
+        ok = " or ".join(name for name, kind in ENGINES.items() if not kind.host)
+        raise ConfigError(f"{key}=true needs robot.backend {ok} or auto (the {backend} backend runs on "
+                          "the host's cores, not on the sharded devices)")
 
 
 def resolve(backend: str, batch: int = 1, sharded: bool = False) -> str:
@@ -81,7 +146,7 @@ def on_host(backend: str) -> bool:
     """Whether a program with this physics backend runs on the host CPU device rather than the default
     one: native physics on an accelerator machine, so the controller and MuJoCo meet without a device
     round trip per control step."""
-    return backend == "native" and jax.default_backend() != "cpu"
+    return backend in ENGINES and ENGINES[backend].host and jax.default_backend() != "cpu"
 
 
 def device(backend: str):

@@ -27,6 +27,7 @@ its inputs, and gives such rollouts a NaN state, so the rollout's `invalid` flag
 
 
 import copy
+import dataclasses
 import os
 import threading
 from typing import NamedTuple
@@ -36,6 +37,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+NAME = "native"
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 MAX_CACHED_MODELS = 4096  # distinct (damping, friction) models kept; the cache is cleared beyond it
 
@@ -211,6 +213,28 @@ def step(stepper: Stepper, state: NativeState, torque: jax.Array, damping: jax.A
     out = jax.pure_callback(host, out_shape, packed, vmap_method="broadcast_all")
     nums = _from_words(out[n_bits:], dtype)
     return NativeState(out[:n_bits], nums[:m.nq], nums[m.nq:])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Engine:
+    """The native engine of the physics interface (mjx_fable.physics): `initial_state` and `step` above,
+    bound to one `Stepper`. The model handed to `step` is not read: damping and friction pick the native
+    model copy per robot."""
+
+    stepper: Stepper
+    name: str = NAME
+
+    def initial_state(self, dtype) -> NativeState:
+        return initial_state(self.stepper, dtype)
+
+    def step(self, state: NativeState, torque: jax.Array, damping: jax.Array, friction: jax.Array,
+             model=None) -> NativeState:
+        return step(self.stepper, state, torque, damping, friction)
+
+
+def build(m: mujoco.MjModel, index, substeps: int, data0=None) -> Engine:
+    """The native engine of model `m` (registry signature, mjx_fable.physics.ENGINES; `data0` unused)."""
+    return Engine(Stepper(m, index, substeps))
 
 
 def _to_words(x: jax.Array) -> jax.Array:
