@@ -369,6 +369,7 @@ class Result:
     best_genome: list[dict[str, float]]  # per run
     wall_s: float
     best_generation: list = dataclasses.field(default_factory=list)  # (S,) where each run's best was scored, or None
+    physics: list = dataclasses.field(default_factory=list)  # the physics engine(s) its generations stepped
 
 
 def _num(x) -> float | None:
@@ -625,8 +626,8 @@ def _check_memory(arms: list[_Arm], problems: dict[str, Problem], backend: str) 
 def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=False) -> dict[str, Result]:
     # Every config problem surfaces here, before anything is written.
     problems = {a.name: build_problem(_with_backend(a.cfg, backend)) for a in arms}
-    for problem in problems.values():  # "mixed": each arm's own
-        rollout.note_backend(problem.spec.with_backend(generation_batch(problem.cfg)).backend)
+    # The engine each arm steps ("mixed": each arm's own), returned in its Result for the caller's record.
+    engines = {name: p.spec.with_backend(generation_batch(p.cfg)).backend for name, p in problems.items()}
     _check_memory(arms, problems, backend)  # before the strategies, whose states grow with the population
     strategies = {a.name: make_strategy(a.cfg.evolve, problems[a.name].gspec.size) for a in arms}
     for folder in dict.fromkeys([out, *(a.folder for a in arms)]):
@@ -685,6 +686,7 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
             best_genome=_best_genome_doc(problems[a.name], states[a.name], generations - 1)["runs"],
             wall_s=wall,
             best_generation=best_generations(histories[a.name]),
+            physics=[engines[a.name]],
         )
         for a in arms
     }

@@ -259,12 +259,23 @@ def batch_shardings():
     return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
 
 
+class Rollouts(NamedTuple):
+    """What `evaluate_rollouts` returns: numpy metrics and trace with leading axis B, and the physics
+    engine that stepped them (physics.choose per chunk), for the caller's record."""
+
+    metrics: rollout.Metrics
+    trace: rollout.Trace | None
+    physics: str
+
+
 def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: robot.Variant,
                       params: rollout.Params, keys: jax.Array, max_batch: int = 0,
-                      progress: Callable[[int, int], None] | None = None, cache_key=None, shard: bool = False):
+                      progress: Callable[[int, int], None] | None = None, cache_key=None,
+                      shard: bool = False) -> Rollouts:
     """Run B rollouts (leading axis B of variants, params, keys) in chunks of `max_batch` (0: auto_batch)
     of one jitted program; the last chunk is padded with copies of its last rollout, so every call has
-    the same shape and compiles once. Returns numpy (Metrics, Trace | None) with leading axis B.
+    the same shape and compiles once. Returns `Rollouts` (numpy Metrics, Trace | None with leading
+    axis B, and the engine's name).
 
     shard: each chunk is split over all of `jax.devices()` (the chunk then is max_batch or auto_batch
     per device, rounded to a multiple of the device count); the program is the same, XLA partitions it.
@@ -280,7 +291,6 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     _check_chunk(spec if shard else rollout.for_call(spec, chunk), chunk // n_dev, max_batch)
     if shard:
         spec = evolve._sharded_backend(spec, "study.shard")
-        rollout.note_backend(spec.backend)
     else:  # auto: per chunk (physics.choose); native on a GPU machine runs on the host
         spec = rollout.for_call(spec, chunk)
         # Copied to the host once (a no-op elsewhere), not chunk by chunk.
@@ -304,7 +314,7 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     cat = lambda *xs: np.concatenate(xs)[:n]  # noqa: E731
     metrics = jax.tree.map(cat, *[o[0] for o in outs])
     trace = None if outs[0][1] is None else jax.tree.map(cat, *[o[1] for o in outs])
-    return metrics, trace
+    return Rollouts(metrics, trace, spec.backend)
 
 
 def _check_chunk(spec: rollout.RolloutSpec, per_device: int, max_batch: int) -> None:
@@ -333,8 +343,10 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
     for every controller (paired comparisons), from key fold_in(key(seed), (r * F + f) * N + n).
     Returns (table, traces): the table is a dict of equal-length columns, one row per rollout
     (controller, arm, run, robot, ground, repeat, hip_damping, noise_level, friction, the metrics of
-    TABLE_METRICS, share_*, n_rfs_max, overflow, fallen, invalid), ordered controller, robot, ground,
-    repeat; traces (trace_every > 0) maps each Trace field to an array with that leading axis.
+    TABLE_METRICS, share_*, n_rfs_max, overflow, fallen, invalid, physics: the engine that stepped it),
+    ordered controller, robot, ground, repeat (`pop_physics` takes the physics column off before a table
+    is written; the study records it per stage); traces (trace_every > 0) maps each Trace field to an
+    array with that leading axis.
     """
     damping = np.asarray(damping, np.float64).reshape(-1)
     noise = np.asarray(noise, np.float64).reshape(-1)
@@ -364,9 +376,9 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
         rf_i = rfn // n_n
         variants = jax.tree.map(lambda a: a[rf_i], base)
         flat_params = jax.tree.map(lambda a: a[c_i], params)
-        metrics, trace = evaluate_rollouts(spec, mjx.put_model(m), variants, flat_params, base_keys[rfn],
-                                           max_batch, progress, cache_key=(cfg.robot, cfg.rollout, cfg.cerebellum, x64),
-                                           shard=shard)
+        metrics, trace, engine = evaluate_rollouts(
+            spec, mjx.put_model(m), variants, flat_params, base_keys[rfn], max_batch, progress,
+            cache_key=(cfg.robot, cfg.rollout, cfg.cerebellum, x64), shard=shard)
     r_i, f_i, n_i = rf_i // n_f, rf_i % n_f, rfn % n_n
     table = {
         "controller": np.asarray([controllers[i].label for i in c_i]),
@@ -390,8 +402,15 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
     table["overflow"] = np.sum(metrics.n_overflow, axis=1)
     table["fallen"] = np.asarray(metrics.fallen)
     table["invalid"] = np.asarray(metrics.invalid)
+    table["physics"] = np.asarray([engine] * len(c_i))  # the engine that stepped it (physics.choose)
     traces = None if trace is None else {k: np.asarray(v) for k, v in trace._asdict().items()}
     return table, traces
+
+
+def pop_physics(table: dict[str, np.ndarray]) -> list[str]:
+    """Take a test table's `physics` column off (in place); returns the engines it names, in the order
+    first used (what a stage records in reproduce's stages.json), [] for a table without one."""
+    return list(dict.fromkeys(table.pop("physics", np.asarray([])).tolist()))
 
 
 def schedule_text(schedule) -> str:

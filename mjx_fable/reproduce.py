@@ -29,12 +29,12 @@ import os
 import platform
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, experiments, files, genome, physics, robot, rollout
+from mjx_fable import evolve, experiments, files, genome, physics, robot
 
 STAGES = ("evolve", "select", "budget", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
 VIDEO_SIZE = (480, 352)  # px; every frame of a 60-120 s trace is rendered, so smaller than render's default
@@ -163,7 +163,15 @@ class Context:
         return arm if self.n_runs == 1 else f"{arm}/run{run}"
 
 
-def stage_evolve(ctx: Context) -> dict:
+class StageResult(NamedTuple):
+    """What a stage hands back: its summary (stages.json's "summary") and the physics engines it stepped,
+    in the order first used (its "physics"; none for the stages that simulate nothing)."""
+
+    summary: dict
+    physics: tuple[str, ...] = ()
+
+
+def stage_evolve(ctx: Context) -> StageResult:
     resume = evolve.has_checkpoint(ctx.evolution)
 
     def progress(done, total, rows):
@@ -171,7 +179,8 @@ def stage_evolve(ctx: Context) -> dict:
             f"{arm} best-so-far {row['best_so_far']:.3f} m" for arm, row in rows.items()))
 
     results = evolve.run_sweep(ctx.study.sweep, ctx.evolution, resume=resume, progress=progress)
-    return {arm: {"best_distance_m": r.best_distance.tolist()} for arm, r in results.items()}
+    return StageResult({arm: {"best_distance_m": r.best_distance.tolist()} for arm, r in results.items()},
+                       tuple(dict.fromkeys(e for r in results.values() for e in r.physics)))
 
 
 def _winner_in_evo(ctx: Context, run: int) -> experiments.Controller:
@@ -181,7 +190,7 @@ def _winner_in_evo(ctx: Context, run: int) -> experiments.Controller:
     return experiments.Controller(ctx.label("adapt_in_evo", run), "adapt_in_evo", run, cfg, np.asarray(x, np.float32))
 
 
-def stage_select(ctx: Context) -> dict:
+def stage_select(ctx: Context) -> StageResult:
     cfg = ctx.study.sweep.arm("adapt_after_evo")
     folder = ctx.evolution / "adapt_after_evo"
     candidates, origin = [], []
@@ -205,6 +214,7 @@ def stage_select(ctx: Context) -> dict:
             candidates.append(experiments.Controller(ctx.label("adapt_after_evo", run), "adapt_after_evo", run, cfg, x))
             origin.append({"run": run, "generation": g, "distance_evolution_m": d})
     table, best = experiments.select_after_evo(candidates, ctx.study.study, ctx.x64, ctx.study.study.max_batch)
+    physics = experiments.pop_physics(table)
     write_table(ctx.out / "select" / "table.csv", table)
     winners = []
     for run in range(ctx.n_runs):
@@ -216,7 +226,8 @@ def stage_select(ctx: Context) -> dict:
                        "invalid_rollouts": int(np.sum(table["invalid"][table["candidate"] == i]))} for i, o in enumerate(origin)]
     doc = {"winners": winners, "candidates": candidates_doc}
     files.write_json(ctx.out / "select" / "winners.json", doc)
-    return {"winners": [{k: w[k] for k in ("run", "candidate", "generation", "distance_with_cerebellum_m")} for w in winners]}
+    return StageResult({"winners": [{k: w[k] for k in ("run", "candidate", "generation", "distance_with_cerebellum_m")}
+                                    for w in winners]}, tuple(physics))
 
 
 def winners(ctx: Context) -> list[experiments.Controller]:
@@ -249,7 +260,7 @@ def budget_limits(robot_cfg: robot.RobotConfig) -> dict[str, float]:
     return out
 
 
-def stage_budget(ctx: Context) -> dict:
+def stage_budget(ctx: Context) -> StageResult:
     """Each winner's reference against the motor (mjx_fable.budget): the torque it needs in free swing and
     the tracking floor of an ideal tracker under each limit, over the base test's horizon and RMSE window."""
     from mjx_fable import budget
@@ -265,8 +276,8 @@ def stage_budget(ctx: Context) -> dict:
         doc[c.label] = budget.budget(rc, params.cpg, st.base_duration, start, budget_limits(rc),
                                      r0=c.cfg.rollout.cpg_r0)
     files.write_json(ctx.out / "budget" / "winners.json", doc)
-    return {label: {"floor_swing_motor": b["floor"]["swing"]["motor"]["rmse"],
-                    "floor_stance_motor": b["floor"]["stance"]["motor"]["rmse"]} for label, b in doc.items()}
+    return StageResult({label: {"floor_swing_motor": b["floor"]["swing"]["motor"]["rmse"],
+                                "floor_stance_motor": b["floor"]["stance"]["motor"]["rmse"]} for label, b in doc.items()})
 
 
 def _representatives_by_controller(table: dict, traces: dict) -> dict[str, dict]:
@@ -279,9 +290,10 @@ def _representatives_by_controller(table: dict, traces: dict) -> dict[str, dict]
     return out
 
 
-def _run_test_stage(ctx: Context, name: str, fn) -> dict:
+def _run_test_stage(ctx: Context, name: str, fn) -> StageResult:
     ctx.log(f"  {name}: evaluating")
     table, traces = fn(winners(ctx), ctx.study.study, ctx.x64)
+    physics = experiments.pop_physics(table)
     write_table(ctx.out / name / "table.csv", table)
     summary = {}
     for c in dict.fromkeys(table["controller"].tolist()):
@@ -303,22 +315,22 @@ def _run_test_stage(ctx: Context, name: str, fn) -> dict:
         else:
             reps = _representatives_by_controller(table, traces)
         _save_traces(ctx.out / name / "traces.npz", reps)
-    return summary
+    return StageResult(summary, tuple(physics))
 
 
-def stage_base(ctx: Context) -> dict:
+def stage_base(ctx: Context) -> StageResult:
     return _run_test_stage(ctx, "base", experiments.base_comparison)
 
 
-def stage_grid(ctx: Context) -> dict:
+def stage_grid(ctx: Context) -> StageResult:
     return _run_test_stage(ctx, "grid", experiments.robustness_grid)
 
 
-def stage_dynamic(ctx: Context) -> dict:
+def stage_dynamic(ctx: Context) -> StageResult:
     return _run_test_stage(ctx, "dynamic", experiments.dynamic_friction)
 
 
-def stage_stats(ctx: Context) -> dict:
+def stage_stats(ctx: Context) -> StageResult:
     from mjx_fable import stats
 
     grid = read_table(ctx.out / "grid" / "table.csv")
@@ -329,7 +341,8 @@ def stage_stats(ctx: Context) -> dict:
         out[f"run{run}"] = res
         files.write_json(ctx.out / "stats" / f"anova_run{run}.json", res)
         files.atomic_write(ctx.out / "stats" / f"anova_run{run}.md", stats.format_anova(res))
-    return {k: {"interaction": next((r for r in v["anova"] if "*" in str(r["source"])), None)} for k, v in out.items()}
+    return StageResult({k: {"interaction": next((r for r in v["anova"] if "*" in str(r["source"])), None)}
+                        for k, v in out.items()})
 
 
 def _fitness_curves(ctx: Context) -> dict[str, np.ndarray]:
@@ -344,7 +357,7 @@ def _fitness_curves(ctx: Context) -> dict[str, np.ndarray]:
     return curves
 
 
-def stage_figures(ctx: Context) -> dict:
+def stage_figures(ctx: Context) -> StageResult:
     from mjx_fable import plots
 
     fig = ctx.out / "figures"
@@ -380,10 +393,10 @@ def stage_figures(ctx: Context) -> dict:
         # Holm-corrected across the grounds, as report.md gives them (older stats files: the uncorrected p).
         effects = [{"ground": e["ground"], "p": e.get("p_holm", e["p"])} for e in anova["simple_effects"]]
         written += plots.grid_bars(sub, fig / f"fig6_grid_bars_run{run}", simple_effects=effects, controller="arm")
-    return {"files": [str(Path(p).relative_to(ctx.out)) for p in written]}
+    return StageResult({"files": [str(Path(p).relative_to(ctx.out)) for p in written]})
 
 
-def stage_videos(ctx: Context) -> dict:
+def stage_videos(ctx: Context) -> StageResult:
     """A video of each winner's representative rollout on the nominal robot (base) and under the friction
     change (dynamic), replayed from the saved traces (mjx_fable.render). Without a GL backend the stage
     records why and the study goes on (the report says so)."""
@@ -391,7 +404,7 @@ def stage_videos(ctx: Context) -> dict:
 
     st = ctx.study.study
     if not st.trace_every:
-        return {"skipped": "study.trace_every is 0: no traces to replay"}
+        return StageResult({"skipped": "study.trace_every is 0: no traces to replay"})
     written = []
     for stage in ("base", "dynamic"):
         for label, trace in load_traces(ctx.out / stage / "traces.npz").items():
@@ -403,18 +416,18 @@ def stage_videos(ctx: Context) -> dict:
                                            f"{label} ({stage})", VIDEO_SIZE)
             except render.RenderError as e:
                 ctx.log(f"  videos: skipped ({e})")
-                return {"skipped": str(e), "files": written}
+                return StageResult({"skipped": str(e), "files": written})
             written.append(str(Path(info["file"]).relative_to(ctx.out)))
             ctx.log(f"  videos: {written[-1]} ({info['frames']} frames at {fps:g} fps)")
-    return {"files": written}
+    return StageResult({"files": written})
 
 
-def stage_report(ctx: Context) -> dict:
+def stage_report(ctx: Context) -> StageResult:
     from mjx_fable import report
 
     text = report.render(ctx, PAPER)
     files.atomic_write(ctx.out / "report.md", text)
-    return {"file": "report.md"}
+    return StageResult({"file": "report.md"})
 
 
 STAGE_FNS = {
@@ -497,11 +510,10 @@ def _run(study: config_lib.Study, out: Path, redo: str | None, x64: bool, log: C
             continue
         log(f"{name}: running")
         t0 = time.perf_counter()
-        rollout.backends_noted(clear=True)
-        summary = STAGE_FNS[name](ctx)
+        result = STAGE_FNS[name](ctx)
         wall = time.perf_counter() - t0
         stages[name] = {"done": True, "wall_s": round(wall, 2), "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
-                        "machine": machine(), "physics": rollout.backends_noted(clear=True), "summary": summary}
+                        "machine": machine(), "physics": list(result.physics), "summary": result.summary}
         files.write_json(out / STAGES_FILE, stages)
         log(f"{name}: done in {wall:.1f} s")
         if name == until:

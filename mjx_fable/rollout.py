@@ -167,31 +167,12 @@ class _Acc(NamedTuple):
     invalid: jax.Array
 
 
-# The physics backends the commands of this process chose (evolve._run_arms, experiments.evaluate_rollouts),
-# for the record of a stage (reproduce's stages.json): cleared with `backends_noted(clear=True)`.
-_NOTED_BACKENDS: list[str] = []
-
-
-def note_backend(backend: str) -> None:
-    """Record that a command stepped its physics with `backend` (what a stage reports it ran on)."""
-    if backend not in _NOTED_BACKENDS:
-        _NOTED_BACKENDS.append(backend)
-
-
-def backends_noted(clear: bool = False) -> list[str]:
-    """The backends noted since the last clear, in the order first used."""
-    out = list(_NOTED_BACKENDS)
-    if clear:
-        _NOTED_BACKENDS.clear()
-    return out
-
-
 def for_call(spec: "RolloutSpec", batch: int, sharded: bool = False) -> "RolloutSpec":
     """`spec` for one call of `batch` rollouts from a command: the backend chosen by the stage rule
-    (physics.choose), the initial state on the device that backend runs on, the choice noted.
+    (physics.choose) and the initial state on the device that backend runs on. The choice is the returned
+    spec's `backend`, for the caller to record (evolve.Result.physics, a test table's physics column).
     Run the call inside `physics.device(spec.backend)` with its inputs `physics.to_device`d."""
     backend = physics.choose(spec.backend, batch, sharded)
-    note_backend(backend)
     return dataclasses.replace(spec, backend=backend, data0=physics.to_device(backend, spec.data0))
 
 

@@ -79,9 +79,8 @@ def test_a_sweep_chooses_one_backend_for_the_batch_of_all_its_arms(fake_gpu, mon
 
 def _evolve(tmp_path, name):
     cfg = config.load(None, TINY + ["rollout.controller=pid+cerebellum"])
-    rollout.backends_noted(clear=True)
     result = evolve.run(cfg, tmp_path / name)
-    return result, rollout.backends_noted(clear=True)
+    return result, result.physics
 
 
 def test_a_native_evolution_on_an_accelerator_machine_runs_on_the_host_and_equals_the_cpu_run(tmp_path, monkeypatch):
@@ -115,9 +114,8 @@ def test_a_test_chunk_on_an_accelerator_machine_runs_natively_on_the_host_up_to_
     model = mjx.put_model(robot.load_model(cfg.robot))
 
     def run():
-        rollout.backends_noted(clear=True)
-        m, _ = experiments.evaluate_rollouts(problem.spec, model, variants, params, keys, max_batch=2)
-        return m, rollout.backends_noted(clear=True)
+        m, _, used = experiments.evaluate_rollouts(problem.spec, model, variants, params, keys, max_batch=2)
+        return m, [used]
 
     ref, used = run()
     assert used == ["native"]
@@ -172,7 +170,7 @@ x = np.tile(evolve.initial_mean(cfg, p.gspec), (2, 1)).astype(np.float32)
 params = evolve.physical_population_to_params(p, jax.numpy.asarray(x))
 variants = jax.tree.map(lambda a: jax.numpy.stack([a] * 2), robot.make_variant())
 keys = jax.random.split(jax.random.key(1), 2)
-m, _ = experiments.evaluate_rollouts(p.spec, mjx.put_model(robot.load_model(cfg.robot)), variants, params, keys)
+m = experiments.evaluate_rollouts(p.spec, mjx.put_model(robot.load_model(cfg.robot)), variants, params, keys).metrics
 out["host"], out["accelerator"], out["rollouts"] = str(host), str(dev0), np.asarray(m.distance).tolist()
 print(json.dumps(out))
 '''
@@ -199,8 +197,8 @@ def test_on_two_devices_a_native_run_keeps_every_array_on_the_host_device(tmp_pa
 
 def test_evaluate_and_render_choose_by_the_rule_too(fake_gpu, monkeypatch):
     """`mjx-fable evaluate` (experiments.evaluate_genome) and `mjx-fable render` (render.genome_trace) go
-    through the same per-call rule: with room for their batch they step natively (and say so); with
-    none, MJX."""
+    through the same per-call rule: with room for their batch they step natively; with none, MJX (the
+    spec each hands its evaluator says which)."""
     import pathlib
 
     from mjx_fable import render
@@ -209,11 +207,16 @@ def test_evaluate_and_render_choose_by_the_rule_too(fake_gpu, monkeypatch):
     cfg = config.load(folder / "config.yaml", ["rollout.duration=0.1", "rollout.trace_every=5"])
     x, _ = experiments.load_genome(folder / "best_genome.json", evolve.genome.genome_spec(evolve_pid=True))
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "2")
-    rollout.backends_noted(clear=True)
+    picked = []
+    for name in ("make_evaluate", "make_evaluate_flat"):
+        def spy(spec, *args, real=getattr(rollout, name)):
+            picked.append(spec.backend)
+            return real(spec, *args)
+
+        monkeypatch.setattr(rollout, name, spy)
     experiments.evaluate_genome(cfg, folder / "best_genome.json", damping=[0.15], noise=[0.0], friction=[1.0, 0.5])  # 2 rollouts
-    assert rollout.backends_noted(clear=True) == ["native"]
     render.genome_trace(cfg, x, damping=0.15, noise=0.0, schedule=((0.0, 1.0),))  # 1 rollout
-    assert rollout.backends_noted(clear=True) == ["native"]
+    assert picked == ["native", "native"]
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "1")
     picked = []
 
