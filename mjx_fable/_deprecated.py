@@ -22,6 +22,9 @@ MOVED = {
     "cerebellum": "control.cerebellum",
     "controller": "control",
     "native": "physics.native",
+    "reproduce": "study.reproduce",
+    "stats": "study.stats",
+    "report": "study.report",
 }
 
 MOVED_NAMES = {

@@ -257,7 +257,8 @@ def _evaluate_experiment(args, genome_path: Path, base) -> int:
     genome, with the cerebellum, at the study's settings (`study.key=value` overrides them)."""
     from rich.table import Table
 
-    from mjx_fable import experiments, genome, reproduce
+    from mjx_fable import experiments, genome
+    from mjx_fable.study import reproduce
 
     study_over = [o for o in args.overrides if o.split("=", 1)[0].strip().startswith("study.")]
     cfg = config_lib.load(base, [o for o in args.overrides if o not in study_over])
@@ -308,7 +309,7 @@ def _evaluate_experiment(args, genome_path: Path, base) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from mjx_fable import reproduce
+    from mjx_fable.study import reproduce
 
     scale = args.scale or "paper"
     out = Path(args.out) if args.out else Path("runs") / f"reproduce_{scale}_{time.strftime('%Y%m%d-%H%M%S')}"
@@ -351,7 +352,8 @@ def cmd_reproduce(args) -> int:
 def cmd_render(args) -> int:
     """`mjx-fable render SOURCE`: a video of a gait. SOURCE is a run folder or best_genome.json (the genome
     is evaluated now, with the trace the video replays) or a traces.npz of `reproduce` (replayed)."""
-    from mjx_fable import experiments, genome, render, reproduce
+    from mjx_fable import experiments, genome, render
+    from mjx_fable.study import reproduce
 
     render.check_gl()  # an unknown MUJOCO_GL: one line now, not after the evaluation
     console = _console()

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mjx_fable import cli, config, render, reproduce, robot
+from mjx_fable.study import records
 
 GENOME = Path(__file__).resolve().parents[1] / "benchmarks" / "evolve_default_cpu"
 SIZE = "160x128"  # small frames: multiples of 16 (H.264 macro blocks)
@@ -104,7 +105,7 @@ def test_an_unknown_mujoco_gl_is_one_line_naming_the_values_that_work(tmp_path):
 
 def test_a_saved_trace_replays_and_bad_options_are_named(tmp_path, capsys, monkeypatch):
     traces = tmp_path / "traces.npz"
-    reproduce._save_traces(traces, {"a": _walk(), "b": _walk(6)})
+    records.save_traces(traces, {"a": _walk(), "b": _walk(6)})
     assert cli.main(["render", str(traces), "--trace", "b", "--size", SIZE, "--out", str(tmp_path / "b.gif")]) == 0
     assert len(_read(tmp_path / "b.gif")) == 6
     bad = [
@@ -122,7 +123,7 @@ def test_a_saved_trace_replays_and_bad_options_are_named(tmp_path, capsys, monke
         assert cli.main(["render", *argv, "--out", str(tmp_path / "v.gif")] if "--out" not in argv
                         else ["render", *argv]) == 2, argv
         assert message in capsys.readouterr().err, argv
-    reproduce._save_traces(tmp_path / "old.npz", {"a": {k: v for k, v in _walk().items() if k != "qpos"}})
+    records.save_traces(tmp_path / "old.npz", {"a": {k: v for k, v in _walk().items() if k != "qpos"}})
     assert cli.main(["render", str(tmp_path / "old.npz"), "--out", str(tmp_path / "o.gif")]) == 2
     assert "cannot be replayed" in capsys.readouterr().err
 
