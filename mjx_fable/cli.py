@@ -14,17 +14,19 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.table import Table
 
+from mjx_fable import bench, cache, evolve, experiments, files, genome, render
 from mjx_fable import config as config_lib
-from mjx_fable import files
+from mjx_fable.study import reproduce
 
 
 def _console(stderr: bool = True):
     """A rich Console on stderr (messages, progress) or stdout (tables). Outside a terminal (piped, in a
     file) it neither wraps nor truncates: tables at their full width, one line per message and progress
     event (rich would cut both at 80 columns there)."""
-    from rich.console import Console
-
     console = Console(stderr=stderr)
     return console if console.is_terminal else Console(stderr=stderr, width=100_000, soft_wrap=True)
 
@@ -32,8 +34,6 @@ def _console(stderr: bool = True):
 def _progress(console):
     """A progress display for work whose size may be unknown at first: spinner, description, bar, done/total
     and elapsed time (in a terminal; elsewhere its last state is printed once, when it ends)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
-
     return Progress(SpinnerColumn(), TextColumn("[progress.description]{task.description}"), BarColumn(),
                     MofNCompleteColumn(), TimeElapsedColumn(), console=console)
 
@@ -59,10 +59,6 @@ def _describe(cfg: config_lib.ExperimentConfig) -> str:
 
 
 def cmd_evolve(args) -> int:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from mjx_fable import evolve
-
     base = args.config
     if args.resume:
         if args.out is None:
@@ -118,8 +114,6 @@ def cmd_evolve(args) -> int:
 def evolve_summary(results: dict):
     """The end of `mjx-fable evolve`: per arm and run, the best distance and the generation that scored it
     (evolve.Result; one evolution: the arm ""), as a rich Table."""
-    from rich.table import Table
-
     table = Table(title="best per run (the fitness: distance walked; generation counted from 0)")
     if any(results):
         table.add_column("arm")
@@ -134,8 +128,6 @@ def evolve_summary(results: dict):
 
 def sweep_comparison(results: dict):
     """The arms of a sweep side by side: the best, median and worst run's best distance, and the best run."""
-    from rich.table import Table
-
     table = Table(title="arms compared (best distance per run)")
     for col, justify in (("arm", "left"), ("runs", "right"), ("best m", "right"), ("median m", "right"),
                          ("worst m", "right"), ("best run", "right"), ("at generation", "right")):
@@ -199,10 +191,6 @@ def _genome_file(source: Path) -> Path:
 
 
 def cmd_evaluate(args) -> int:
-    from rich.table import Table
-
-    from mjx_fable import experiments
-
     genome_path = _genome_file(Path(args.genome))
     saved = genome_path.parent / "config.yaml"
     base = args.config if args.config is not None else (saved if saved.is_file() else None)
@@ -255,11 +243,6 @@ def cmd_evaluate(args) -> int:
 def _evaluate_experiment(args, genome_path: Path, base) -> int:
     """`mjx-fable evaluate GENOME --experiment base|grid|dynamic`: one of the paper's tests on one saved
     genome, with the cerebellum, at the study's settings (`study.key=value` overrides them)."""
-    from rich.table import Table
-
-    from mjx_fable import experiments, genome
-    from mjx_fable.study import reproduce
-
     study_over = [o for o in args.overrides if o.split("=", 1)[0].strip().startswith("study.")]
     cfg = config_lib.load(base, [o for o in args.overrides if o not in study_over])
     data = config_lib.parse_overrides(study_over).get("study", {})
@@ -309,8 +292,6 @@ def _evaluate_experiment(args, genome_path: Path, base) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from mjx_fable.study import reproduce
-
     scale = args.scale or "paper"
     out = Path(args.out) if args.out else Path("runs") / f"reproduce_{scale}_{time.strftime('%Y%m%d-%H%M%S')}"
     saved = out / reproduce.STUDY_FILE
@@ -352,9 +333,6 @@ def cmd_reproduce(args) -> int:
 def cmd_render(args) -> int:
     """`mjx-fable render SOURCE`: a video of a gait. SOURCE is a run folder or best_genome.json (the genome
     is evaluated now, with the trace the video replays) or a traces.npz of `reproduce` (replayed)."""
-    from mjx_fable import experiments, genome, render
-    from mjx_fable.study import reproduce
-
     render.check_gl()  # an unknown MUJOCO_GL: one line now, not after the evaluation
     console = _console()
     source = Path(args.source)
@@ -415,8 +393,6 @@ def cmd_render(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from mjx_fable import bench
-
     return bench.main(args)
 
 
@@ -557,8 +533,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if not args.no_cache:
-        from mjx_fable import cache
-
         cache.enable(args.cache_dir)
     try:
         return args.fn(args)

@@ -21,9 +21,11 @@ import typing
 from pathlib import Path
 from typing import Any
 
+import jax
 import yaml
 
 from mjx_fable import files
+from mjx_fable import robot as robot_lib
 from mjx_fable.control.cerebellum import CerebellumConfig
 from mjx_fable.errors import ConfigError
 from mjx_fable.genome import TABLE2_INITIAL
@@ -77,11 +79,7 @@ class VariantsConfig:
         """(hip_damping, noise_level) of the evaluation robots."""
         if not self.random_robots:
             return self.hip_damping, self.noise_level
-        import jax
-
-        from mjx_fable.robot import random_robots
-
-        d, n = random_robots(jax.random.key(self.random_seed), self.random_robots,
+        d, n = robot_lib.random_robots(jax.random.key(self.random_seed), self.random_robots,
                              tuple(self.random_damping), tuple(self.random_noise))
         return tuple(float(x) for x in d), tuple(float(x) for x in n)
 

@@ -33,10 +33,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from evosax import algorithms as evosax_algorithms
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
-from mjx_fable import files, genome, memory, physics, robot, rollout
+from mjx_fable import files, genome, memory, physics, plots, robot, rollout
 from mjx_fable.control import pid
 
 STRATEGIES = config_lib.STRATEGIES  # evosax class names usable in `evolve.strategy`
@@ -208,8 +209,6 @@ def generation_fn(problem: Problem, strategy):
     params = strategy_params(strategy, cfg)
     population_sharding = replicated = None
     if cfg.shard:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
         n_dev = jax.device_count()
         if p % n_dev:
             raise config_lib.ConfigError(
@@ -733,8 +732,6 @@ def best_generations(history: dict[str, np.ndarray]) -> list[int | None]:
 
 def write_fitness_figure(folder: str | Path, title: str) -> dict[str, np.ndarray]:
     """fitness.png + fitness.csv in `folder` (plots.evolution_fitness of fitness_history); returns the history."""
-    from mjx_fable import plots  # matplotlib: only once an evolution has finished
-
     history = fitness_history(folder)
     if history["generation"].size:
         plots.evolution_fitness(history["generation"], history["best"], history["mean"], Path(folder) / FITNESS_FIGURE,

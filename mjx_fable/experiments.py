@@ -18,8 +18,10 @@ from pathlib import Path
 from typing import Callable, NamedTuple
 
 import jax
+import jax.experimental
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
@@ -30,7 +32,7 @@ def _enable_x64(on: bool):
     """jax.enable_x64 (a context manager since jax 0.4.x), or its older home in jax.experimental."""
     fn = getattr(jax, "enable_x64", None)
     if fn is None:  # pragma: no cover - older/newer jax layouts
-        from jax.experimental import enable_x64 as fn
+        fn = jax.experimental.enable_x64
     return fn(on)
 
 
@@ -253,8 +255,6 @@ def _flat_evaluator(spec: rollout.RolloutSpec, cache_key):
 def batch_shardings():
     """(split, replicated): NamedShardings over a 1-D mesh of all `jax.devices()` that split a leading
     batch axis, or replicate."""
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
     mesh = Mesh(np.asarray(jax.devices()), ("batch",))
     return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
 

@@ -24,11 +24,16 @@ import os
 import warnings
 from pathlib import Path
 
+import imageio.v2 as imageio
+import jax
 import mujoco
 import numpy as np
+from mujoco import mjx
+from PIL import Image, ImageDraw, ImageFont
 
+import mjx_fable
 from mjx_fable import config as config_lib
-from mjx_fable import files
+from mjx_fable import evolve, files, genome, physics, robot, rollout
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 DEFAULT_SIZE = (640, 480)  # width, height: multiples of 16, as H.264 encoders want
@@ -64,8 +69,6 @@ def render_model(robot_cfg) -> mujoco.MjModel:
     """The robot of `robot_cfg` with a 20 cm checker floor, so that the walk is visible under a camera
     that follows the torso. Only the floor's look changes: bodies, joints and qpos layout are the
     simulated model's (checked by the caller's nq)."""
-    from mjx_fable import robot
-
     spec = robot.load_spec(robot_cfg)
     spec.add_texture(name="floor_grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
                      rgb1=[0.55, 0.62, 0.70], rgb2=[0.45, 0.52, 0.60], width=256, height=256,
@@ -82,8 +85,6 @@ def check_gl() -> None:
     """RenderError when MUJOCO_GL held a value MuJoCo does not accept at import (mjx_fable then imported it
     without GL; `mjx_fable.INVALID_MUJOCO_GL`): a command that renders fails at once, naming the variable
     and the values that work, before it evaluates anything."""
-    import mjx_fable
-
     if mjx_fable.INVALID_MUJOCO_GL is not None:
         raise RenderError(f"MUJOCO_GL={mjx_fable.INVALID_MUJOCO_GL!r} is not a GL backend MuJoCo knows; set MUJOCO_GL to "
                           "egl (headless, libEGL: Mesa or the NVIDIA driver), osmesa (headless, libOSMesa) or glfw "
@@ -118,8 +119,6 @@ def _camera(model: mujoco.MjModel) -> mujoco.MjvCamera:
 
 
 def _overlay(img: np.ndarray, lines: list[str]) -> np.ndarray:
-    from PIL import Image, ImageDraw, ImageFont
-
     im = Image.fromarray(img)
     draw = ImageDraw.Draw(im)
     size = max(11, img.shape[0] // 30)
@@ -182,8 +181,6 @@ def gif_step(fps: float) -> int:
 def _gif(path: Path, video: np.ndarray, fps: float) -> None:
     """A small GIF: every gif_step(fps)-th frame, played in real time, quantized without dithering to one
     GIF_COLORS-colour palette taken from up to 8 frames spread over the clip."""
-    from PIL import Image
-
     kept = video[:: gif_step(fps)]
     sample = np.concatenate(list(kept[:: max(1, len(kept) // 8)]), axis=0)
     palette = Image.fromarray(sample).quantize(colors=GIF_COLORS, method=Image.Quantize.MEDIANCUT)
@@ -195,8 +192,6 @@ def _gif(path: Path, video: np.ndarray, fps: float) -> None:
 def write_video(path: str | Path, video: np.ndarray, fps: float) -> Path:
     """Write frames as .mp4 (H.264, yuv420p, every frame) or .gif (small: see the module docstring),
     atomically (a temporary file renamed)."""
-    import imageio.v2 as imageio
-
     path = Path(path)
     if path.suffix.lower() not in VIDEO_SUFFIXES:
         raise RenderError(f"--out: {path} must end in {' or '.join(VIDEO_SUFFIXES)}")
@@ -257,11 +252,6 @@ def parse_friction(text: str) -> tuple[tuple[float, float], ...]:
 def genome_trace(cfg, x: np.ndarray, *, damping: float, noise: float, schedule, seed: int = 0):
     """One rollout of genome `x` (physical, in cfg's genome layout) under `cfg` (whose rollout section
     sets duration and trace_every) on one robot and friction schedule: (trace dict, metrics dict)."""
-    import jax
-
-    from mjx_fable import evolve, genome, physics, robot, rollout
-    from mujoco import mjx
-
     try:
         variant = robot.make_variant(damping, noise, schedule)
         robot.check_cone_friction(cfg.robot.cone, [mu for _, mu in schedule], "--friction")

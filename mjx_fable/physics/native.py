@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import rollout as mj_rollout
 
 NAME = "native"
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -88,8 +89,6 @@ class Stepper:
         mujoco.mj_getState(m, d, self.x0, STATE_SPEC)
 
     def _ensure_pool(self, batch: int):
-        from mujoco import rollout as mj_rollout
-
         n = max(1, min(self.threads, batch))
         if self._pool is None or len(self._datas) < n:
             if self._pool is not None:

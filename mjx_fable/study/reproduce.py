@@ -31,10 +31,12 @@ import time
 from pathlib import Path
 from typing import Callable, NamedTuple
 
+import jax
 import numpy as np
 
+from mjx_fable import actuator, budget, evolve, experiments, files, genome, physics, plots, render, robot
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, experiments, files, genome, physics, robot
+from mjx_fable.study import report, stats
 from mjx_fable.study.records import (STAGES, STAGES_FILE, STUDY_FILE, TABLE_COLUMNS, load_stages,  # noqa: F401
                                      load_traces, read_anova, read_table, save_traces, write_table)  # (re-exported)
 
@@ -60,8 +62,6 @@ def _pick(traces: dict[str, np.ndarray], row: int) -> dict[str, np.ndarray]:
 
 
 def machine() -> dict:
-    import jax
-
     dev = jax.devices()[0]
     return {
         "backend": jax.default_backend(),
@@ -149,7 +149,7 @@ def stage_select(ctx: Context) -> StageResult:
             candidates.append(experiments.Controller(ctx.label("adapt_after_evo", run), "adapt_after_evo", run, cfg, x))
             origin.append({"run": run, "generation": g, "distance_evolution_m": d})
     table, best = experiments.select_after_evo(candidates, ctx.study.study, ctx.x64, ctx.study.study.max_batch)
-    physics = experiments.pop_physics(table)
+    engines = experiments.pop_physics(table)
     write_table(ctx.out / "select" / "table.csv", table)
     winners = []
     for run in range(ctx.n_runs):
@@ -162,7 +162,7 @@ def stage_select(ctx: Context) -> StageResult:
     doc = {"winners": winners, "candidates": candidates_doc}
     files.write_json(ctx.out / "select" / "winners.json", doc)
     return StageResult({"winners": [{k: w[k] for k in ("run", "candidate", "generation", "distance_with_cerebellum_m")}
-                                    for w in winners]}, tuple(physics))
+                                    for w in winners]}, tuple(engines))
 
 
 def winners(ctx: Context) -> list[experiments.Controller]:
@@ -185,8 +185,6 @@ def winners(ctx: Context) -> list[experiments.Controller]:
 def budget_limits(robot_cfg: robot.RobotConfig) -> dict[str, float]:
     """The torque limits a winner's floor is computed for: one command's, the actuator's peak when it sums
     several (robot.actuator gazebo_effort), and none."""
-    from mjx_fable import actuator
-
     out = {"motor": robot.MOTOR_LIMIT}
     gain = actuator.peak_gain(robot_cfg.actuator_weights)
     if gain > 1.0:
@@ -198,8 +196,6 @@ def budget_limits(robot_cfg: robot.RobotConfig) -> dict[str, float]:
 def stage_budget(ctx: Context) -> StageResult:
     """Each winner's reference against the motor (mjx_fable.budget): the torque it needs in free swing and
     the tracking floor of an ideal tracker under each limit, over the base test's horizon and RMSE window."""
-    from mjx_fable import budget
-
     st = ctx.study.study
     doc = {}
     for c in winners(ctx):
@@ -228,7 +224,7 @@ def _representatives_by_controller(table: dict, traces: dict) -> dict[str, dict]
 def _run_test_stage(ctx: Context, name: str, fn) -> StageResult:
     ctx.log(f"  {name}: evaluating")
     table, traces = fn(winners(ctx), ctx.study.study, ctx.x64)
-    physics = experiments.pop_physics(table)
+    engines = experiments.pop_physics(table)
     write_table(ctx.out / name / "table.csv", table)
     summary = {}
     for c in dict.fromkeys(table["controller"].tolist()):
@@ -250,7 +246,7 @@ def _run_test_stage(ctx: Context, name: str, fn) -> StageResult:
         else:
             reps = _representatives_by_controller(table, traces)
         save_traces(ctx.out / name / "traces.npz", reps)
-    return StageResult(summary, tuple(physics))
+    return StageResult(summary, tuple(engines))
 
 
 def stage_base(ctx: Context) -> StageResult:
@@ -266,8 +262,6 @@ def stage_dynamic(ctx: Context) -> StageResult:
 
 
 def stage_stats(ctx: Context) -> StageResult:
-    from mjx_fable.study import stats
-
     grid = read_table(ctx.out / "grid" / "table.csv")
     out = {}
     for run in range(ctx.n_runs):
@@ -293,8 +287,6 @@ def _fitness_curves(ctx: Context) -> dict[str, np.ndarray]:
 
 
 def stage_figures(ctx: Context) -> StageResult:
-    from mjx_fable import plots
-
     fig = ctx.out / "figures"
     written = []
     written += plots.fitness_curves(_fitness_curves(ctx), fig / "fitness")
@@ -335,8 +327,6 @@ def stage_videos(ctx: Context) -> StageResult:
     """A video of each winner's representative rollout on the nominal robot (base) and under the friction
     change (dynamic), replayed from the saved traces (mjx_fable.render). Without a GL backend the stage
     records why and the study goes on (the report says so)."""
-    from mjx_fable import render
-
     st = ctx.study.study
     if not st.trace_every:
         return StageResult({"skipped": "study.trace_every is 0: no traces to replay"})
@@ -358,8 +348,6 @@ def stage_videos(ctx: Context) -> StageResult:
 
 
 def stage_report(ctx: Context) -> StageResult:
-    from mjx_fable.study import report
-
     text = report.render(ctx, PAPER)
     files.atomic_write(ctx.out / "report.md", text)
     return StageResult({"file": "report.md"})
