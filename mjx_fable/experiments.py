@@ -14,6 +14,7 @@ dtype and batch shape (tests/test_evolve.py).
 
 
 import dataclasses
+import functools
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -238,18 +239,26 @@ def _check_study_test(test: str, controllers: list, study: config_lib.StudyConfi
     check_test_size(test, n, duration, study.trace_every, controllers[0].cfg.robot.control_period, x64, keys)
 
 
-_EVALUATORS: dict = {}
-
-
 def _flat_evaluator(spec: rollout.RolloutSpec, cache_key):
-    """The jitted flat evaluator of `spec`, kept per `cache_key` (None: a new one), so tests that share a
-    setting and chunk shape (e.g. the selection, base and grid of a small study) trace and compile once
-    per process. The key must determine the spec: the robot, rollout and cerebellum configs and dtype."""
+    """The jitted flat evaluator of `spec` (a spec resolved to one engine by the caller), or, with a
+    `cache_key` ((robot, rollout and cerebellum configs, x64), engine name), the one of that setting,
+    built once per process (`_setting_evaluator`), so that tests sharing a setting and chunk shape (e.g.
+    the selection, base and grid of a small study) trace and compile once."""
     if cache_key is None:
         return rollout.make_evaluate_flat(spec)
-    if cache_key not in _EVALUATORS:
-        _EVALUATORS[cache_key] = rollout.make_evaluate_flat(spec)
-    return _EVALUATORS[cache_key]
+    setting, backend = cache_key
+    return _setting_evaluator(*setting, backend)
+
+
+@functools.cache
+def _setting_evaluator(robot_cfg, rollout_cfg, cerebellum_cfg, x64: bool, backend: str):
+    """The jitted flat evaluator of one test setting on one engine; its spec is built from the setting
+    itself, so the key determines it (the model of `robot_cfg`, in float64 if x64, with its initial state
+    on the device the engine runs on, as `rollout.for_call` places it)."""
+    with _enable_x64(x64):
+        spec = rollout.make_spec(robot_cfg, rollout_cfg, robot.load_model(robot_cfg), cerebellum_cfg)
+    spec = dataclasses.replace(spec, backend=backend, data0=physics.to_device(backend, spec.data0))
+    return rollout.make_evaluate_flat(spec)
 
 
 def batch_shardings():
