@@ -56,9 +56,9 @@ def peak_gain(a: np.ndarray) -> float:
     return float(np.max(np.sum(a, axis=1)))
 
 
-def init(a: np.ndarray, dtype) -> jax.Array:
-    """No command sent yet: (J, 4) zeros."""
-    return jnp.zeros((a.shape[1], 4), dtype)
+def init(a: np.ndarray, n_hips: int, dtype) -> jax.Array:
+    """No command sent yet: (J, n_hips) zeros."""
+    return jnp.zeros((a.shape[1], n_hips), dtype)
 
 
 def step(a: np.ndarray, history: jax.Array, command: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from mjx_fable import bench, cache, evolve, experiments, files, genome, render
+from mjx_fable import bench, cache, evolve, experiments, files, genome, render, robot
 from mjx_fable import config as config_lib
 from mjx_fable.study import reproduce
 
@@ -396,8 +396,6 @@ def cmd_bench(args) -> int:
     return bench.main(args)
 
 
-# reproduce.STAGES, for the help (importing reproduce would import jax); tests/test_cli_output.py keeps them equal.
-REPRODUCE_STAGES = ("evolve", "select", "budget", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -426,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     ea.add_argument("genome", help="best_genome.json, or the run folder holding it")
     common(ea, run_config, "section.key=value overrides of the run's config, e.g. rollout.duration=20 "
            "robot.backend=mjx; with --experiment also the study's, e.g. study.grid_robots=5 study.grid_repeats=2")
-    ea.add_argument("--damping", default="0.15", help="hip damping per robot, comma-separated (N m s/rad)")
+    ea.add_argument("--damping", default=str(robot.NOMINAL_DAMPING), help="hip damping per robot, comma-separated (N m s/rad)")
     ea.add_argument("--noise", default="0.0", help="encoder noise per robot (fraction), one or one per robot")
     ea.add_argument("--friction", default="1.0", help="ground frictions, comma-separated (every robot meets each)")
     ea.add_argument("--repeats", type=int, default=1, help="repetitions with fresh noise draws")
@@ -453,7 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "sizes applied on top of --config's (only overrides beat them); an existing study "
                          "continues at its own scale")
     rp.add_argument("--config", default=None, help="a sweep file with the arms adapt_after_evo/adapt_in_evo and a study section")
-    rp.add_argument("--redo", default=None, help="rerun this stage and every later one (" + " ".join(REPRODUCE_STAGES) + ")")
+    rp.add_argument("--redo", default=None, help="rerun this stage and every later one (" + " ".join(reproduce.STAGES) + ")")
     rp.add_argument("--until", default=None, help="stop after this stage (e.g. simulate on a GPU, analyse elsewhere; "
                     "stages as for --redo)")
     rp.add_argument("--x64", action="store_true", help="run the tests after evolution in float64")
@@ -467,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--trace", default=None, help="with a traces.npz: the trace to replay (its names are listed if omitted)")
     rd.add_argument("--controller", default=None, choices=["pid", "pid+cerebellum"],
                     help="controller of the evaluated rollout (default: the run's own)")
-    rd.add_argument("--damping", type=float, default=0.15, help="hip damping (N m s/rad)")
+    rd.add_argument("--damping", type=float, default=robot.NOMINAL_DAMPING, help="hip damping (N m s/rad)")
     rd.add_argument("--noise", type=float, default=0.0, help="encoder noise (fraction)")
     rd.add_argument("--friction", default="1.0", help="a coefficient, or a schedule t:mu,... (e.g. 0:1,50:0,100:0.5)")
     rd.add_argument("--seconds", type=float, default=10.0, help="length of the evaluated rollout and the video")

@@ -28,10 +28,12 @@ from mjx_fable import files
 from mjx_fable import robot as robot_lib
 from mjx_fable.control.cerebellum import CerebellumConfig
 from mjx_fable.errors import ConfigError
-from mjx_fable.genome import TABLE2_INITIAL
+from mjx_fable.genome import BOUNDS, TABLE2_INITIAL
 from mjx_fable.robot import RobotConfig, check_cone_friction
 from mjx_fable.rollout import RolloutConfig
 
+
+MU_MAX = max(BOUNDS["mu_front"][1], BOUNDS["mu_hind"][1])  # rad, the largest CPG amplitude (Table 1)
 
 # evosax strategies usable by name in `evolve.strategy`: the distribution-based ones that take
 # (population_size, solution), an initial mean and `std_init`.
@@ -64,7 +66,7 @@ class VariantsConfig:
     """The robots each individual is evaluated on during evolution: robot i has hip_damping[i] and
     noise_level[i]; every robot meets every ground friction in `friction`. Fitness = mean distance."""
 
-    hip_damping: tuple[float, ...] = (0.15,)
+    hip_damping: tuple[float, ...] = (robot_lib.NOMINAL_DAMPING,)
     noise_level: tuple[float, ...] = (0.0,)
     friction: tuple[float, ...] = (1.0,)
     # Robust evolution (beyond the paper): random_robots > 0 replaces hip_damping / noise_level by that
@@ -72,8 +74,8 @@ class VariantsConfig:
     # robustness grid's population, experiments.robot_population); each meets every friction.
     random_robots: int = 0
     random_seed: int = 0
-    random_damping: tuple[float, ...] = (0.08, 0.25)
-    random_noise: tuple[float, ...] = (0.0, 0.10)
+    random_damping: tuple[float, ...] = robot_lib.PERTURBED_DAMPING
+    random_noise: tuple[float, ...] = robot_lib.PERTURBED_NOISE
 
     def robots(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """(hip_damping, noise_level) of the evaluation robots."""
@@ -189,10 +191,11 @@ class ExperimentConfig:
         n = round(r.duration / dt)
         if r.trace_every and n % r.trace_every:
             raise ConfigError(f"rollout.trace_every: must divide the number of control steps ({n}), got {r.trace_every}")
-        # Explicit Euler of Eqs. 1-2 at dt (cpg.step): stable while gamma * mu * dt < 1 (mu <= 1.56 by
-        # Table 1) and 2 * w * dt < 1.
-        if not r.gamma * 1.56 * dt < 1.0:
-            raise ConfigError(f"rollout.gamma: gamma * 1.56 * control_period must be < 1 (Euler stability), got {r.gamma}")
+        # Explicit Euler of Eqs. 1-2 at dt (cpg.step): stable while gamma * mu * dt < 1 (mu at most Table
+        # 1's bound, MU_MAX) and 2 * w * dt < 1.
+        if not r.gamma * MU_MAX * dt < 1.0:
+            raise ConfigError(f"rollout.gamma: gamma * {MU_MAX:g} * control_period must be < 1 (Euler stability), "
+                              f"got {r.gamma}")
         if not 2.0 * r.coupling * dt < 1.0:
             raise ConfigError(f"rollout.coupling: 2 * coupling * control_period must be < 1 (Euler stability), got {r.coupling}")
 
@@ -487,8 +490,8 @@ class StudyConfig:
     base_noise: float = 0.0
     grid_robots: int = 15
     grid_seed: int = 0
-    grid_damping: Window = (0.08, 0.25)
-    grid_noise: Window = (0.0, 0.10)
+    grid_damping: Window = robot_lib.PERTURBED_DAMPING
+    grid_noise: Window = robot_lib.PERTURBED_NOISE
     grid_frictions: tuple[float, ...] = (0.3, 0.5, 0.95)
     grid_repeats: int = 10
     grid_duration: float = 60.0

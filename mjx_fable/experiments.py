@@ -335,7 +335,8 @@ def _check_chunk(spec: rollout.RolloutSpec, per_device: int, max_batch: int) -> 
                  memory.rollout_bytes(spec), on_host, lower)
 
 
-def robot_population(n: int, seed: int, damping_range=(0.08, 0.25), noise_range=(0.0, 0.10)) -> tuple[np.ndarray, np.ndarray]:
+def robot_population(n: int, seed: int, damping_range=robot.PERTURBED_DAMPING,
+                     noise_range=robot.PERTURBED_NOISE) -> tuple[np.ndarray, np.ndarray]:
     """The paper's perturbed robots, reproducible from `seed`: (hip_damping (n,), noise_level (n,)), float64."""
     d, z = robot.random_robots(jax.random.key(seed), n, tuple(damping_range), tuple(noise_range))
     return np.asarray(d, np.float64), np.asarray(z, np.float64)

@@ -30,6 +30,7 @@ import numpy as np
 
 from mjx_fable.control import cpg
 from mjx_fable.control.pid import PIDParams
+from mjx_fable.robot import N_LEGS
 
 Array = jax.Array
 
@@ -67,7 +68,7 @@ CLIPPED_INITIAL = {k: (TABLE1_INITIAL_RAW[k], INITIAL[k])
                    for k in CPG_NAMES if TABLE1_INITIAL_RAW[k] != INITIAL[k]}
 """Initial values changed to fit the bounds, name -> (published, used): {"mu_front": (1.58, 1.56)}."""
 
-FIXED_PID = PIDParams(kp=jnp.asarray(0.81), ki=jnp.asarray(0.005), kd=jnp.asarray(0.040))
+FIXED_PID = PIDParams(**{k: jnp.asarray(v) for k, v in TABLE2_INITIAL.items()})
 """adapt-in-evo's fixed gains (Table 2), float32 scalars."""
 
 # Relative slack when checking a physical vector against the bounds: float32 round-off of
@@ -221,7 +222,7 @@ def decode(spec: GenomeSpec, x_phys: Array, *, fixed_pid: PIDParams, coupling, g
     mu_f, mu_h = get("mu_front"), get("mu_hind")
     cpg_params = cpg.CPGParams(
         mu=jnp.stack([mu_f, mu_f, mu_h, mu_h]),
-        omega=jnp.broadcast_to(get("omega"), (cpg.N_LEGS,)),
+        omega=jnp.broadcast_to(get("omega"), (N_LEGS,)),
         psi=cpg.phase_matrix(cpg.locked_phases(get("phase_12"), get("phase_23"), get("phase_34"))),
         duty=jnp.stack([get(f"duty_{i}") for i in range(1, 5)]),
         offset=jnp.stack([get(f"offset_{leg}_deg") for leg in ("lf", "rf", "lh", "rh")]) * (math.pi / 180.0),

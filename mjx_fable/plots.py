@@ -36,11 +36,10 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 
-from mjx_fable.robot import LEGS
+from mjx_fable.robot import LEGS, N_LEGS
 
 DPI = 150
 PANEL_SIZE = (4.2, 3.2)  # inches per panel
-N_LEGS = len(LEGS)
 LEG_LABELS = tuple(f"leg {i + 1} ({name.upper()})" for i, name in enumerate(LEGS))
 # Trailing shape of each trace field; the leading axis is the record axis N, shared with `t`.
 TRACE_FIELDS = {

@@ -27,6 +27,7 @@ from mjx_fable import actuator as actuator_lib
 
 MODEL_PATH = Path(__file__).parent / "models" / "fable_quadruped.xml"
 LEGS = ("lf", "rf", "lh", "rh")  # Table 1 order: legs 1..4
+N_LEGS = len(LEGS)  # hips, CPG oscillators, cerebellar modules: one per leg
 HIP_JOINTS = tuple(f"{leg}_hip" for leg in LEGS)
 FEET = tuple(f"{leg}_foot" for leg in LEGS)
 MODULES = tuple(f"{leg}_module" for leg in LEGS)
@@ -308,6 +309,10 @@ def robot_index(m: mujoco.MjModel) -> RobotIndex:
 
 
 NOMINAL_DAMPING = 0.15  # N m s/rad, the SDF's hip damping (the nominal robot)
+# The paper's perturbed robots (the robustness grid, robust evolution): hip damping ~ U(PERTURBED_DAMPING)
+# N m s/rad and encoder noise ~ U(PERTURBED_NOISE) (a fraction of the signal).
+PERTURBED_DAMPING = (0.08, 0.25)
+PERTURBED_NOISE = (0.0, 0.10)
 
 
 class Variant(NamedTuple):
@@ -375,13 +380,13 @@ def stack_variants(variants: list[Variant]) -> Variant:
 def random_robots(
     key: jax.Array,
     n: int,
-    damping_range: tuple[float, float] = (0.08, 0.25),
-    noise_range: tuple[float, float] = (0.0, 0.10),
+    damping_range: tuple[float, float] = PERTURBED_DAMPING,
+    noise_range: tuple[float, float] = PERTURBED_NOISE,
 ) -> tuple[jax.Array, jax.Array]:
     """The paper's perturbed robot population: (hip_damping (n,), noise_level (n,))."""
     k_damp, k_noise = jax.random.split(key)
-    damping = jax.random.uniform(k_damp, (n,), minval=damping_range[0], maxval=damping_range[1])  # U(0.08, 0.25)
-    noise = jax.random.uniform(k_noise, (n,), minval=noise_range[0], maxval=noise_range[1])  # U(0, 0.10)
+    damping = jax.random.uniform(k_damp, (n,), minval=damping_range[0], maxval=damping_range[1])  # U(damping_range)
+    noise = jax.random.uniform(k_noise, (n,), minval=noise_range[0], maxval=noise_range[1])  # U(noise_range)
     return damping, noise
 
 

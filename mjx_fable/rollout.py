@@ -317,14 +317,14 @@ def rollout(
         data=data0,
         cpg=cpg.init(params.cpg, spec.cfg.cpg_r0),
         ctrl=ctrl.init(dtype),
-        sent=actuator.init(act, dtype),
+        sent=actuator.init(act, robot.N_LEGS, dtype),
         acc=_Acc(
             xy_start=data0.qpos[:2],
             xy_end=data0.qpos[:2],
             xy_fall=data0.qpos[:2],
             fell_at=jnp.asarray(spec.n_steps + 1, jnp.int32),
-            sq_err=jnp.zeros(4, dtype),
-            sq_err_win=jnp.zeros(4, dtype),
+            sq_err=jnp.zeros(robot.N_LEGS, dtype),
+            sq_err_win=jnp.zeros(robot.N_LEGS, dtype),
             abs_u=zeros3,
             abs_u_win=zeros3,
             abs_u_block=zeros3,
@@ -332,8 +332,8 @@ def rollout(
             max_u_pl=jnp.zeros((), dtype),
             max_applied=jnp.zeros((), dtype),
             min_up=jnp.ones((), dtype),
-            n_rfs_max=jnp.zeros(4, jnp.int32),
-            n_overflow=jnp.zeros(4, jnp.int32),
+            n_rfs_max=jnp.zeros(robot.N_LEGS, jnp.int32),
+            n_overflow=jnp.zeros(robot.N_LEGS, jnp.int32),
             invalid=jnp.zeros((), bool),
         ),
         k=jnp.zeros((), jnp.int32),
@@ -344,7 +344,7 @@ def rollout(
         cpg_state, theta = cpg.step(params.cpg, c.cpg, dt)
         theta_ref = jnp.clip(theta, low, high)
         q = c.data.qpos[idx.hip_qpos]
-        eps = jax.random.normal(jax.random.fold_in(key, c.k), (4,))  # N(0, 1), fresh every step
+        eps = jax.random.normal(jax.random.fold_in(key, c.k), (robot.N_LEGS,))  # N(0, 1), fresh every step
         q_meas = q + variant.noise_level * jnp.abs(q) * eps
         ctrl_state, out = ctrl.step(params.pid, c.ctrl, theta_ref, q_meas, dt, params.cerebellum)
         torque = out.torque

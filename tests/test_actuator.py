@@ -33,7 +33,7 @@ def test_a_hand_computed_sequence_with_a_duration_off_the_period():
     # 40 + 5 (s + 1) <= 50, i.e. in substeps 0 and 1 only; the one issued 60 ms ago never.
     a = actuator.weights("gazebo_effort", 0.05, 0.02, 0.005)
     np.testing.assert_array_equal(a, [[1, 1, 1], [1, 1, 1], [1, 1, 0], [1, 1, 0]])
-    hist = actuator.init(a, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    hist = actuator.init(a, 4, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
     commands = [1.0, -0.5, 1.56, 0.3]
     want = [[1, 1, 1, 1], [0.5, 0.5, 0.5, 0.5], [2.06, 2.06, 1.06, 1.06], [1.36, 1.36, 1.86, 1.86]]
     for u, w in zip(commands, want):

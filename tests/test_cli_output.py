@@ -125,6 +125,5 @@ def test_help_names_what_each_option_does():
         assert "(default: the embedded paper config)" not in acts[name]["config"].help
         assert "evolve." not in acts[name]["overrides"].help and "robot." in acts[name]["overrides"].help
     assert "study.grid_robots" in acts["evaluate"]["overrides"].help and "rollout." in acts["evaluate"]["overrides"].help
-    assert cli.REPRODUCE_STAGES == reproduce.STAGES
     assert all(stage in acts["reproduce"]["redo"].help for stage in reproduce.STAGES)
     assert ".gif" in acts["render"]["out"].help and "12.5" in acts["render"]["out"].help

@@ -39,7 +39,7 @@ from rich.console import Console
 from rich.table import Table
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, files, genome
+from mjx_fable import evolve, files, genome, robot
 from mjx_fable.bench import common
 from mjx_fable.physics import native
 
@@ -51,7 +51,7 @@ NATIVE_CHUNK_DOUBLES = 2**24  # cap on B x chunk x nstate of the native state bu
 
 def _open_loop(t, phase):
     """Open-loop hip torques (..., 4) at times t (...,): a sinusoid per robot with a per-leg phase."""
-    legs = np.arange(4) * (np.pi / 2)
+    legs = np.arange(robot.N_LEGS) * (np.pi / 2)
     return OPEN_LOOP_AMPLITUDE * np.sin(2 * np.pi * OPEN_LOOP_HZ * t[..., None] + phase[..., None] + legs)
 
 
@@ -93,7 +93,7 @@ def bench_mjx_step(s: common.Setup, batch: int, repeats: int, seed: int) -> dict
     data0 = s.problem.spec.data0
     rng = np.random.default_rng(seed)
     phase = jnp.asarray(rng.uniform(0, 2 * np.pi, batch), jnp.float32)  # U(0, 2 pi) per robot
-    legs = jnp.arange(4) * (jnp.pi / 2)
+    legs = jnp.arange(robot.N_LEGS) * (jnp.pi / 2)
     n = s.physics_steps
 
     def run(phase):

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from mjx_fable.control import cerebellum, pid
-from mjx_fable.robot import MOTOR_LIMIT
+from mjx_fable.robot import MOTOR_LIMIT, N_LEGS
 
 
 class ControlOutput(NamedTuple):
@@ -52,7 +52,7 @@ class Controller(NamedTuple):
 
 def _pid_only() -> Controller:
     def init(dtype):
-        return pid.init(cerebellum.N_LEGS, dtype)
+        return pid.init(N_LEGS, dtype)
 
     def step(pid_params, state, theta_ref, q_meas, dt, hyper=None):
         state, u_fb = pid.step(pid_params, state, theta_ref - q_meas, dt)
@@ -73,7 +73,7 @@ def _pid_cerebellum(cfg: cerebellum.CerebellumConfig) -> Controller:
     spec = cerebellum.make_spec(cfg, MOTOR_LIMIT)
 
     def init(dtype):
-        return PIDCerebellumState(pid.init(cerebellum.N_LEGS, dtype), cerebellum.init(spec, dtype))
+        return PIDCerebellumState(pid.init(N_LEGS, dtype), cerebellum.init(spec, dtype))
 
     def step(pid_params, state, theta_ref, q_meas, dt, hyper=None):
         pid_state, u_fb = pid.step(pid_params, state.pid, theta_ref - q_meas, dt)

@@ -41,8 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_fable.control import lwpr
+from mjx_fable.robot import N_LEGS
 
-N_LEGS = 4
 N_IN = 1 + N_LEGS  # this leg's reference angle and the four measured hip angles
 
 

@@ -28,9 +28,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mjx_fable.robot import N_LEGS  # noqa: F401 (one oscillator per leg; cpg.N_LEGS for callers)
+
 Array = jax.Array
 
-N_LEGS = 4
 
 DUTY_EPS = 0.01
 """Margin on the duty cycle: `phase_warp` clamps d to [DUTY_EPS, 1 - DUTY_EPS].

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from mjx_fable import files
+from mjx_fable import config as config_lib
+from mjx_fable import files, robot
 from mjx_fable.study import records
 
 SIMULATING = ("evolve", "select", "base", "dynamic", "grid")  # the stages that step physics
 
-ARMS = ("adapt_after_evo", "adapt_in_evo")
+ARMS = config_lib.STUDY_ARMS
 
 
 def _ms(values) -> str:
@@ -64,14 +65,16 @@ def budget_section(ctx, base, paper: dict) -> list[str]:
         return []
     doc = files.read_json(path, "torque budget")
     lo, hi = min(min(v) for v in paper["table3"].values()), max(max(v) for v in paper["table3"].values())
+    limit = f"{robot.MOTOR_LIMIT:g} N m"  # one command's
     lines = ["", "### Tracking against the torque budget", "",
              "The floor is the RMSE after learning of an ideal tracker (the reference's exact inverse dynamics "
              "plus a stiff PD, recomputed every physics step) held to the limit, in the air (torso held up) and "
              "on the floor: the scale of what the limit costs this reference, not a strict bound (a controller "
              "that anticipates saturation can beat it). The share of time the reference needs more than "
-             f"1.56 N m is the hard fact (mjx_fable.budget; docs/fidelity.md). The paper's Table 3 reports {lo:.3f}-{hi:.3f} rad.", "",
-             "| controller | RMSE after learning | floor in the air, 1.56 N m | floor on the floor, 1.56 N m | "
-             "time the reference needs > 1.56 N m (air, legs' mean) | floor with no limit (air) |",
+             f"{limit} is the hard fact (mjx_fable.budget; docs/fidelity.md). The paper's Table 3 reports "
+             f"{lo:.3f}-{hi:.3f} rad.", "",
+             f"| controller | RMSE after learning | floor in the air, {limit} | floor on the floor, {limit} | "
+             f"time the reference needs > {limit} (air, legs' mean) | floor with no limit (air) |",
              "|---|---:|---:|---:|---:|---:|"]
     for label, b in doc.items():
         if not isinstance(b, dict):  # format_version
