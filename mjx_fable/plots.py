@@ -368,7 +368,7 @@ def evolution_fitness(generation, best, mean, stem, title: str = "", ylabel: str
 
 def stars(p: float | None) -> str:
     """Significance label of a p-value: '***' p < 0.001, '**' p < 0.01, '*' p < 0.05, else 'n.s.'
-    (a NaN or None p, e.g. from a degenerate test — stats.py writes NaN as None — is 'n.s.')."""
+    (a NaN or None p, e.g. from a degenerate test — study/stats.py writes NaN as None — is 'n.s.')."""
     p = math.nan if p is None else float(p)
     if not (math.isnan(p) or 0.0 <= p <= 1.0):
         raise ValueError(f"p-value must lie in [0, 1], got {p}")

@@ -35,7 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import cerebellum, genome, robot, rollout
+from mjx_fable import genome, robot, rollout
+from mjx_fable.control import cerebellum
 
 
 def _machine() -> dict:

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_fable import lwpr  # noqa: E402
+from mjx_fable.control import lwpr  # noqa: E402
 
 C_LIBRARY_US = (1.0, 4.0)  # reference library, one update of one model, one core
 N_IN = 5

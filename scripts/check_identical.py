@@ -13,7 +13,7 @@ code before the change, then check the code after it against them, on the same m
 * evolve: configs/quick.yaml with 2 generations (native physics, the `pid` controller);
 * evolve_mjx: the MJX backend with the cerebellum learning in the loop and the Gazebo actuator, tiny;
 * evaluate: the first run's genome on 2 robots x 2 frictions x 2 repeats with encoder noise, as JSON;
-* reproduce: the whole study at quick scale with tests/test_reproduce.py's TINY sizes.
+* reproduce: the whole study at quick scale with tests/study/test_reproduce.py's TINY sizes.
 
 `compare` reads every file under both folders: JSON and JSON-lines with the wall-clock, machine and
 cache fields removed, `.npz` archives array by array (bits), CSV / YAML / Markdown as text with the
@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-# tests/test_reproduce.py's TINY: every stage of the study in a few minutes.
+# tests/study/test_reproduce.py's TINY: every stage of the study in a few minutes.
 TINY = [
     "evolve.generations=2", "evolve.population=4", "rollout.duration=0.5", "cerebellum.max_rfs=8",
     "study.select_top=2", "study.select_repeats=2", "study.max_batch=4",

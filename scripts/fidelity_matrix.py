@@ -35,7 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import cerebellum, genome, robot, rollout
+from mjx_fable import genome, physics, robot, rollout
+from mjx_fable.control import cerebellum
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDIES = ("reproduce_paper_cpu_native", "reproduce_paper_cpu_h200")
@@ -148,9 +149,9 @@ def run_setting(name, genomes, args) -> dict:
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(args.seed), i))(jnp.tile(jnp.arange(n_d), n_g))
     spec = rollout.for_call(spec, n_g * n_d)
     t0 = time.time()
-    with robot.physics_device(spec.backend):
+    with physics.device(spec.backend):
         fn = rollout.make_evaluate_flat(spec)
-        met, _ = fn(*robot.to_physics_device(spec.backend, (mjx.put_model(m), variants, params, keys)))
+        met, _ = fn(*physics.to_device(spec.backend, (mjx.put_model(m), variants, params, keys)))
         met = jax.tree.map(np.asarray, met)
     wall = time.time() - t0
     per = {

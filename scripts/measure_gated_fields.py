@@ -25,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import io_callback
 
-from mjx_fable import config, evolve, files, lwpr
+from mjx_fable import config, evolve, files
+from mjx_fable.control import lwpr
 
 
 def main() -> None:

@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import cerebellum, genome, robot, rollout
+from mjx_fable import genome, physics, robot, rollout
+from mjx_fable.control import cerebellum
 
 
 def sample(key: jax.Array, n: int, rcfg: rollout.RolloutConfig, noise: float | None = None
@@ -68,8 +69,8 @@ def measure(duration: float, n: int, max_rfs: int, seed: int, noise: float | Non
     names, params, variants = sample(k_sample, n, rcfg, noise)
     spec = rollout.for_call(spec, n)
     run = rollout.make_evaluate_flat(spec)
-    args = robot.to_physics_device(spec.backend, (mjx.put_model(m), variants, params, jax.random.split(k_run, n)))
-    with robot.physics_device(spec.backend):
+    args = physics.to_device(spec.backend, (mjx.put_model(m), variants, params, jax.random.split(k_run, n)))
+    with physics.device(spec.backend):
         t0 = time.perf_counter()
         compiled = run.lower(*args).compile()
         t1 = time.perf_counter()

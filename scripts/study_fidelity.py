@@ -139,7 +139,7 @@ def sampled_pd_radius(inertia: float, damping: float, kp: float, kd: float, dt: 
     """Spectral radius of one hip's sampled PD loop (> 1: unstable, a negative pole alternates sign).
 
     Plant I q'' + b q' = tau, tau held constant over dt (exact zero-order-hold discretisation); controller
-    tau_k = -Kp q_k - Kd (q_k - q_{k-1}) / dt, as pid.py (the slow integral term is left out). State
+    tau_k = -Kp q_k - Kd (q_k - q_{k-1}) / dt, as control/pid.py (the slow integral term is left out). State
     (q, v, q_prev). With b = 0 this is the Kd dt / I < 2 rule; with the hip damping the velocity settles
     within I / b, and the rule no longer applies.
     """

@@ -38,7 +38,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import cpg, genome, pid, robot, rollout
+from mjx_fable import genome, robot, rollout
+from mjx_fable.control import cpg, pid
 
 # Open-loop torque pattern of the parity check: tau_i(t) = A sin(2 pi f_i t + phase_i), |tau| <= A < 1.56.
 OPEN_LOOP_AMP = 1.0  # N m

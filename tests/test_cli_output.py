@@ -13,7 +13,8 @@ import pandas as pd
 import pytest
 
 from _stubs import bowl, stub_problem
-from mjx_fable import cli, evolve, reproduce
+from mjx_fable import cli, evolve
+from mjx_fable.study import reproduce
 
 ROOT = Path(__file__).resolve().parents[1]
 GENOME = ROOT / "benchmarks" / "evolve_default_cpu"

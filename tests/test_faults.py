@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 from _stubs import use_bowl
-from mjx_fable import cli, config, evolve, experiments, files, reproduce, robot
+from mjx_fable import cli, config, evolve, experiments, files, robot
+from mjx_fable.study import reproduce
 
 HERE = Path(__file__).resolve().parent
 STUB = ["name=stub", "rollout.duration=0.2", "evolve.generations=3", "evolve.population=4"]

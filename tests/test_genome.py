@@ -7,8 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_fable import cpg, genome
-from mjx_fable.pid import PIDParams
+from mjx_fable import genome
+from mjx_fable.control import cpg
+from mjx_fable.control.pid import PIDParams
 
 # Tables 1 and 2 of Massi et al. 2019, copied by hand: name -> (published initial, min, max).
 TABLES = {

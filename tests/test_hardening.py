@@ -18,7 +18,8 @@ from pathlib import Path
 import pytest
 
 from _stubs import use_bowl
-from mjx_fable import cache, cli, config, evolve, files, reproduce
+from mjx_fable import cache, cli, config, evolve, files
+from mjx_fable.study import reproduce
 
 HERE = Path(__file__).resolve().parent
 CONFIGS = HERE.parent / "configs"

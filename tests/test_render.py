@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_fable import cli, config, render, reproduce, robot
+from mjx_fable import cli, config, render, robot
 from mjx_fable.study import records
 
 GENOME = Path(__file__).resolve().parents[1] / "benchmarks" / "evolve_default_cpu"

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_fable import config, controller, evolve, genome, pid, robot, rollout
+from mjx_fable import config, control, evolve, genome, robot, rollout
+from mjx_fable.control import pid
 
 DT = 0.01  # s, the control period these tests are written for (pinned: the default is 20 ms)
 DURATION = 0.4  # s: 40 control steps, enough for the legs to move and the noise to matter
@@ -248,7 +249,7 @@ def test_build_problem_passes_the_controller_and_its_config():
     state = ctrl.init(jnp.float32)
     assert state.cerebellum.r.shape == (4, 7)  # four legs, K from the config
     with pytest.raises(ValueError, match="rollout.controller"):
-        controller.make("mpc")
+        control.make("mpc")
 
 
 def test_rmse_window_is_that_of_the_traced_steps_from_the_window_start(setup):
@@ -332,7 +333,7 @@ def test_distance_until_fall_is_read_from_the_trace_at_the_first_flip():
     import json
     from pathlib import Path
 
-    from mjx_fable import cerebellum
+    from mjx_fable.control import cerebellum
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "reproduce_paper_cpu_native" / "select" / "winners.json"
     params17 = json.loads(path.read_text())["winners"][0]["params"]

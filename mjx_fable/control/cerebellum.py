@@ -1,6 +1,6 @@
 """The cerebellum-like module: one unit learning machine (ULM) per leg (Massi et al. 2019, §2.2).
 
-A ULM is one LWPR model (the granular/cortical layer, ``mjx_fable.lwpr``) plus a Purkinje layer over
+A ULM is one LWPR model (the granular/cortical layer, ``mjx_fable.control.lwpr``) plus a Purkinje layer over
 the same receptive fields. For leg i, with x = (theta_ref_i, q_meas_1..4) (rad, shape (5,)) and the
 PID's torque u_fb,i (N m)::
 

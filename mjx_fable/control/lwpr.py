@@ -275,7 +275,7 @@ def hyper_from(config: LWPRConfig, w_gen, init_D, init_alpha, capacity=None, dty
     """Hyper-parameters from (traceable) scalars: init_D times the identity, init_alpha in every element,
     as the library's scalar setters do; capacity defaults to max_rfs. Values are not checked here (they
     may be traced): w_gen in (0, 1), init_D > 0, init_alpha > 0 and 1 <= capacity <= max_rfs are the
-    caller's to keep (mjx_fable.cerebellum.hyper checks concrete ones)."""
+    caller's to keep (mjx_fable.control.cerebellum.hyper checks concrete ones)."""
     n = config.n_in
     eye = jnp.eye(n, dtype=dtype)
     init_D = jnp.asarray(init_D, dtype)

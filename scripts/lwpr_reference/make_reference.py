@@ -1,4 +1,4 @@
-"""Reference data for tests/test_lwpr.py from the LWPR C library, via the generator lwpr_ref.c.
+"""Reference data for tests/control/test_lwpr.py from the LWPR C library, via the generator lwpr_ref.c.
 
 Reads the cross stream from tests/data/lwpr/cross.npz (X_stream/Y_stream order, X_test grid), runs the
 compiled generator once per setting and writes trace_cross_{setting}.npz and snap_cross_{setting}.npz
@@ -9,7 +9,7 @@ lwpr_predict fills a weights buffer), `test_weights_final` (1681, num_rfs): the 
 
     python scripts/lwpr_reference/make_reference.py --exe /tmp/lwpr_ref --out /tmp/ref noD noD_cerebellum
     python scripts/lwpr_reference/make_reference.py --exe /tmp/lwpr_ref --check default
-        # --check: compare with the files already in tests/data/lwpr instead of writing
+        # --check: compare with the files already in tests/control/data/lwpr instead of writing
 
 Settings: everything not named is the library default (lwpr_init_model).
 """
@@ -29,7 +29,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 DATA = ROOT / "tests" / "data" / "lwpr"
 
 SETTINGS = {
-    # the three published-library settings already in tests/data/lwpr (for --check)
+    # the three published-library settings already in tests/control/data/lwpr (for --check)
     "default": {},
     "lib_example": dict(init_D=50.0, init_alpha=250.0, w_gen=0.2),
     "fullD_meta": dict(init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=0, meta=1),
@@ -85,7 +85,7 @@ def nmse(pred, y):
 
 
 def check(trace, snap, setting):
-    """Max differences against the files in tests/data/lwpr; returns True if every array of the files
+    """Max differences against the files in tests/control/data/lwpr; returns True if every array of the files
     is there with its shape and dtype, num_rfs are equal and the float arrays agree to 1e-12."""
     with np.load(DATA / f"trace_cross_{setting}.npz") as f:
         ref_t = {k: f[k] for k in f.files}
@@ -117,8 +117,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("settings", nargs="+", choices=sorted(SETTINGS))
     p.add_argument("--exe", required=True, help="the compiled lwpr_ref")
-    p.add_argument("--out", default=str(DATA), help="folder for the .npz files (default tests/data/lwpr)")
-    p.add_argument("--check", action="store_true", help="compare with tests/data/lwpr, write nothing")
+    p.add_argument("--out", default=str(DATA), help="folder for the .npz files (default tests/control/data/lwpr)")
+    p.add_argument("--check", action="store_true", help="compare with tests/control/data/lwpr, write nothing")
     p.add_argument("--snapshots", default=",".join(map(str, SNAPSHOTS)))
     a = p.parse_args(argv)
     with np.load(DATA / "cross.npz") as f:

@@ -9,7 +9,8 @@ import json
 
 import pytest
 
-from mjx_fable import robot, bench, cli
+from mjx_fable import bench, cli, robot
+from mjx_fable.bench import common, settings
 from mjx_fable import config as config_lib
 
 
@@ -38,7 +39,7 @@ def test_bench_writes_json(tmp_path):
 
 def test_bench_rejects_bad_batches():
     with pytest.raises(config_lib.ConfigError, match="--batches"):
-        bench._parse_batches("1,x")
+        common.parse_batches("1,x")
 
 
 def test_bench_backends_part_times_both_backends(tmp_path):
@@ -68,14 +69,12 @@ def test_bench_warm_start_part_reports_cold_and_warm(tmp_path):
 
 
 def test_settings_foot_shapes_change_the_contacts():
-    from mjx_fable import bench_settings, robot
-
-    box = bench_settings.constraint_counts(robot.load_model(robot.RobotConfig()))
-    sphere = bench_settings.constraint_counts(robot.load_model(robot.RobotConfig(foot="sphere")))
-    no_torso = bench_settings.constraint_counts(robot.load_model(robot.RobotConfig(foot="sphere", torso_contact=False)))
+    box = settings.constraint_counts(robot.load_model(robot.RobotConfig()))
+    sphere = settings.constraint_counts(robot.load_model(robot.RobotConfig(foot="sphere")))
+    no_torso = settings.constraint_counts(robot.load_model(robot.RobotConfig(foot="sphere", torso_contact=False)))
     assert box["contacts"] == 16 and sphere["contacts"] == 4  # 4 per foot box, 1 per sphere, standing
     assert sphere["constraint_rows"] < box["constraint_rows"] and no_torso["contacts"] == 4
-    names = [name for name, _ in bench_settings.SETTINGS]
+    names = [name for name, _ in settings.SETTINGS]
     assert names[0] == "box elliptic 8/8" and len(set(names)) == len(names)
 
 

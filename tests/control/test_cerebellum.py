@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_fable import cerebellum, config, controller, genome, lwpr, robot, rollout
+from mjx_fable import config, control, genome, robot, rollout
+from mjx_fable.control import cerebellum, lwpr
 
-_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "validate_physics.py"
+_SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "validate_physics.py"
 _spec = importlib.util.spec_from_file_location("validate_physics", _SCRIPT)
 vp = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(vp)
@@ -358,7 +359,7 @@ def test_no_nan_at_the_corners_and_overflow_is_harmless(corners):
 def test_state_is_fresh_in_every_rollout(corners):
     """The ULMs are created empty inside every rollout (controller.init), so nothing learnt survives an
     evaluation: a second call on the same inputs gives the same results, bit for bit."""
-    fresh = controller.make("pid+cerebellum").init(jnp.float32).cerebellum
+    fresh = control.make("pid+cerebellum").init(jnp.float32).cerebellum
     assert np.all(np.asarray(fresh.lwpr.n_rfs) == 0) and not np.any(np.asarray(fresh.r))
     _, first, second = corners
     for a, b in zip(first, second):

@@ -1,4 +1,4 @@
-"""The controllers behind controller.Controller, checked on a rollout's trace of every control step: the
+"""The controllers behind control.Controller, checked on a rollout's trace of every control step: the
 command each one sends is Eq. 10 (pid: clip(u_fb); pid+cerebellum: clip(u_fb + u_lwpr + u_pl)), recomputed
 here in NumPy from the trace's own u_fb, u_lwpr and u_pl."""
 
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_fable import cerebellum, genome, robot, rollout
+from mjx_fable import genome, robot, rollout
+from mjx_fable.control import cerebellum
 
 DURATION = 0.5  # s: 50 control steps, enough for the ULMs to grow fields and the Purkinje weights to act
 K = 8  # receptive fields per leg: small (the cost), and nothing here depends on it

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_fable import cpg
+from mjx_fable.control import cpg
 
 TWO_PI = 2.0 * math.pi
 TABLE1_DUTY = (0.12, 0.75, 0.40, 0.85)  # Table 1 initial duty cycles, legs 1..4

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_fable import cerebellum, genome, lwpr, robot, rollout
+from mjx_fable import genome, robot, rollout
+from mjx_fable.control import cerebellum, lwpr
 from mjx_fable.experiments import _enable_x64
 
 DURATION = 0.5  # s, 50 control steps: the fields are created in the first steps

@@ -1,6 +1,6 @@
 """Tests of mjx_fable.lwpr against the reference LWPR C library (1.2.6) and ALGORITHM.md.
 
-Reference data (tests/data/lwpr; docs/lwpr.md, "Reference data"): the library's outputs on the 2-D
+Reference data (tests/control/data/lwpr; docs/lwpr.md, "Reference data"): the library's outputs on the 2-D
 "cross" benchmark for five settings: per-update return values, field counts, full state snapshots,
 test-grid predictions and confidence bounds. Three (distance-metric learning on) are copied from
 shared/lwpr/reference; the two `noD*` settings (update_D off, as the paper's authors ran LWPR) were
@@ -20,7 +20,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from mjx_fable import lwpr  # noqa: E402
+from mjx_fable.control import lwpr  # noqa: E402
 
 DATA = pathlib.Path(__file__).parent / "data" / "lwpr"
 K_CROSS = 64  # capacity for the cross runs: the library needs at most 47 fields there
@@ -597,7 +597,7 @@ def test_gated_passes_in_float32_with_the_cerebellums_five_inputs():
     """The cerebellum's own setting (5 inputs, K = 128, its Table 2 hyper-parameters, float32) on a
     limit-cycle stream: the gated update keeps the dense one's field count at every step and its
     predictions to float32 rounding carried through the stream (1e-4 of the target's range)."""
-    from mjx_fable import cerebellum
+    from mjx_fable.control import cerebellum
 
     t = np.arange(1500) * 0.01
     a = 2 * np.pi * 1.2 * t

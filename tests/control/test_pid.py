@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_fable import pid
+from mjx_fable.control import pid
 
 # Hand-worked example: kp = 2, ki = 0.5, kd = 0.1, dt = 0.1 s, errors 1.0, 0.5, -0.5 rad.
 #   k=1: I = 0 + 1.0*0.1 = 0.10;             D = 0 (first step);       u = 2*1.0  + 0.5*0.10 + 0      =  2.05

@@ -2,8 +2,8 @@
 
 On this CPU machine auto is always native. On an accelerator machine (faked here by making
 `jax.default_backend()` answer "gpu" to mjx_fable's own calls) auto is native up to
-`robot.native_max_batch()` rollouts and MJX above, and a native evolution or test chunk runs on the host
-CPU device (`robot.physics_device`). The fake cannot move arrays between devices (there is one), so the
+`physics.native_max_batch()` rollouts and MJX above, and a native evolution or test chunk runs on the host
+CPU device (`physics.device`). The fake cannot move arrays between devices (there is one), so the
 tests check the rule, that the host path runs end to end under its device context, and that it gives
 the same result bit for bit.
 """
@@ -15,7 +15,8 @@ import pytest
 
 from mujoco import mjx
 
-from mjx_fable import config, evolve, experiments, native, physics, robot, rollout
+from mjx_fable import config, evolve, experiments, physics, robot, rollout
+from mjx_fable.physics import native
 
 TINY = ["evolve.generations=1", "evolve.population=4", "rollout.duration=0.2", "cerebellum.max_rfs=8"]
 
@@ -28,40 +29,40 @@ def fake_gpu(monkeypatch):
 
 def test_on_the_cpu_auto_is_native_at_every_batch_and_mjx_when_sharded():
     for batch in (1, 10, 10**6):
-        assert robot.stage_backend("auto", batch) == "native"
-    assert robot.stage_backend("auto", 10, sharded=True) == "mjx"
-    assert robot.stage_backend("mjx", 1) == "mjx"
-    assert not robot.on_host("native") and not robot.on_host("mjx")
+        assert physics.choose("auto", batch) == "native"
+    assert physics.choose("auto", 10, sharded=True) == "mjx"
+    assert physics.choose("mjx", 1) == "mjx"
+    assert not physics.on_host("native") and not physics.on_host("mjx")
 
 
 def test_on_an_accelerator_auto_is_native_up_to_the_crossover_then_mjx(fake_gpu, monkeypatch):
-    limit = robot.native_max_batch()
-    assert limit == robot.NATIVE_BATCH_PER_THREAD * native.default_threads() > 0
-    assert robot.stage_backend("auto", limit) == "native"
-    assert robot.stage_backend("auto", limit + 1) == "mjx"
-    assert robot.stage_backend("auto", 1, sharded=True) == "mjx"
-    assert robot.stage_backend("native", 10**6) == "native"  # an explicit choice stands
-    # Inside an already placed program auto stays MJX (resolve_backend is what jitted code calls).
-    assert robot.resolve_backend("auto", 1) == "mjx"
-    assert robot.on_host("native") and not robot.on_host("mjx")
+    limit = physics.native_max_batch()
+    assert limit == physics.NATIVE_BATCH_PER_THREAD * native.default_threads() > 0
+    assert physics.choose("auto", limit) == "native"
+    assert physics.choose("auto", limit + 1) == "mjx"
+    assert physics.choose("auto", 1, sharded=True) == "mjx"
+    assert physics.choose("native", 10**6) == "native"  # an explicit choice stands
+    # Inside an already placed program auto stays MJX (physics.resolve is what jitted code calls).
+    assert physics.resolve("auto", 1) == "mjx"
+    assert physics.on_host("native") and not physics.on_host("mjx")
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "5")
-    assert robot.native_max_batch() == 5
-    assert robot.stage_backend("auto", 5) == "native" and robot.stage_backend("auto", 6) == "mjx"
+    assert physics.native_max_batch() == 5
+    assert physics.choose("auto", 5) == "native" and physics.choose("auto", 6) == "mjx"
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "many")
     with pytest.raises(config.ConfigError, match="MJX_FABLE_NATIVE_MAX_BATCH"):
-        robot.native_max_batch()
+        physics.native_max_batch()
 
 
 def test_physics_device_places_new_arrays_and_programs_on_the_host(fake_gpu):
     cpu = jax.devices("cpu")[0]
-    with robot.physics_device("native"):
+    with physics.device("native"):
         x = jnp.ones(3)
         y = jax.jit(lambda a: a * 2)(x)
     assert x.devices() == {cpu} and y.devices() == {cpu}
-    moved = robot.to_physics_device("native", {"a": np.zeros(2)})
+    moved = physics.to_device("native", {"a": np.zeros(2)})
     assert moved["a"].devices() == {cpu}
     untouched = {"a": np.zeros(2)}
-    assert robot.to_physics_device("mjx", untouched) is untouched
+    assert physics.to_device("mjx", untouched) is untouched
 
 
 def test_a_sweep_chooses_one_backend_for_the_batch_of_all_its_arms(fake_gpu, monkeypatch):
@@ -203,7 +204,7 @@ def test_evaluate_and_render_choose_by_the_rule_too(fake_gpu, monkeypatch):
 
     from mjx_fable import render
 
-    folder = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "evolve_default_cpu"  # a saved run
+    folder = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "evolve_default_cpu"  # a saved run
     cfg = config.load(folder / "config.yaml", ["rollout.duration=0.1", "rollout.trace_every=5"])
     x, _ = experiments.load_genome(folder / "best_genome.json", evolve.genome.genome_spec(evolve_pid=True))
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "2")

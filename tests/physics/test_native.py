@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_fable import config, genome, native, robot, rollout
+from mjx_fable import config, genome, physics, robot, rollout
+from mjx_fable.physics import native
 from mjx_fable.experiments import _enable_x64
 
 # mujoco.rollout starts every call (one control step) with a zero warm start, where a continuous
@@ -164,9 +165,9 @@ def test_mjx_and_native_backends_agree_on_the_table1_gait():
 
 def test_backend_resolution_and_config():
     assert jax.default_backend() == "cpu"
-    assert robot.resolve_backend("auto", 10) == "native"
-    assert robot.resolve_backend("auto", 10, sharded=True) == "mjx"
-    assert robot.resolve_backend("mjx", 10) == "mjx"
+    assert physics.resolve("auto", 10) == "native"
+    assert physics.resolve("auto", 10, sharded=True) == "mjx"
+    assert physics.resolve("mjx", 10) == "mjx"
     assert config.load(None, ["robot.backend=native"]).robot.backend == "native"
     with pytest.raises(config.ConfigError, match="robot.backend"):
         config.load(None, ["robot.backend=gpu"])

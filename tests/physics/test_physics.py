@@ -20,7 +20,7 @@ from mujoco import mjx
 
 from mjx_fable import genome, robot, rollout
 
-_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "validate_physics.py"
+_SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "validate_physics.py"
 _spec = importlib.util.spec_from_file_location("validate_physics", _SCRIPT)
 vp = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(vp)

@@ -10,10 +10,11 @@ import pandas as pd
 import pytest
 import yaml
 
-from mjx_fable import cli, config, files, reproduce
-from mjx_fable import report as reportlib
+from mjx_fable import cli, config, files
+from mjx_fable.study import reproduce
+from mjx_fable.study import report as reportlib
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 # `--scale quick` shrunk further so the whole protocol runs in about a minute of compute: every test
 # after the evolution has the same 0.5 s horizon, trace and chunk of 4 rollouts, so the selection, base
@@ -186,7 +187,7 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
 
 
 def test_a_stage_that_ran_native_beside_a_gpu_names_the_host_in_the_report():
-    from mjx_fable import report
+    from mjx_fable.study import report
 
     gpu = {"backend": "gpu", "device": "NVIDIA H200", "cpus": 16}
     assert report.stage_device({"machine": gpu, "physics": ["native"]}) == "host CPU (16 cores; NVIDIA H200 idle)"

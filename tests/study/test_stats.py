@@ -12,7 +12,7 @@ import pytest
 import scipy.stats
 from statsmodels.stats.anova import AnovaRM
 
-from mjx_fable import stats
+from mjx_fable.study import stats
 
 CONTROLLERS = ("adapt-after-evo", "adapt-in-evo")
 GROUNDS = (0.3, 0.5, 0.95)
