@@ -49,6 +49,23 @@ TABLE1_INITIAL_RAW = {
     "offset_lf_deg": -20.8, "offset_rf_deg": 18.53, "offset_lh_deg": -17.96, "offset_rh_deg": 52.72,
 }
 TABLE2_INITIAL = {"kp": 0.81, "ki": 0.005, "kd": 0.040}
+TABLE2_RESULT_AFTER_EVO = {"kp": 0.86, "ki": 0.005, "kd": 0.022}  # adapt-after-evo's evolved gains
+# Table 1's "Results" columns: the paper's two evolved gaits, each with its gains (Table 2's result for
+# adapt-after-evo, the fixed gains for adapt-in-evo), as physical parameter dicts.
+TABLE1_RESULTS = {
+    "adapt_after_evo": {
+        "mu_front": 1.04, "mu_hind": 0.69, "omega": 4.9, "phase_12": 1.19, "phase_23": 5.9, "phase_34": 1.4,
+        "duty_1": 0.88, "duty_2": 0.57, "duty_3": 0.84, "duty_4": 0.9,
+        "offset_lf_deg": -12.73, "offset_rf_deg": 36.58, "offset_lh_deg": 57.24, "offset_rh_deg": 8.64,
+        **TABLE2_RESULT_AFTER_EVO,
+    },
+    "adapt_in_evo": {
+        "mu_front": 1.46, "mu_hind": 0.71, "omega": 8.57, "phase_12": 0.38, "phase_23": 3.42, "phase_34": 3.32,
+        "duty_1": 0.29, "duty_2": 0.73, "duty_3": 0.28, "duty_4": 0.69,
+        "offset_lf_deg": 22.3, "offset_rf_deg": -10.9, "offset_lh_deg": 52.47, "offset_rh_deg": 26.79,
+        **TABLE2_INITIAL,
+    },
+}
 
 BOUNDS = {
     "mu_front": (0.5, 1.56), "mu_hind": (0.5, 1.56), "omega": (1.0, 10.0),

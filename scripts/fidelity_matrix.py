@@ -41,18 +41,6 @@ from mjx_fable.control import cerebellum
 ROOT = Path(__file__).resolve().parents[1]
 STUDIES = ("reproduce_paper_cpu_native", "reproduce_paper_cpu_h200")
 
-# Table 1 "Results" columns (the paper's two winners), as in scripts/study_fidelity.py.
-_CPG_AFTER = dict(
-    mu_front=1.04, mu_hind=0.69, omega=4.9, phase_12=1.19, phase_23=5.9, phase_34=1.4,
-    duty_1=0.88, duty_2=0.57, duty_3=0.84, duty_4=0.9,
-    offset_lf_deg=-12.73, offset_rf_deg=36.58, offset_lh_deg=57.24, offset_rh_deg=8.64,
-)
-_CPG_IN = dict(
-    mu_front=1.46, mu_hind=0.71, omega=8.57, phase_12=0.38, phase_23=3.42, phase_34=3.32,
-    duty_1=0.29, duty_2=0.73, duty_3=0.28, duty_4=0.69,
-    offset_lf_deg=22.3, offset_rf_deg=-10.9, offset_lh_deg=52.47, offset_rh_deg=26.79,
-)
-
 # What main had before issue 17, and what the DTU group's code does (docs/decisions.md cites each).
 # Every choice pinned, so that a setting means the same whatever the defaults become.
 OLD_CB = dict(update_D=True, lwpr_target="clipped", purkinje_order="before", purkinje_fields="all",
@@ -113,8 +101,8 @@ def load_genomes(n_random: int, seed: int) -> list[tuple[str, bool, dict]]:
         out.append((f"{study}:adapt_in_evo", False, {**rec["runs"][0]["params"], **rec["pid"]}))
         win = json.loads((folder / "select" / "winners.json").read_text())["winners"][0]
         out.append((f"{study}:adapt_after_evo", True, dict(win["params"])))
-    out.append(("paper_table1:adapt_in_evo", False, {**_CPG_IN, **genome.TABLE2_INITIAL}))
-    out.append(("paper_table1:adapt_after_evo", True, {**_CPG_AFTER, "kp": 0.86, "ki": 0.005, "kd": 0.022}))
+    out.append(("paper_table1:adapt_in_evo", False, dict(genome.TABLE1_RESULTS["adapt_in_evo"])))
+    out.append(("paper_table1:adapt_after_evo", True, dict(genome.TABLE1_RESULTS["adapt_after_evo"])))
     g14 = genome.genome_spec(evolve_pid=False)
     z = genome.initial_search(g14) + 0.3 * jax.random.normal(jax.random.key(seed), (n_random, g14.size))  # CMA-ES gen 0
     for i in range(n_random):

@@ -50,21 +50,10 @@ from mujoco import mjx
 
 from mjx_fable import genome, robot, rollout
 
-# Table 1 "Results" columns with Table 2's gains (the paper's two winners) and the initial genome.
-_CPG_AFTER = dict(
-    mu_front=1.04, mu_hind=0.69, omega=4.9, phase_12=1.19, phase_23=5.9, phase_34=1.4,
-    duty_1=0.88, duty_2=0.57, duty_3=0.84, duty_4=0.9,
-    offset_lf_deg=-12.73, offset_rf_deg=36.58, offset_lh_deg=57.24, offset_rh_deg=8.64,
-)
-_CPG_IN = dict(
-    mu_front=1.46, mu_hind=0.71, omega=8.57, phase_12=0.38, phase_23=3.42, phase_34=3.32,
-    duty_1=0.29, duty_2=0.73, duty_3=0.28, duty_4=0.69,
-    offset_lf_deg=22.3, offset_rf_deg=-10.9, offset_lh_deg=52.47, offset_rh_deg=26.79,
-)
 GENOMES = {
     "initial": dict(genome.INITIAL),  # Table 1 initial (mu_front clipped to 1.56) + Table 2 initial gains
-    "after_evo": {**_CPG_AFTER, "kp": 0.86, "ki": 0.005, "kd": 0.022},  # Table 2 result gains
-    "in_evo": {**_CPG_IN, **genome.TABLE2_INITIAL},  # fixed gains 0.81 / 0.005 / 0.040, PID only
+    "after_evo": dict(genome.TABLE1_RESULTS["adapt_after_evo"]),  # Table 2 result gains
+    "in_evo": dict(genome.TABLE1_RESULTS["adapt_in_evo"]),  # fixed gains 0.81 / 0.005 / 0.040, PID only
 }
 
 NOMINAL_DAMPING = 0.15  # N m s/rad, the MJCF's hip damping (the nominal robot)

@@ -140,12 +140,12 @@ class CerebellumSpec:
     lwpr: lwpr.LWPRConfig
     beta: float
     motor_limit: float
-    lwpr_target: str = "clipped"
-    purkinje_order: str = "after"
-    purkinje_fields: str = "trusted"
-    purkinje_output: str = "pl"
-    purkinje_antiwindup: bool = False
-    purkinje_leak: float = 1e-3
+    lwpr_target: str = CerebellumConfig.lwpr_target  # the loop's choices default to the config's
+    purkinje_order: str = CerebellumConfig.purkinje_order
+    purkinje_fields: str = CerebellumConfig.purkinje_fields
+    purkinje_output: str = CerebellumConfig.purkinje_output
+    purkinje_antiwindup: bool = CerebellumConfig.purkinje_antiwindup
+    purkinje_leak: float = CerebellumConfig.purkinje_leak
 
 
 def make_spec(cfg: CerebellumConfig, motor_limit: float) -> CerebellumSpec:
