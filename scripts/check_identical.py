@@ -25,6 +25,7 @@ per differing file and exits 1 if any differ.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import re
@@ -35,15 +36,16 @@ from pathlib import Path
 
 import numpy as np
 
-# tests/study/test_reproduce.py's TINY: every stage of the study in a few minutes.
-TINY = [
-    "evolve.generations=2", "evolve.population=4", "rollout.duration=0.5", "cerebellum.max_rfs=8",
-    "study.select_top=2", "study.select_repeats=2", "study.max_batch=4",
-    "study.base_repeats=2", "study.base_duration=0.5", "study.base_window=[0.2,0.5]",
-    "study.grid_robots=3", "study.grid_repeats=2", "study.grid_duration=0.5", "study.grid_window=[0.2,0.5]",
-    "study.dynamic_repeats=2", "study.dynamic_duration=0.5", "study.dynamic_window=[0.2,0.5]",
-    "study.dynamic_schedule=[[0,1.0],[0.2,0.0],[0.36,0.5]]", "study.trace_every=5",
-]
+def _tiny() -> list[str]:
+    """tests/study/test_reproduce.py's TINY (one source): every stage of the study in a few minutes."""
+    path = Path(__file__).resolve().parents[1] / "tests" / "study" / "test_reproduce.py"
+    spec = importlib.util.spec_from_file_location("_test_reproduce", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return list(mod.TINY)
+
+
+TINY = _tiny()
 
 
 def commands(tree: Path, out: Path) -> list[tuple[str, list[str]]]:
