@@ -226,7 +226,7 @@ def friction_response(traces: dict[str, dict], stem) -> list[Path]:
 
 
 def grid_bars(table, stem, simple_effects=None, dv="distance", controller="controller", ground="ground", *,
-              robot="robot", ylabel: str | None = None) -> list[Path]:
+              robot="robot", ylabel: str | None = None, points: bool = False, title: str = "") -> list[Path]:
     """Fig. 6: `dv` per ground (x groups) and controller (bars), mean +- std over robots.
 
     table: a DataFrame, or a dict of equal-length 1-D arrays, in long form with one row per trial and
@@ -237,26 +237,39 @@ def grid_bars(table, stem, simple_effects=None, dv="distance", controller="contr
     numerically if numeric, else by first appearance; controllers by first appearance.
     simple_effects: None, or a list of {"ground": g, "p": p} (one per ground at most), the p-value of
     the controller effect at ground g; drawn as stars above the group (see `stars`).
-    CSV columns: <ground>, <controller>, n_robots, n_trials, <dv>_mean, <dv>_std, p, stars
-    (p and stars empty where no simple effect was given).
+    robot: the column of the unit the bar is a statistic over ("run" for the study's winners over its
+    evolutions: each run's mean over its robots and repetitions is one unit).
+    points: also draw each unit's cell mean as a dot over its bar (spread across the bar's width in the
+    units' order of appearance).
+    title: a line above the figure (e.g. what the units and the p-values are).
+    CSV columns: <ground>, <controller>, n_<robot>s, n_trials, <dv>_mean, <dv>_std, p, stars
+    (p and stars empty where no simple effect was given); with points, two more, series ("bar" or
+    "point") and <robot> (the unit of a point row, whose <dv>_mean is that unit's cell mean and
+    n_<robot>s is 1; empty for a bar row).
     """
     df = _check_table(table, (robot, controller, ground, dv), dv)
     grounds = _ordered(df[ground])
     controllers = list(pd.unique(df[controller]))
     effects = _check_effects(simple_effects, grounds)
 
-    rows = []
+    n_units = f"n_{robot}s"
+    rows, dots, unit_means = [], [], []
     for g in grounds:
         for c in controllers:
             cell = df[(df[ground] == g) & (df[controller] == c)]
-            per_robot = np.array([np.mean(v.to_numpy(float)) for _, v in cell.groupby(robot, sort=False)[dv]])
-            n = per_robot.size
-            mean = float(np.mean(per_robot)) if n else math.nan
-            std = float(np.std(per_robot, ddof=1)) if n > 1 else math.nan
+            units = cell.groupby(robot, sort=False)[dv]
+            per_unit = np.array([np.mean(v.to_numpy(float)) for _, v in units])
+            n = per_unit.size
+            mean = float(np.mean(per_unit)) if n else math.nan
+            std = float(np.std(per_unit, ddof=1)) if n > 1 else math.nan
             p = effects.get(_key(g))
-            rows.append({ground: g, controller: c, "n_robots": n, "n_trials": len(cell), f"{dv}_mean": mean,
+            rows.append({ground: g, controller: c, n_units: n, "n_trials": len(cell), f"{dv}_mean": mean,
                          f"{dv}_std": std, "p": math.nan if p is None else p,
                          "stars": "" if p is None else stars(p)})
+            unit_means.append(per_unit)
+            dots += [{ground: g, controller: c, n_units: 1, "n_trials": len(v), f"{dv}_mean": m, f"{dv}_std": math.nan,
+                      "p": math.nan, "stars": "", "series": "point", robot: unit}
+                     for (unit, v), m in zip(units, per_unit)]
     out = pd.DataFrame(rows)
 
     fig = _figure((max(4.5, 1.2 + 0.7 * len(grounds) * len(controllers)), 3.6))
@@ -265,21 +278,27 @@ def grid_bars(table, stem, simple_effects=None, dv="distance", controller="contr
     x0 = np.arange(len(grounds), dtype=float)
     means = out[f"{dv}_mean"].to_numpy().reshape(len(grounds), len(controllers))
     stds = out[f"{dv}_std"].to_numpy().reshape(len(grounds), len(controllers))
+    reach = np.where(np.isfinite(stds), means + stds, means)  # the highest ink of each bar, for the stars
     for j, c in enumerate(controllers):
         xs = x0 + (j - (len(controllers) - 1) / 2) * width
         ax.bar(xs, np.nan_to_num(means[:, j], nan=0.0), width * 0.95, color=f"C{j}", label=_display(c),
                edgecolor="black", linewidth=0.5)  # a NaN bar is drawn flat (absent); its CSV row says NaN
         ax.errorbar(xs, means[:, j], yerr=np.where(np.isfinite(stds[:, j]), stds[:, j], 0.0), fmt="none",
                     ecolor="black", capsize=3, lw=0.8)
-    top = np.nanmax(np.where(np.isfinite(stds), means + stds, means)) if np.isfinite(means).any() else 1.0
+        for i in range(len(grounds) if points else 0):
+            ys = unit_means[i * len(controllers) + j]
+            spread = np.linspace(-0.25, 0.25, ys.size) * width if ys.size > 1 else np.zeros(ys.size)
+            ax.scatter(xs[i] + spread, ys, s=14, color="white", edgecolors="black", linewidths=0.7, zorder=3,
+                       label=f"one {robot}" if (i, j) == (0, 0) else None)
+            if np.isfinite(ys).any():
+                reach[i, j] = np.fmax(reach[i, j], np.nanmax(ys))
+    top = np.nanmax(reach) if np.isfinite(reach).any() else 1.0
     pad = 0.05 * (abs(top) if top else 1.0)
     for i, g in enumerate(grounds):
         p = effects.get(_key(g))
         if p is None:
             continue
-        group_top = np.nanmax(np.where(np.isfinite(stds[i]), means[i] + stds[i], means[i])) \
-            if np.isfinite(means[i]).any() else top
-        y = group_top + pad
+        y = (np.nanmax(reach[i]) if np.isfinite(reach[i]).any() else top) + pad
         half = 0.4 - width / 2
         ax.plot([x0[i] - half, x0[i] - half, x0[i] + half, x0[i] + half], [y - pad / 3, y, y, y - pad / 3],
                 color="black", lw=0.8)
@@ -293,8 +312,69 @@ def grid_bars(table, stem, simple_effects=None, dv="distance", controller="contr
     default_label = "distance covered D (m)" if dv == "distance" else str(dv)
     ax.set_ylabel(default_label if ylabel is None else ylabel)
     # Above the axes, so that it never covers a bar, an error bar or a p-value.
-    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(controllers), fontsize="small", frameon=False)
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(controllers) + points, fontsize="small",
+              frameon=False)
+    if title:
+        fig.suptitle(title, fontsize="small")
+    if points:
+        out = pd.concat([out.assign(series="bar", **{robot: pd.NA}), pd.DataFrame(dots)], ignore_index=True)
     return _save(fig, [out], stem)
+
+
+def run_distribution(values, stem, dv="distance", test="test", arm="arm", run="run", *,
+                     ylabel: str | None = None) -> list[Path]:
+    """The winners' `dv` over the runs (evolve.n_runs > 1): per test (x groups) and arm (boxes), a box
+    over the quartiles with the median as a line and whiskers to the min and max, and every run as a dot.
+
+    values: a DataFrame or a dict of equal-length 1-D arrays, one row per test, arm and run (e.g. each
+    run's winner's mean distance in that test). Tests and arms in order of first appearance. Quartiles
+    by linear interpolation (numpy's default), over the finite values of a box (a NaN run is left out
+    of its box and drawn nowhere; its CSV row says NaN).
+    CSV columns: <test>, <arm>, series (run | median | q25 | q75 | min | max), <run> (the run of a "run"
+    row, empty otherwise), value.
+    """
+    df = _check_table(values, (test, arm, run, dv), dv)
+    dup = df.duplicated([test, arm, run])
+    if dup.any():
+        first = ", ".join(f"{c}={_plain(df[dup].iloc[0][c])!r}" for c in (test, arm, run))
+        raise ValueError(f"values: {int(dup.sum())} repeated row(s) for one {test}, {arm} and {run}, the first "
+                         f"{first} (one value per run)")
+    tests, arms = list(pd.unique(df[test])), list(pd.unique(df[arm]))
+    fig = _figure((max(4.5, 1.2 + 0.6 * len(tests) * len(arms)), 3.6))
+    ax = fig.add_subplot()
+    width = 0.8 / len(arms)
+    x0 = np.arange(len(tests), dtype=float)
+    frames = []
+    for j, a in enumerate(arms):
+        xs = x0 + (j - (len(arms) - 1) / 2) * width
+        boxes, positions = [], []
+        for i, t in enumerate(tests):
+            cell = df[(df[test] == t) & (df[arm] == a)]
+            v = cell[dv].to_numpy(float)
+            fin = v[np.isfinite(v)]
+            frames.append(pd.DataFrame({test: t, arm: a, "series": "run", run: cell[run].to_numpy(), "value": v}))
+            if fin.size == 0:
+                continue
+            q25, med, q75 = np.percentile(fin, [25.0, 50.0, 75.0])
+            box = {"med": med, "q1": q25, "q3": q75, "whislo": float(np.min(fin)), "whishi": float(np.max(fin))}
+            frames.append(pd.DataFrame({test: t, arm: a, "series": ["median", "q25", "q75", "min", "max"], run: pd.NA,
+                                        "value": [med, q25, q75, box["whislo"], box["whishi"]]}))
+            boxes.append(box)
+            positions.append(xs[i])
+            spread = np.linspace(-0.2, 0.2, v.size) * width if v.size > 1 else np.zeros(v.size)
+            ax.scatter(xs[i] + spread, v, s=14, color="white", edgecolors="black", linewidths=0.7, zorder=3,
+                       label="one run" if (i, j) == (0, 0) else None)
+        if boxes:
+            ax.bxp(boxes, positions=positions, widths=width * 0.8, showfliers=False, patch_artist=True,
+                   boxprops={"facecolor": f"C{j}", "alpha": 0.6}, medianprops={"color": "black"})
+        ax.plot([], [], color=f"C{j}", lw=6, alpha=0.6, label=_display(a))
+    ax.set_xticks(x0, [str(t) for t in tests])
+    ax.set_xlabel("test")
+    default_label = "distance covered D (m), one run's mean" if dv == "distance" else str(dv)
+    ax.set_ylabel(default_label if ylabel is None else ylabel)
+    ax.grid(True, axis="y", lw=0.3, alpha=0.5)
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(arms) + 1, fontsize="small", frameon=False)
+    return _save(fig, frames, stem)
 
 
 def fitness_curves(curves: dict[str, np.ndarray], stem, ylabel="best distance (m)") -> list[Path]:
@@ -516,6 +596,11 @@ def _key(g):
     if isinstance(g, (int, float, np.integer, np.floating)):
         return ("n", float(g))
     return ("s", str(g))
+
+
+def _plain(v):
+    """A numpy scalar as the Python one (for messages: 0, not np.int64(0))."""
+    return v.item() if isinstance(v, np.generic) else v
 
 
 def _ordered(col: pd.Series) -> list:

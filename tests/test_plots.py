@@ -224,6 +224,52 @@ def test_grid_bars_string_grounds_keep_first_appearance(tmp_path):
     assert list(df.stars.fillna("")) == ["", "", "n.s.", "n.s.", "n.s.", "n.s."]
 
 
+def test_grid_bars_over_runs_draws_each_run_as_a_point(tmp_path):
+    # The study's Figure 6 over S = 3 runs: the unit is the run (robot="run"), each run's mean over its
+    # robots and repeats a dot; the bar is the mean of the three dots and its error bar their std.
+    t = _grid_table()
+    table = pd.concat([t.assign(run=s, distance=t.distance + s) for s in range(3)], ignore_index=True)
+    stem = tmp_path / "fig6"
+    df = _written(plots.grid_bars(table, stem, [{"ground": 0.5, "p": 0.25}], robot="run", points=True,
+                                  title="3 runs"), stem)
+    assert list(df.columns) == ["ground", "controller", "n_runs", "n_trials", "distance_mean", "distance_std",
+                                "p", "stars", "series", "run"]
+    bars, dots = df[df.series == "bar"], df[df.series == "point"]
+    assert len(bars) == 6 and len(dots) == 18 and bars.run.isna().all()
+    for _, d in dots.iterrows():
+        # by hand: run s's cell mean = mean over robots 0-2 and repeats of (1 + r + 0.5*[in] + g + 0.1*rep) + s
+        bonus = 0.5 * (d.controller == "adapt_in_evo")
+        assert d.distance_mean == pytest.approx(2.0 + bonus + d.ground + 0.05 + d.run, abs=TOL)
+        assert (d.n_runs, d.n_trials, np.isnan(d.p)) == (1, 6, True)
+    for _, b in bars.iterrows():
+        mine = dots[(dots.ground == b.ground) & (dots.controller == b.controller)].distance_mean
+        assert b.distance_mean == pytest.approx(mine.mean(), abs=TOL)
+        assert b.distance_std == pytest.approx(1.0, abs=TOL)  # runs 0, 1, 2 apart by 1 m: sample std 1
+        assert (b.n_runs, b.n_trials) == (3, 18)
+    assert list(bars.stars.fillna("")) == ["", "", "n.s.", "n.s.", "", ""]
+
+
+def test_run_distribution_box_numbers_are_the_runs_quartiles(tmp_path):
+    values = pd.DataFrame({"test": ["base"] * 8 + ["dynamic"] * 2, "arm": (["in"] * 4 + ["after"] * 4) + ["in", "after"],
+                           "run": [0, 1, 2, 3] * 2 + [0, 0], "distance": [4.0, 1.0, 3.0, 2.0, 0.5, 0.5, 0.5, 0.9, 2.0, 1.0]})
+    stem = tmp_path / "runs"
+    df = _written(plots.run_distribution(values, stem), stem)
+    assert list(df.columns) == ["test", "arm", "series", "run", "value"]
+    box = df[(df.test == "base") & (df.arm == "in")].set_index("series").value
+    # sorted 1, 2, 3, 4: quartiles by linear interpolation 1.75 / 2.5 / 3.25
+    assert (box["median"], box["q25"], box["q75"], box["min"], box["max"]) == (2.5, 1.75, 3.25, 1.0, 4.0)
+    runs = df[df.series == "run"]
+    assert len(runs) == 10 and runs.sort_values(["test", "arm", "run"]).value.tolist() == \
+        values.sort_values(["test", "arm", "run"]).distance.tolist()
+    one = df[(df.test == "dynamic") & (df.arm == "after") & (df.series != "run")].value
+    assert (one == 1.0).all() and len(one) == 5  # one run: every quantile is that run
+    with pytest.raises(ValueError, match="1 repeated row.*test='dynamic', arm='in', run=0"):
+        plots.run_distribution(pd.concat([values, values.iloc[[8]]]), tmp_path / "bad")
+    with pytest.raises(ValueError, match=r"missing column\(s\) \['run'\]"):
+        plots.run_distribution(values.drop(columns="run"), tmp_path / "bad")
+    assert not list(tmp_path.glob("bad*"))
+
+
 @pytest.mark.parametrize("p, label", [(0.0, "***"), (0.000999, "***"), (0.001, "**"), (0.00999, "**"),
                                       (0.01, "*"), (0.0499, "*"), (0.05, "n.s."), (0.7, "n.s."), (1.0, "n.s."),
                                       (float("nan"), "n.s."), (None, "n.s.")])

@@ -7,15 +7,19 @@ stage with its context (the study, the folder).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
+import pandas as pd
 
 from mjx_fable import config as config_lib
 from mjx_fable import files, robot
-from mjx_fable.study import records
+from mjx_fable.study import records, stats
 
 SIMULATING = ("evolve", "select", "base", "dynamic", "grid")  # the stages that step physics
 
 ARMS = config_lib.STUDY_ARMS
+FARTHER, NEARER = "adapt_in_evo", "adapt_after_evo"  # the paper's ordering: the first walks farther
 
 
 def _ms(values) -> str:
@@ -45,6 +49,91 @@ def _fmt_p(p) -> str:
 
 FORWARD_NOTE = ("distance: the torso's |xy| displacement over the window (the paper's D, the fitness); forward: its "
                 "signed x displacement (the robot starts facing +x; negative: it walked backwards).")
+
+
+class RunPairs(NamedTuple):
+    """One test's winners paired by run: `means` is indexed by run with one column per arm (each run's
+    winner's mean distance over the test's rollouts, stats.run_means); `ground` is the grid's friction
+    (None for the base comparison and the dynamic-friction test)."""
+
+    name: str
+    ground: float | None
+    means: pd.DataFrame
+
+
+def run_means_per_test(out, frictions) -> list[RunPairs]:
+    """The base comparison ("base"), the grid at each friction ("grid μ=<f>", in `frictions`' order) and
+    the dynamic-friction test ("dynamic"), read from the stage tables of study folder `out`."""
+    grid = _paired(out / "grid" / "table.csv", by=("ground",))
+    grounds = grid.index.get_level_values("ground")
+    tests = [RunPairs("base", None, _paired(out / "base" / "table.csv"))]
+    for mu in frictions:
+        at = np.isclose(grounds, float(mu), rtol=0.0, atol=1e-12)
+        if not at.any():
+            raise files.FileError(f"table {out / 'grid' / 'table.csv'}: no rows at friction {mu:g} "
+                                  f"(study.grid_frictions has it; the table has {sorted(set(grounds))})")
+        tests.append(RunPairs(f"grid μ={float(mu):g}", float(mu), grid[at].droplevel("ground")))
+    tests.append(RunPairs("dynamic", None, _paired(out / "dynamic" / "table.csv")))
+    return tests
+
+
+def _paired(path, by=()) -> pd.DataFrame:
+    """stats.run_means of a stage table, both arms in it; a table that cannot pair them is a FileError."""
+    table = records.read_table(path)
+    try:
+        wide = stats.run_means(table, by=by)
+    except ValueError as e:
+        raise files.FileError(f"table {path}: {e}") from None
+    missing = [a for a in ARMS if a not in wide.columns]
+    if missing:
+        raise files.FileError(f"table {path}: no rows of arm(s) {', '.join(missing)} (has {list(wide.columns)})")
+    return wide
+
+
+def sign_test(test: RunPairs) -> dict:
+    """stats.sign_test of adapt-in-evo's winners against adapt-after-evo's over the runs of one test."""
+    return stats.sign_test(test.means[FARTHER], test.means[NEARER])
+
+
+def _sign_p(test: dict) -> str:
+    if test["n"] == 1:
+        return "n = 1"
+    return "– (every run ties)" if test["p"] is None else f"{test['p']:.3g}"
+
+
+def ordering_section(tests: list[RunPairs], n_runs: int) -> list[str]:
+    """Per test, the runs where adapt-in-evo's winner walks farther than adapt-after-evo's (paired by
+    run) and the two-sided sign test over the runs (stats.sign_test; "n = 1" for a single run)."""
+    lines = ["## Does the paper's ordering hold? (adapt-in-evo walks farther)", "",
+             f"Per test, each run's two winners compared by their mean distance over the test's rollouts "
+             f"(paired by run index; {n_runs} run(s)). p: two-sided sign test over the runs (exact binomial "
+             "at 1/2); a tie (equal means) counts as neither, so the test's n is the runs that differ"
+             + (". With one run there is no test (n = 1)." if n_runs == 1 else
+                f"; with {n_runs} runs the smallest possible p is {2.0 ** (1 - n_runs):.3g}."), "",
+             "| test | runs where adapt-in-evo walks farther | adapt-after-evo farther | ties | sign test p |",
+             "|---|---:|---:|---:|---:|"]
+    for test in tests:
+        t = sign_test(test)
+        lines.append(f"| {test.name} | {t['wins']} / {t['n']} | {t['losses']} | {t['ties']} | {_sign_p(t)} |")
+    return lines
+
+
+def distribution_section(tests: list[RunPairs], n_runs: int) -> list[str]:
+    """The winners' mean distances over the runs, per test and arm (stats.run_summary); empty for one run."""
+    if n_runs == 1:
+        return []
+    lines = ["", f"### The winners' distances over the {n_runs} runs", "",
+             "Per test and arm, the distribution over runs of each run's winner's mean distance (m); quartiles by "
+             "linear interpolation. Figure: `figures/runs_distance.png` (box: quartiles, whiskers: min-max, "
+             "dots: runs); Figure 6 over runs: `figures/fig6_grid_bars.png` (bars: mean ± std over runs, dots: "
+             "runs, p: the sign test above).", "",
+             "| test | arm | median | IQR (q25-q75) | min-max |", "|---|---|---:|---:|---:|"]
+    for test in tests:
+        for arm in (FARTHER, NEARER):
+            d = stats.run_summary(test.means[arm])
+            lines.append(f"| {test.name} | {arm} | {d['median']:.3f} | {d['q25']:.3f}-{d['q75']:.3f} | "
+                         f"{d['min']:.3f}-{d['max']:.3f} |")
+    return lines
 
 
 def stage_device(stage: dict) -> str:
@@ -176,7 +265,6 @@ def render(ctx, paper: dict) -> str:
               "| run | friction | paper in-evo | in-evo | in-evo forward | paper after-evo | after-evo | after-evo forward "
               "| paper p | p (simple effect, Holm) |",
               "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    order_hits, order_total = 0, 0
     for run in range(n_runs):
         anova = records.read_anova(out, run)
         effects = {float(e["ground"]): e for e in anova["simple_effects"]}
@@ -184,8 +272,6 @@ def render(ctx, paper: dict) -> str:
             pin = paper["grid"].get(float(mu))
             cin = _robot_means(grid, run, "adapt_in_evo", mu)
             caf = _robot_means(grid, run, "adapt_after_evo", mu)
-            order_total += 1
-            order_hits += int(np.mean(cin) > np.mean(caf))
             e = effects.get(float(mu), {})
             fin = _robot_means(grid, run, "adapt_in_evo", mu, "forward")
             faf = _robot_means(grid, run, "adapt_after_evo", mu, "forward")
@@ -200,9 +286,10 @@ def render(ctx, paper: dict) -> str:
               "|---|---|---:|---:|---:|---|---:|---:|",
               f"| paper | F({pi['ddof1']}, {pi['ddof2']}) = {pi['F']} | {pi['p']} | {pi['eps']} | {pi['np2']} | "
               f"{pm['chi2']} ({pm['dof']}), {pm['p']} | normal | 0 |"]
+    significant = 0
     for run in range(n_runs):
         a = records.read_anova(out, run)
-        inter = next((r for r in a["anova"] if "*" in str(r["source"])), None)
+        inter = stats.interaction(a)
         sph = next(iter(v for k, v in a.get("sphericity", {}).items() if "*" in k), None) or \
             next(iter(a.get("sphericity", {}).values()), None)
         f = lambda v, s=".3f": "–" if v is None else format(v, s)  # noqa: E731
@@ -212,12 +299,17 @@ def render(ctx, paper: dict) -> str:
         sph_text = "–" if sph is None else f"{f(sph.get('chi2'))} ({sph.get('dof')}), {_fmt_p(sph.get('p'))}"
         d1 = inter.get("ddof1_gg") or inter["ddof1"]
         d2 = inter.get("ddof2_gg") or inter["ddof2"]
+        p_inter = stats.effect_p(inter)
+        significant += int(p_inter is not None and p_inter < stats.ALPHA)
         lines.append(
-            f"| {run} | F({f(d1)}, {f(d2)}) = {f(inter['F'])} | {_fmt_p(inter.get('p_gg') or inter.get('p_unc'))} | "
+            f"| {run} | F({f(d1)}, {f(d2)}) = {f(inter['F'])} | {_fmt_p(p_inter)} | "
             f"{f(inter.get('eps'))} | {f(inter.get('np2'))} | "
             f"{sph_text} | "
             f"{_fmt_p(a['normality'].get('p'))} | {len(a['outliers'])} |"
         )
+
+    lines += ["", f"The interaction reaches p (GG) < {stats.ALPHA:g} in {significant} / {n_runs} run(s) "
+              f"(each run's ANOVA in full: `stats/anova_run<S>.md`, S = 0{'' if n_runs == 1 else f'-{n_runs - 1}'})."]
 
     # Table 3: RMSE of the representative robot
     rep_path = out / "grid" / "representative.json"
@@ -251,16 +343,8 @@ def render(ctx, paper: dict) -> str:
                          f"{int(sub['fallen'].sum())} |")
 
     # Orderings across runs
-    def better(df, run):
-        a = df[(df["run"] == run) & (df["arm"] == "adapt_in_evo")]["distance"].mean()
-        b = df[(df["run"] == run) & (df["arm"] == "adapt_after_evo")]["distance"].mean()
-        return a > b
-
-    lines += ["", "## Does the paper's ordering hold? (adapt-in-evo walks farther)", "",
-              "| test | runs where it holds |", "|---|---:|",
-              f"| base comparison | {sum(better(base, r) for r in range(n_runs))} / {n_runs} |",
-              f"| grid, per run and friction | {order_hits} / {order_total} |",
-              f"| dynamic friction | {sum(better(dyn, r) for r in range(n_runs))} / {n_runs} |",
+    tests = run_means_per_test(out, st.grid_frictions)
+    lines += ["", *ordering_section(tests, n_runs), *distribution_section(tests, n_runs),
               "", "Figures: `figures/` (PNG + the CSV behind each). Tables: `*/table.csv` (one row per rollout).", ""]
     videos = stages.get("videos", {}).get("summary", {})
     if videos.get("files"):

@@ -18,7 +18,9 @@ when it is done, so a rerun skips it (`--redo STAGE` runs that stage and every l
 A killed run resumes: the evolution from its checkpoint, every later stage from its start (each is
 minutes on a GPU). `--until STAGE` stops after that stage, so the simulations can run on one machine
 and the analysis on another (stages.json records the machine of every stage). With `evolve.n_runs` = S > 1 every run's pair of winners goes through every test in
-the same batches, and the report says how often the paper's ordering holds across runs.
+the same batches (paired by run index), each run gets its own ANOVA, and the report gives per test the
+runs where adapt-in-evo walks farther with a sign test over the runs, and each arm's distribution over
+the runs; the figures stage adds Figure 6 over the runs (a dot per run) and that distribution's figure.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import numpy as np
+import pandas as pd
 
 from mjx_fable import actuator, budget, evolve, experiments, files, genome, physics, plots, render, robot
 from mjx_fable import config as config_lib
@@ -320,7 +323,23 @@ def stage_figures(ctx: Context) -> StageResult:
         # Holm-corrected across the grounds, as report.md gives them (older stats files: the uncorrected p).
         effects = [{"ground": e["ground"], "p": e.get("p_holm", e["p"])} for e in anova["simple_effects"]]
         written += plots.grid_bars(sub, fig / f"fig6_grid_bars_run{run}", simple_effects=effects, controller="arm")
+    if ctx.n_runs > 1:
+        written += _run_figures(ctx, table, fig)
     return StageResult({"files": [str(Path(p).relative_to(ctx.out)) for p in written]})
+
+
+def _run_figures(ctx: Context, grid, fig: Path) -> list[Path]:
+    """With S > 1 runs: Figure 6 over the runs (bars: mean ± std over runs of each run's mean, dots: the
+    runs, p: the sign test over runs per friction, as report.md gives it) and the winners' distances over
+    the runs per test and arm (box and dots)."""
+    tests = report.run_means_per_test(ctx.out, ctx.study.study.grid_frictions)
+    effects = [{"ground": t.ground, "p": report.sign_test(t)["p"]} for t in tests if t.ground is not None]
+    written = plots.grid_bars(grid, fig / "fig6_grid_bars", simple_effects=effects, controller="arm", robot="run",
+                              points=True, title=f"{ctx.n_runs} runs per arm: bars mean ± std over runs, dots "
+                              "one run's mean; p: two-sided sign test over runs")
+    values = [{"test": t.name, "arm": arm, "run": int(run), "distance": float(d)}
+              for t in tests for arm in (report.NEARER, report.FARTHER) for run, d in t.means[arm].items()]
+    return written + plots.run_distribution(pd.DataFrame(values), fig / "runs_distance")
 
 
 def stage_videos(ctx: Context) -> StageResult:

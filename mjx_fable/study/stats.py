@@ -42,6 +42,18 @@ What `rm_anova` reports, and how it is computed:
 
 Factor levels are sorted (a categorical column keeps its category order); "first" and "second"
 controller below refer to that order.
+
+With S independent evolutions per arm (`evolve.n_runs`), the unit of replication of the paper's claim
+("adapt-in-evo walks farther") is the run, not the robot: the ANOVA above is per run, and across runs
+
+- `run_means` pairs the arms by run index: per run (and per ground, say), each arm's mean distance
+  over that run's rollouts;
+- `sign_test` counts the runs where the first arm's value is larger, smaller or equal, and tests the
+  count against a fair coin: two-sided exact binomial test (`scipy.stats.binomtest`, p = 0.5) over the
+  runs that differ. A tie counts as neither (the test's n is wins + losses). It assumes nothing about
+  the distances' distribution; with S runs its smallest p is 2 / 2^S (0.25 at S = 3, 0.0020 at S = 10);
+- `run_summary` describes one arm's values over the runs: median, quartiles (linear interpolation,
+  numpy's default), min and max.
 """
 
 from __future__ import annotations
@@ -325,3 +337,88 @@ def format_anova(result: dict) -> str:
             lines.append(f"| {r[b]} | {ms} | {_f(r['F'])} | {r['ddof1']}, {r['ddof2']} | {_f(r['eps'])} | "
                          f"{_p(r['p'])} | {_p(r['p_holm'])} |")
     return "\n".join(lines) + "\n"
+
+
+def interaction(result: dict) -> dict | None:
+    """The interaction row ("a * b") of `rm_anova`'s "anova" table, or None where it has none."""
+    return next((r for r in result["anova"] if "*" in str(r["source"])), None)
+
+
+def effect_p(row: dict) -> float | None:
+    """An ANOVA row's p: Greenhouse-Geisser corrected where it has a correction, else uncorrected."""
+    return row["p_unc"] if row.get("p_gg") is None else row["p_gg"]
+
+
+def _finite_1d(name: str, values) -> np.ndarray:
+    try:
+        v = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: must be numeric, got {values!r}") from None
+    if v.ndim != 1 or v.size == 0:
+        raise ValueError(f"{name}: need a non-empty 1-D sequence (one value per run), got shape {v.shape}")
+    bad = np.flatnonzero(~np.isfinite(v))
+    if bad.size:
+        raise ValueError(f"{name}: {bad.size} non-finite value(s), the first at run {int(bad[0])}")
+    return v
+
+
+def sign_test(a, b) -> dict:
+    """Two-sided sign test of paired values a[s] vs b[s], one pair per run s (see the module docstring).
+
+    a, b: 1-D, equal length S >= 1, finite.
+    Returns a JSON-able dict: "n" (S), "wins" (runs with a > b), "losses" (a < b), "ties" (a == b,
+    counted as neither), "p": the two-sided exact binomial p of wins out of wins + losses at 1/2, None
+    when every run ties. E.g. 3 wins of 3: p = 2 / 2^3 = 0.25; 3 wins, 1 tie: also 0.25.
+    Raises ValueError naming the argument for an empty, non-1-D, non-numeric or non-finite input, and
+    for unequal lengths.
+    """
+    a, b = _finite_1d("a", a), _finite_1d("b", b)
+    if a.shape != b.shape:
+        raise ValueError(f"a and b: need one value per run in each, got {a.size} and {b.size}")
+    wins, losses = int(np.sum(a > b)), int(np.sum(a < b))
+    p = None if wins + losses == 0 else float(scipy.stats.binomtest(wins, wins + losses, 0.5).pvalue)
+    return {"n": int(a.size), "wins": wins, "losses": losses, "ties": int(a.size) - wins - losses, "p": p}
+
+
+def run_summary(values) -> dict:
+    """One arm's values over the runs: {"n", "median", "q25", "q75", "min", "max"} (plain floats).
+
+    Quartiles by linear interpolation between order statistics (numpy's default; [1, 2, 3, 4]: q25 =
+    1.75, median 2.5, q75 = 3.25). Raises ValueError for an empty, non-1-D or non-finite input.
+    """
+    v = _finite_1d("values", values)
+    q25, med, q75 = np.percentile(v, [25.0, 50.0, 75.0])
+    return {"n": int(v.size), "median": float(med), "q25": float(q25), "q75": float(q75),
+            "min": float(np.min(v)), "max": float(np.max(v))}
+
+
+def run_means(table, dv="distance", run="run", arm="arm", by=()) -> pd.DataFrame:
+    """Each arm's mean dv per run (and per level of `by`): the arms paired by run index.
+
+    table: long format, one row per rollout (a DataFrame or a dict of equal-length 1-D arrays) with
+      the columns run, arm, *by and dv. In a balanced test (every robot and ground with the same
+      repetitions, as the study's) the mean over a run's rollouts is also the mean of its robots' means.
+    Returns a DataFrame indexed by [*by, run] (sorted), one column per arm level (sorted), no missing cell.
+    Raises ValueError naming the column for a missing column, label or a non-finite dv, and naming the
+    run and arm when a run lacks an arm (the winners are then not paired).
+    """
+    by = list(by)
+    keys = [*by, run]
+    df = _frame(table, [*keys, arm, dv])
+    for c in (*keys, arm):
+        if df[c].isna().any():
+            raise ValueError(f"column {c!r}: {int(df[c].isna().sum())} missing value(s)")
+    if not pd.api.types.is_numeric_dtype(df[dv]) or pd.api.types.is_bool_dtype(df[dv]):
+        raise ValueError(f"column {dv!r}: must be numeric, got dtype {df[dv].dtype}")
+    bad = ~np.isfinite(df[dv].to_numpy(dtype=float))
+    if bad.any():
+        raise ValueError(f"column {dv!r}: {int(bad.sum())} non-finite value(s), the first at "
+                         f"{_where(df[bad].iloc[0], [*keys, arm])}")
+    wide = df.groupby([*keys, arm], sort=True, observed=True)[dv].mean().unstack(arm)
+    if wide.isna().any().any():
+        where = wide.isna().stack()
+        first = where[where].index[0]
+        raise ValueError(f"unpaired runs: {dict(zip([*keys, arm], map(_py, first)))} has no rows "
+                         f"({int(where.sum())} missing run x arm cell(s)); every {run} needs every {arm}")
+    wide.columns = [_py(c) for c in wide.columns]
+    return wide

@@ -2,6 +2,7 @@
 skipping finished stages on a rerun, redoing from a stage, and refusing a different study in its folder."""
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import pandas as pd
 import pytest
 import yaml
 
+import mjx_fable
 from mjx_fable import cli, config, files
 from mjx_fable.study import reproduce
 from mjx_fable.study import report as reportlib
@@ -133,6 +135,12 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     bars = pd.read_csv(out / "figures" / "fig6_grid_bars_run0.csv")
     for g, p in zip(bars["ground"], bars["p"]):
         assert p == pytest.approx(holm[float(g)], rel=1e-9), (g, p)
+    # One run: the ordering per test without a sign test ("n = 1"), no distribution over runs, one Figure 6.
+    base = reproduce.read_table(out / "base" / "table.csv").groupby("arm")["distance"].mean()
+    holds = int(base["adapt_in_evo"] > base["adapt_after_evo"])
+    assert f"| base | {holds} / 1 | {1 - holds} | 0 | n = 1 |" in report
+    assert "### The winners' distances" not in report and not (out / "figures" / "fig6_grid_bars.csv").exists()
+    assert "series" not in bars.columns and not (out / "figures" / "runs_distance.csv").exists()
     assert "| controller | paper distance | distance | forward | RMSE |" in report
     assert "| controller | paper distance | distance | forward | paper RMSE |" in report
     assert "| in-evo forward |" in report and "| after-evo forward |" in report
@@ -184,6 +192,94 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
         [f"{n}/18 rollouts" for n in (4, 8, 12, 16, 18)], err
     assert err.rstrip().splitlines()[-1] == f"wrote {csv}"
     assert cli.main(["evaluate", str(out / "evolution" / "adapt_in_evo"), "study.nope=1", "--experiment", "grid"]) == 2
+
+
+def _table_rows(report: str, first_cells: list[str]) -> dict[str, list[str]]:
+    """The report's table rows whose first cell is one of `first_cells`, by that cell (the first such row)."""
+    rows = {}
+    for line in report.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells and cells[0] in first_cells and cells[0] not in rows:
+            rows[cells[0]] = cells
+    return rows
+
+
+def _sign_p_by_hand(wins: int, losses: int) -> float:
+    """Two-sided sign test at 1/2: twice the tail from the larger count, capped at 1 (symmetric binomial)."""
+    n = wins + losses
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(max(wins, losses), n + 1)) / 2**n)
+
+
+def test_tiny_study_of_three_runs_reports_the_sign_test_the_distribution_and_each_runs_anova(tmp_path, monkeypatch):
+    # Rendering is another test's business (videos of 3 runs cost ~15 s here): the videos stage skips, as
+    # without GL.
+    monkeypatch.setattr(mjx_fable, "INVALID_MUJOCO_GL", "off-in-this-test")
+    out = tmp_path / "study"
+    assert cli.main(["reproduce", "--scale", "quick", "--out", str(out), *TINY, "evolve.n_runs=3"]) == 0
+    report = (out / "report.md").read_text()
+    assert "3 run(s) per arm (the paper had one)" in report and "Not rendered: MUJOCO_GL='off-in-this-test'" in report
+
+    # Each test's per-run mean distance of both winners, from the stage tables (pandas, not stats.run_means).
+    grid = reproduce.read_table(out / "grid" / "table.csv")
+    per_test = {"base": reproduce.read_table(out / "base" / "table.csv"),
+                **{f"grid μ={mu:g}": grid[grid["ground"] == mu] for mu in (0.3, 0.5, 0.95)},
+                "dynamic": reproduce.read_table(out / "dynamic" / "table.csv")}
+    means = {name: df.groupby(["run", "arm"])["distance"].mean().unstack("arm") for name, df in per_test.items()}
+    assert all(list(m.index) == [0, 1, 2] for m in means.values())
+
+    # 2. Per test: the runs where adapt-in-evo walks farther, the others, ties, and the sign test's p.
+    assert "a tie (equal means) counts as neither" in report and "smallest possible p is 0.25" in report
+    ordering = report.split("## Does the paper's ordering hold?", 1)[1].split("###", 1)[0]
+    rows = _table_rows(ordering, list(means))
+    assert set(rows) == set(means)
+    for name, m in means.items():
+        wins = int((m["adapt_in_evo"] > m["adapt_after_evo"]).sum())
+        losses = int((m["adapt_in_evo"] < m["adapt_after_evo"]).sum())
+        p = "– (every run ties)" if wins + losses == 0 else f"{_sign_p_by_hand(wins, losses):.3g}"
+        assert rows[name] == [name, f"{wins} / 3", str(losses), str(3 - wins - losses), p], rows[name]
+
+    # 3. Each arm's distribution over the runs per test: median, IQR, min-max (numpy by hand), and its figure.
+    dist = {}
+    for line in report.split("### The winners' distances over the 3 runs", 1)[1].split("##", 1)[0].splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and cells[0] in means:
+            dist[(cells[0], cells[1])] = cells[2:]
+    assert len(dist) == 2 * len(means)
+    runs_csv = pd.read_csv(out / "figures" / "runs_distance.csv")
+    for name, m in means.items():
+        for arm in ("adapt_in_evo", "adapt_after_evo"):
+            v = m[arm].to_numpy()
+            q25, med, q75 = np.percentile(v, [25, 50, 75])
+            assert dist[(name, arm)] == [f"{med:.3f}", f"{q25:.3f}-{q75:.3f}", f"{v.min():.3f}-{v.max():.3f}"]
+            mine = runs_csv[(runs_csv["test"] == name) & (runs_csv["arm"] == arm)].set_index("series")
+            assert mine.loc["run"].sort_values("run")["value"].to_numpy() == pytest.approx(v, rel=1e-12)
+            assert mine.loc["median", "value"] == pytest.approx(med, rel=1e-12)
+
+    # 1. Figure 6 over the runs: every run a point (its mean over robots and repetitions at that friction),
+    # the bar their mean, p the sign test at that friction; each run keeps its own Figure 6 (robots).
+    bars = pd.read_csv(out / "figures" / "fig6_grid_bars.csv")
+    points = bars[bars["series"] == "point"]
+    assert len(points) == 3 * 2 * 3 and sorted(set(points["run"])) == [0, 1, 2]
+    for _, pt in points.iterrows():
+        assert pt["distance_mean"] == pytest.approx(means[f"grid μ={pt['ground']:g}"].loc[pt["run"], pt["arm"]], rel=1e-12)
+    for _, bar in bars[bars["series"] == "bar"].iterrows():
+        m = means[f"grid μ={bar['ground']:g}"]
+        wins = int((m["adapt_in_evo"] > m["adapt_after_evo"]).sum())
+        losses = int((m["adapt_in_evo"] < m["adapt_after_evo"]).sum())
+        assert bar["distance_mean"] == pytest.approx(m[bar["arm"]].mean(), rel=1e-12) and bar["n_runs"] == 3
+        assert bar["p"] == pytest.approx(_sign_p_by_hand(wins, losses), rel=1e-12)
+    for run in range(3):
+        assert (out / "figures" / f"fig6_grid_bars_run{run}.png").stat().st_size > 0
+
+    # 4. Each run's ANOVA interaction in the report, and how many runs reach p < 0.05.
+    significant = 0
+    for run in range(3):
+        inter = next(r for r in json.loads((out / "stats" / f"anova_run{run}.json").read_text())["anova"]
+                     if r["source"] == "arm * ground")
+        significant += inter["p_gg"] < 0.05
+        ours = [ln for ln in report.splitlines() if ln.startswith(f"| {run} | F(")]
+        assert len(ours) == 1 and f"= {inter['F']:.3f} | {reportlib._fmt_p(inter['p_gg'])} |" in ours[0], ours
+    assert f"The interaction reaches p (GG) < 0.05 in {significant} / 3 run(s)" in report
 
 
 def test_a_stage_that_ran_native_beside_a_gpu_names_the_host_in_the_report():

@@ -308,3 +308,74 @@ def test_simple_effects_of_three_controllers_report_the_greenhouse_geisser_p():
     holm = np.empty_like(p)
     holm[order] = np.minimum(1.0, np.maximum.accumulate(p[order] * (len(p) - np.arange(len(p)))))
     assert [s["p_holm"] for s in res["simple_effects"]] == pytest.approx(list(holm), rel=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------- across runs
+
+
+@pytest.mark.parametrize("a, b, wins, losses, ties, p", [
+    # By hand, two-sided at 1/2: p = sum of the binomial probabilities no larger than that of the count.
+    ([3, 2, 5], [1, 1, 1], 3, 0, 0, 2 / 2**3),                 # 3 of 3: 0.25, the smallest p at S = 3
+    ([1, 1, 1], [3, 2, 5], 0, 3, 0, 2 / 2**3),                 # 0 of 3: the same, two-sided
+    ([3, 2, 0], [1, 1, 1], 2, 1, 0, 1.0),                      # 2 of 3: every outcome is as likely or less
+    ([2, 2, 2, 2, 2, 0], [1] * 6, 5, 1, 0, (1 + 6 + 6 + 1) / 2**6),  # 5 of 6: 0.21875
+    ([1.0] * 10, [0.0] * 10, 10, 0, 0, 2 / 2**10),             # 10 of 10: 0.00195
+    # A tie counts as neither: 3 wins and 1 tie is 3 of 3 (0.25), not 3 of 4 (0.625) nor 4 of 4 (0.125).
+    ([2, 2, 2, 1], [1, 1, 1, 1], 3, 0, 1, 2 / 2**3),
+    ([1], [0], 1, 0, 0, 1.0),                                  # one run: p = 1 (the report says "n = 1")
+])
+def test_sign_test_counts_and_two_sided_p_by_hand(a, b, wins, losses, ties, p):
+    t = stats.sign_test(a, b)
+    assert (t["n"], t["wins"], t["losses"], t["ties"]) == (len(a), wins, losses, ties)
+    assert t["p"] == pytest.approx(p, rel=1e-12)
+    json.dumps(t, allow_nan=False)
+
+
+def test_sign_test_of_all_ties_has_no_p_and_bad_input_is_named():
+    assert stats.sign_test([0.5, 0.5], [0.5, 0.5]) == {"n": 2, "wins": 0, "losses": 0, "ties": 2, "p": None}
+    with pytest.raises(ValueError, match="one value per run in each, got 3 and 2"):
+        stats.sign_test([1, 2, 3], [1, 2])
+    with pytest.raises(ValueError, match="b: 1 non-finite value.*run 1"):
+        stats.sign_test([1, 2], [1, float("nan")])
+    with pytest.raises(ValueError, match="a: need a non-empty 1-D"):
+        stats.sign_test([], [])
+    with pytest.raises(ValueError, match="a: must be numeric"):
+        stats.sign_test(["far", "near"], [1, 2])
+
+
+def test_run_summary_quartiles_by_linear_interpolation():
+    # sorted 1, 2, 3, 4: q25 at rank 0.75 -> 1.75, median 2.5, q75 at rank 2.25 -> 3.25
+    assert stats.run_summary([4, 1, 3, 2]) == {"n": 4, "median": 2.5, "q25": 1.75, "q75": 3.25, "min": 1.0, "max": 4.0}
+    assert stats.run_summary([0.7]) == {"n": 1, "median": 0.7, "q25": 0.7, "q75": 0.7, "min": 0.7, "max": 0.7}
+    with pytest.raises(ValueError, match="values: 1 non-finite value"):
+        stats.run_summary([1.0, float("inf")])
+
+
+def test_run_means_pairs_the_arms_by_run_and_names_an_unpaired_run():
+    table = pd.DataFrame({
+        "run": [0, 0, 0, 0, 1, 1, 1, 1],
+        "arm": ["in", "in", "after", "after"] * 2,
+        "ground": [0.3, 0.5] * 4,
+        "distance": [1.0, 3.0, 2.0, 2.0, 5.0, 7.0, 0.0, 4.0],
+    })
+    wide = stats.run_means(table)
+    assert list(wide.columns) == ["after", "in"] and list(wide.index) == [0, 1]
+    assert wide.loc[0].tolist() == [2.0, 2.0] and wide.loc[1].tolist() == [2.0, 6.0]  # means by hand
+    by_ground = stats.run_means(table, by=("ground",))
+    assert by_ground.loc[(0.5, 1)].tolist() == [4.0, 7.0] and len(by_ground) == 4
+    with pytest.raises(ValueError, match=r"unpaired runs: \{'run': 1, 'arm': 'after'\} has no rows"):
+        stats.run_means(table[~((table["run"] == 1) & (table["arm"] == "after"))])
+    with pytest.raises(ValueError, match="column 'distance': 1 non-finite value.*run=1"):
+        stats.run_means(table.assign(distance=[1.0] * 7 + [float("nan")]))
+    with pytest.raises(ValueError, match="no column 'run'"):
+        stats.run_means(table.drop(columns="run"))
+
+
+def test_interaction_row_and_its_p():
+    res = stats.rm_anova(make_table(3, {("adapt-in-evo", 0.3): 0.9}))
+    inter = stats.interaction(res)
+    assert inter["source"] == "controller * ground"
+    assert stats.effect_p(inter) == inter["p_gg"] is not None
+    assert stats.effect_p(row(res, "controller")) == row(res, "controller")["p_unc"]  # 1 df: no correction
+    assert stats.effect_p({"p_gg": 0.0, "p_unc": 0.2}) == 0.0  # a p of 0 is a p, not a missing one
+    assert stats.interaction({"anova": [{"source": "ground"}]}) is None
