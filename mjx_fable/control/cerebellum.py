@@ -97,7 +97,7 @@ class CerebellumConfig:
     w_gen: float = 0.6
     add_threshold: float = 0.95
     beta: float = 0.07
-    update_chunk: int = 0  # lwpr.LWPRConfig.update_chunk: 0 every slot per update, m > 0 the gated ones, m at a time
+    update_chunk: int = 0  # lwpr.LWPRConfig.update_chunk: 0 every slot per update, m > 0 the active ones, m at a time
     update_D: bool = False
     diag_only: bool = True
     meta: bool = False

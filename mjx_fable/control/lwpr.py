@@ -28,6 +28,7 @@ One output dimension per model (the library's sub-models are independent; stack 
 
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple, Sequence
 
@@ -86,9 +87,10 @@ class LWPRConfig:
       norm_in, norm_out: inputs are divided by norm_in, the target by norm_out; predictions are
         multiplied back by norm_out.
       update_chunk: how ``update`` computes the fields' updates (not a library parameter; the
-        arithmetic is the same either way): 0 (default) every slot, keeping the gated ones; m > 0 only
-        the gated slots, m at a time in a while loop (`_update_gated`), cheaper where few of many
-        slots are gated (docs/performance.md, "The LWPR update").
+        arithmetic is the same either way, to float rounding): 0 (default) every slot, keeping the gated
+        ones; m > 0 only the active slots 0 .. n_rfs-1, m at a time, as many passes as the batch's
+        largest field count needs (`_update_gated`). Measured no faster on the CPU at K = 32
+        (docs/performance.md, "The LWPR update").
     """
 
     n_in: int
@@ -307,7 +309,8 @@ def init(config: LWPRConfig, dtype=jnp.float32) -> LWPRState:
 def _kernel(config: LWPRConfig, rfs: ReceptiveFields, xn):
     """Activations w, dw/dq and d2w/dq2 of every slot at xn, q = (x-c)ᵀD(x-c) (§3.1, Eq. 5)."""
     xc = xn - rfs.c
-    q = jnp.einsum("kn,knm,km->k", xc, rfs.D, xc)
+    # Products and a sum, not an einsum: XLA makes the einsum two batched dots, slow on the CPU.
+    q = jnp.sum(xc[:, :, None] * rfs.D * xc[:, None, :], axis=(1, 2))
     if config.kernel == "Gaussian":
         w = jnp.exp(-0.5 * q)
         return w, -0.5 * w, 0.25 * w
@@ -332,7 +335,7 @@ def _projections(U, P, z, active_dir):
     """s_r = u_rᵀz_r with z_{r+1} = z_r - p_r s_r (§3.4 step 1); returns s (R,) and z_r (R, N)."""
     s, zs = [], []
     for r in range(U.shape[0]):
-        s_r = jnp.where(active_dir[r], U[r] @ z, 0.0)
+        s_r = jnp.where(active_dir[r], jnp.sum(U[r] * z), 0.0)
         s.append(s_r)
         zs.append(z)
         z = z - P[r] * s_r
@@ -489,41 +492,119 @@ def _update_dense(config: LWPRConfig, rfs: ReceptiveFields, xn, yn, w, dw, ddw, 
     return jax.tree.map(keep, new, rfs), jnp.where(gated, yp_rf, 0.0)
 
 
-def _update_gated(config: LWPRConfig, rfs: ReceptiveFields, xn, yn, w, dw, ddw, gated):
-    """`_update_rf` of the gated slots only (config.update_chunk = m > 0), the others untouched: the same
-    result as `_update_dense`.
+def _prefix_map(fn, m: int, carry, extra, shared, n_rfs):
+    """carry[j] <- fn(carry[j], extra[j], shared) for the slots j < the largest n_rfs, m slots at a time.
 
-    Their slots are gathered m at a time (in slot order), updated, and written back, in a while loop
-    that makes as many passes as the gated count needs (under vmap, as the batch's largest count needs).
-    Lanes past the count write nowhere (an out-of-range index, dropped). Along a gait's limit cycle
-    about 9 of the cerebellum's fields are gated at the median and 17 at most (docs/performance.md).
+    Every leaf of ``carry`` and ``extra`` has the slot axis K first, ``shared`` none; ``fn`` maps one
+    model's chunk (leading axis m) to the chunk's new carry. Active fields sit in slots 0 .. n_rfs-1, so
+    the passes cover every field; slots beyond the largest n_rfs keep their carry, which is what the
+    dense path leaves there when ``fn`` keeps inactive slots as they are.
+
+    Under ``vmap`` the pass count is the batch's largest, not each model's: a ``custom_vmap`` rule
+    folds every batch axis into one leading axis before the loop, so the loop bound and its slice
+    offsets stay unbatched (plain contiguous slices; a batched ``while_loop`` would select over the
+    whole carry each pass and turn the slices into gathers).
     """
-    k = w.shape[0]
-    m = min(config.update_chunk, k)
-    n_pad = -(-k // m) * m
-    n_gated = jnp.sum(gated.astype(jnp.int32))
-    # order[p]: the slot of the p-th gated field (slot order); the tail is padding (slot 0, never written).
-    order = jnp.nonzero(gated, size=n_pad, fill_value=0)[0].astype(jnp.int32)
-    lane = jnp.arange(m, dtype=jnp.int32)
+    return _prefix_op(fn, m)(carry, extra, shared, jnp.asarray(n_rfs))
 
-    def one_pass(carry):
-        p, rfs, yp = carry
-        idx = jax.lax.dynamic_slice(order, (p * m,), (m,))
-        target = jnp.where(p * m + lane < n_gated, idx, k)  # k: out of range, dropped
-        sub = jax.tree.map(lambda a: a[idx], rfs)
-        new, yp_sub = jax.vmap(_update_rf, in_axes=(None, 0, None, None, 0, 0, 0))(
-            config, sub, xn, yn, w[idx], dw[idx], ddw[idx])
-        rfs = jax.tree.map(lambda a, v: a.at[target].set(v, mode="drop"), rfs, new)
-        return p + 1, rfs, yp.at[target].set(yp_sub, mode="drop")
 
-    _, rfs, yp_rf = jax.lax.while_loop(lambda c: c[0] * m < n_gated, one_pass,
-                                       (jnp.zeros((), jnp.int32), rfs, jnp.zeros((k,), w.dtype)))
+@functools.lru_cache(maxsize=None)
+def _prefix_op(fn, m: int):
+    """The batched core of `_prefix_map` for (fn, m): every operand has the same leading batch axes
+    (as many as ``n_rfs`` has), the slot axis next in ``carry`` and ``extra``."""
+
+    def core(carry, extra, shared, n_rfs):
+        nb = n_rfs.ndim
+        k = jax.tree.leaves(carry)[0].shape[nb]
+        mm = min(m, k)
+        n_pass = (jnp.max(n_rfs) + mm - 1) // mm
+        lane = jnp.arange(mm)
+        chunk_fn = jax.vmap(fn, in_axes=(0, 0, None))
+        for _ in range(nb):
+            chunk_fn = jax.vmap(chunk_fn)
+
+        def one_pass(p, carry):
+            # The last pass is moved back to fit inside K; its lanes below p * mm were done already.
+            start = jnp.minimum(p * mm, k - mm)
+            cut = lambda a: jax.lax.dynamic_slice_in_dim(a, start, mm, axis=nb)  # noqa: E731
+            old = jax.tree.map(cut, carry)
+            new = chunk_fn(old, jax.tree.map(cut, extra), shared)
+            fresh = start + lane >= p * mm
+            new = jax.tree.map(lambda u, v: jnp.where(fresh.reshape((mm,) + (1,) * (u.ndim - nb - 1)), u, v), new, old)
+            return jax.tree.map(lambda a, u: jax.lax.dynamic_update_slice_in_dim(a, u, start, axis=nb), carry, new)
+
+        return jax.lax.fori_loop(0, n_pass, one_pass, carry)
+
+    op = jax.custom_batching.custom_vmap(core)
+
+    @op.def_vmap
+    def _rule(axis_size, in_batched, carry, extra, shared, n_rfs):
+        # One more leading batch axis on every operand (the core takes any number): no reshape, so
+        # no copy of the carry at the boundary.
+        args = jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape),
+                            (carry, extra, shared, n_rfs), tuple(in_batched))
+        out = op(*args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return op
+
+
+def _update_slot(config: LWPRConfig, carry, extra, shared):
+    """One slot's gated update for `_prefix_map`: (rf, yp) -> the updated rf and its yp if gated."""
+    rf, _ = carry
+    w, dw, ddw, gated = extra
+    xn, yn = shared
+    new, yp = _update_rf(config, rf, xn, yn, w, dw, ddw)
+    keep = lambda u, v: jnp.where(gated, u, v)  # noqa: E731
+    return jax.tree.map(keep, new, rf), jnp.where(gated, yp, 0.0)
+
+
+def _update_gated(config: LWPRConfig, rfs: ReceptiveFields, xn, yn, w, dw, ddw, gated, n_rfs):
+    """`_update_rf` of the active slots only (config.update_chunk = m > 0), m at a time: the same result
+    as `_update_dense`, with the work of the active prefix (`_prefix_map`) instead of all K slots."""
+    zeros = jnp.zeros(w.shape, w.dtype)
+    rfs, yp_rf = _prefix_map(functools.partial(_update_slot, config), config.update_chunk,
+                             (rfs, zeros), (w, dw, ddw, gated), (xn, yn), n_rfs)
     return rfs, yp_rf
 
 
 def _set_slot(rfs: ReceptiveFields, slot, do, value: ReceptiveFields) -> ReceptiveFields:
-    """rfs[slot] = value if do, touching only that slot (O(slot size), not O(K))."""
-    return jax.tree.map(lambda a, v: a.at[slot].set(jnp.where(do, v, a[slot])), rfs, value)
+    """rfs[slot] = value if do: a select over the K slots, which XLA fuses with the update's own select
+    over them (a scatter into the scan's carry made XLA copy the carry's buffers instead)."""
+    hit = (jnp.arange(rfs.c.shape[0]) == slot) & do
+    return jax.tree.map(lambda a, v: jnp.where(hit.reshape(hit.shape + (1,) * (a.ndim - 1)), v[None], a),
+                        rfs, value)
+
+
+def _create(config: LWPRConfig, rfs: ReceptiveFields, args) -> ReceptiveFields:
+    """§3.9 creation in slot n_rfs if do_create, from the post-update best RF as template if trusted."""
+    n_rfs, do_create, xn, yn, i_max, w_max, w_gen, init_d, init_m, init_alpha = args
+    k = config.max_rfs
+    best = jax.tree.map(lambda a: a[i_max], rfs)
+    template = (w_max > 0.1 * w_gen) & best.trustworthy
+    fresh = _fresh_rf(config, xn, yn,
+                      jnp.where(template, best.D, init_d), jnp.where(template, best.M, init_m),
+                      jnp.where(template, best.alpha, init_alpha),
+                      jnp.where(template, best.beta0, yn),
+                      jnp.where(template, best.nreg, config.init_nreg))
+    return _set_slot(rfs, jnp.minimum(n_rfs, k - 1), do_create, fresh)
+
+
+def _prune(config: LWPRConfig, carry, args):
+    """§3.9 pruning if prune: the victim's slot takes the last RF, the last slot is emptied; the slot
+    map `origin` follows with the same two writes in the same order (victim == i_last ends empty)."""
+    rfs, origin = carry
+    n_rfs, prune, i_max, i_sec, xn, yn, init_d, init_m, init_alpha = args
+    trace = jnp.trace(rfs.D, axis1=1, axis2=2)
+    victim = jnp.where(trace[i_max] < trace[i_sec], i_max, i_sec)
+    i_last = jnp.maximum(n_rfs - 1, 0)
+    rfs = _set_slot(rfs, victim, prune, jax.tree.map(lambda a: a[i_last], rfs))
+    empty = _fresh_rf(config, jnp.zeros_like(xn), jnp.zeros_like(yn), init_d, init_m, init_alpha,
+                      jnp.zeros_like(yn), config.init_nreg)  # what init() puts in every slot
+    rfs = _set_slot(rfs, i_last, prune, empty)
+    origin = origin.at[victim].set(jnp.where(prune, i_last, origin[victim]))
+    origin = origin.at[i_last].set(jnp.where(prune, -1, origin[i_last]))
+    return rfs, origin
 
 
 def _normalise(config: LWPRConfig, x, dtype):
@@ -577,7 +658,7 @@ def update_with_origin(config: LWPRConfig, state: LWPRState, x, y, hyper: Hyper 
     # §3.2-3.7 the slots above the gate, in parallel; the others keep their state.
     gated = active & (w > _W_GATE)
     if config.update_chunk:
-        rfs, yp_rf = _update_gated(config, rfs, xn, yn, w, dw, ddw, gated)
+        rfs, yp_rf = _update_gated(config, rfs, xn, yn, w, dw, ddw, gated, state.n_rfs)
     else:
         rfs, yp_rf = _update_dense(config, rfs, xn, yn, w, dw, ddw, gated)
     rfs = rfs._replace(w=jnp.where(gated, w, 0.0))
@@ -595,29 +676,15 @@ def update_with_origin(config: LWPRConfig, state: LWPRState, x, y, hyper: Hyper 
     create = w_max <= w_gen
     full = state.n_rfs >= capacity
     do_create = create & ~full
-    best = jax.tree.map(lambda a: a[i_max], rfs)
-    template = (w_max > 0.1 * w_gen) & best.trustworthy
-    fresh = _fresh_rf(config, xn, yn,
-                      jnp.where(template, best.D, init_d), jnp.where(template, best.M, init_m),
-                      jnp.where(template, best.alpha, init_alpha),
-                      jnp.where(template, best.beta0, yn),
-                      jnp.where(template, best.nreg, config.init_nreg))
-    rfs = _set_slot(rfs, jnp.minimum(state.n_rfs, k - 1), do_create, fresh)
+    rfs = _create(config, rfs, (state.n_rfs, do_create, xn, yn, i_max, w_max, w_gen, init_d, init_m, init_alpha))
     origin = jnp.where(slots < state.n_rfs, slots, -1)  # a created field's slot was empty before
 
     # §3.9 otherwise pruning (w_sec > w_prune): the RF with the smaller trace of D (the wider one,
-    # the library's choice) goes, the last RF moves into its slot and the last slot is emptied.
+    # the library's choice) goes, the last RF moves into its slot and the last slot is emptied. No
+    # activation exceeds 1, so w_prune = 1 (the library's default) never prunes: nothing to compute.
     prune = ~create & (w_sec > config.w_prune)
-    trace = jnp.trace(rfs.D, axis1=1, axis2=2)
-    victim = jnp.where(trace[i_max] < trace[i_sec], i_max, i_sec)
-    i_last = jnp.maximum(state.n_rfs - 1, 0)
-    rfs = _set_slot(rfs, victim, prune, jax.tree.map(lambda a: a[i_last], rfs))
-    empty = _fresh_rf(config, jnp.zeros_like(xn), jnp.zeros_like(yn), init_d, init_m, init_alpha,
-                      jnp.zeros_like(yn), config.init_nreg)  # what init() puts in every slot
-    rfs = _set_slot(rfs, i_last, prune, empty)
-    # Same two writes on the slot map, in the same order (victim == i_last ends empty, as above).
-    origin = origin.at[victim].set(jnp.where(prune, i_last, origin[victim]))
-    origin = origin.at[i_last].set(jnp.where(prune, -1, origin[i_last]))
+    if config.w_prune < 1.0:
+        rfs, origin = _prune(config, (rfs, origin), (state.n_rfs, prune, i_max, i_sec, xn, yn, init_d, init_m, init_alpha))
 
     state = LWPRState(
         rfs=rfs,

@@ -610,3 +610,29 @@ def test_gated_passes_in_float32_with_the_cerebellums_five_inputs():
     np.testing.assert_array_equal(np.asarray(s_g.n_rfs), np.asarray(s_d.n_rfs))
     np.testing.assert_allclose(np.asarray(y_g), np.asarray(y_d), rtol=0, atol=1e-4 * 0.6)
     assert int(s_d.n_rfs[-1]) > 16 and int(jnp.max(count)) > 1  # many fields, several gated at once
+
+
+def test_active_prefix_passes_under_nested_vmap(cross):
+    """The passes' count is the batch's largest field count (a custom_vmap rule folds each vmap's axis
+    into the operands): a (2, 3) batch of models under two nested vmaps, each on its own slice of the
+    stream so their field counts differ, with update_chunk = 4 equals each model's dense update alone
+    (float64, the library parity's tolerances; the counts exactly)."""
+    kw = dict(n_in=2, max_rfs=32, init_D=2.0, w_gen=0.85)
+    with jax.enable_x64(True):
+        X = jnp.asarray(cross["X_stream"][:1200], jnp.float64).reshape(2, 3, 200, 2)
+        Y = jnp.asarray(cross["Y_stream"][:1200], jnp.float64).reshape(2, 3, 200)
+        chunked = lwpr.LWPRConfig(update_chunk=4, **kw)
+        batched = jax.jit(jax.vmap(jax.vmap(lambda x, y: _stream(chunked, x, y))))(X, Y)
+        counts = set()
+        for i in range(2):
+            for j in range(3):
+                y_d, _, s_d = _stream(lwpr.LWPRConfig(**kw), X[i, j], Y[i, j])
+                np.testing.assert_allclose(np.asarray(batched[0][i, j]), np.asarray(y_d), rtol=0, atol=PRED_ATOL)
+                for a, b in zip(jax.tree.leaves(jax.tree.map(lambda v: v[i, j], batched[2])), jax.tree.leaves(s_d)):
+                    a, b = np.asarray(a), np.asarray(b)
+                    if a.dtype.kind in "biu":
+                        np.testing.assert_array_equal(a, b)
+                    else:
+                        np.testing.assert_allclose(a, b, rtol=STATE_RTOL, atol=STATE_ATOL_REL * np.max(np.abs(b)) + 1e-300)
+                counts.add(int(s_d.n_rfs[-1]))
+        assert len(counts) > 1 and max(counts) > 4  # the models differ, and more than one pass ran
