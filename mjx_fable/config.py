@@ -479,7 +479,9 @@ class StudyConfig:
     trace_every: control steps between trace records of every post-evolution rollout (the figures).
     max_batch: rollouts per jitted call (0: as many as fit in memory, experiments.auto_batch). seed: the
     encoder-noise keys of the tests. shard: split every call's batch over all of `jax.devices()`
-    (jax.sharding; a chunk is then max_batch or auto_batch per device).
+    (jax.sharding; a chunk is then max_batch or auto_batch per device). video_runs: the videos stage
+    renders the winners of runs 0 .. video_runs-1 (0: none; each run's four videos take minutes on a
+    CPU, so a study of many runs renders the first).
     """
 
     select_top: int = 3
@@ -506,6 +508,7 @@ class StudyConfig:
     max_batch: int = 0
     shard: bool = False
     seed: int = 0
+    video_runs: int = 1
 
     def __post_init__(self):
         def bad(key, msg):
@@ -514,7 +517,7 @@ class StudyConfig:
         for key in ("select_top", "select_repeats", "base_repeats", "grid_robots", "grid_repeats", "dynamic_repeats"):
             if getattr(self, key) < 1:
                 bad(key, f"must be >= 1, got {getattr(self, key)}")
-        for key in ("trace_every", "max_batch", "seed", "grid_seed"):
+        for key in ("trace_every", "max_batch", "seed", "grid_seed", "video_runs"):
             if getattr(self, key) < 0:
                 bad(key, f"must be >= 0, got {getattr(self, key)}")
         for prefix in ("base", "grid", "dynamic"):

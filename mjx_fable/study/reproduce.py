@@ -349,9 +349,14 @@ def stage_videos(ctx: Context) -> StageResult:
     st = ctx.study.study
     if not st.trace_every:
         return StageResult({"skipped": "study.trace_every is 0: no traces to replay"})
+    if not st.video_runs:
+        return StageResult({"skipped": "study.video_runs is 0"})
+    runs = {ctx.label(arm, r) for arm in report.ARMS for r in range(min(st.video_runs, ctx.n_runs))}
     written = []
     for stage in ("base", "dynamic"):
         for label, trace in load_traces(ctx.out / stage / "traces.npz").items():
+            if label not in runs:
+                continue
             cfg = ctx.study.sweep.arm(label.split("/", 1)[0])
             fps = render.frame_rate(cfg.robot.control_period, st.trace_every)
             name = f"{stage}_{label.replace('/', '_')}.mp4"

@@ -48,6 +48,7 @@ def test_embedded_paper_sweep_is_configs_paper_both():
     (["study.dynamic_schedule=[[1,1.0]]"], "start at 0"),
     (["study.base_duration=60.005"], "whole number of control periods"),
     (["study.trace_every=7"], "trace_every"),
+    (["study.video_runs=-1"], "study.video_runs"),
     (["study.nope=1"], "study.nope"),
     (["arms.adapt_in_evo.evolve.n_runs=2"], "same evolve.n_runs"),
     (["arms.adapt_in_evo.rollout.controller=pid"], "pid\\+cerebellum"),
