@@ -36,7 +36,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("mjx_fable", "mjx_fable.errors", "mjx_fable.files", "mjx_fable.cache", "mjx_fable._deprecated"),
     # Physics engines: generic MuJoCo stepping (MJX on the JAX device, native MuJoCo on the host) behind
     # one interface, the rule that picks one, and where its program runs.
-    ("mjx_fable.physics", "mjx_fable.physics.mjx", "mjx_fable.physics.native", "mjx_fable.actuator"),
+    ("mjx_fable.physics", "mjx_fable.physics.mjx", "mjx_fable.physics.native", "mjx_fable.physics.native_ffi",
+     "mjx_fable.actuator"),
     # The Fable robot: MJCF, numbers, variants, friction schedules.
     ("mjx_fable.robot",),
     # Control: the CPG, the PID, the LWPR, the cerebellum and the controller registry.
@@ -54,7 +55,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("mjx_fable.study", "mjx_fable.study.records", "mjx_fable.study.stats", "mjx_fable.study.report",
      "mjx_fable.study.reproduce",
      "mjx_fable.bench", "mjx_fable.bench.common", "mjx_fable.bench.throughput", "mjx_fable.bench.settings",
-     "mjx_fable.bench.warm_start", "mjx_fable.bench.backends", "mjx_fable.bench.sweep"),
+     "mjx_fable.bench.warm_start", "mjx_fable.bench.backends", "mjx_fable.bench.sweep", "mjx_fable.bench.crossing"),
     ("mjx_fable.cli",),
 )
 

@@ -2,10 +2,13 @@
 
 The controller (CPG, encoder noise, PID, cerebellum, metrics, traces) stays the JAX code of
 mjx_fable.rollout, inside the same jitted `lax.scan`. Only the physics substeps of a control step go to
-native MuJoCo (C, float64): one `jax.pure_callback` per control step hands the whole batch's torques to
-`mujoco.rollout.Rollout`, which steps every robot `substeps` times on a thread pool and returns the new
-states. With `vmap_method="broadcast_all"` the callback sees the batch as leading axes, so a vmapped
-generation costs one callback per control step, not one per robot.
+native MuJoCo (C, float64): one call out of XLA per control step hands the whole batch's torques to
+MuJoCo, which steps every robot `substeps` times on a thread pool and returns the new states. With
+`vmap_method="broadcast_all"` the call sees the batch as leading axes, so a vmapped generation costs one
+call per control step, not one per robot. The call is an XLA FFI handler (native_ffi.cc, built on first
+use) where it builds and the program runs on the CPU, else a `jax.pure_callback` into `Stepper.step_words`
+(mujoco.rollout.Rollout); the two give the same bits (tests/physics/test_native.py). The handler spares
+the callback's cost, about 100 us a control step on a 2-core VM (BENCHMARKS.md, "The native crossing").
 
 The state that crosses the callback is MuJoCo's float64 full-physics state (time, qpos, qvel, act, ...),
 carried in the scan as its raw bits (`uint32`, two per double): the JAX program may run in float32, but
@@ -38,6 +41,8 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+from mjx_fable.physics import native_ffi
+
 NAME = "native"
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 MAX_CACHED_MODELS = 4096  # distinct (damping, friction) models kept; the cache is cleared beyond it
@@ -63,25 +68,37 @@ def default_threads() -> int:
 
 
 class Stepper:
-    """Steps a batch of native robots `substeps` physics steps; the host side of the callback.
+    """Steps a batch of native robots `substeps` physics steps; the host side of the callback, and the
+    key of the FFI handler's copy of it (`ffi_key`, None without the handler).
 
     Holds the compiled MjModel, per-(damping, friction) model copies, one MjData per thread and the
     thread pool. `index` names where a robot's damping and friction go: its `hip_dof` (dof addresses)
-    and `friction_geoms` (geom ids), e.g. a `robot.RobotIndex`. Hashed by identity (it is static in the rollout spec); a lock makes concurrent
-    callbacks from two running programs safe.
+    and `friction_geoms` (geom ids), e.g. a `robot.RobotIndex`. Hashed by identity (it is static in the
+    rollout spec); a lock makes concurrent callbacks from two running programs safe (the handler has
+    its own). The handler copies `m` here: change a model before a Stepper is built on it, not after.
     """
 
-    def __init__(self, m: mujoco.MjModel, index, substeps: int, threads: int | None = None):
+    def __init__(self, m: mujoco.MjModel, index, substeps: int, threads: int | None = None,
+                 ffi: bool | None = None):
         self.m = m
         self.index = index
         self.substeps = int(substeps)
         self.threads = default_threads() if threads is None else max(1, int(threads))
+        # The FFI handler's stepper of the same model (native_ffi), None to cross by pure_callback:
+        # ffi=None takes the handler where it builds, True insists on it, False declines it.
+        self.ffi_key = None
+        if ffi is None or ffi:
+            self.ffi_key = native_ffi.open_stepper(m, index.hip_dof, index.friction_geoms, self.substeps,
+                                                   self.threads)
+            if ffi and self.ffi_key is None:
+                raise RuntimeError(f"native FFI handler unavailable: {native_ffi.reason()}")
         self.nstate = mujoco.mj_stateSize(m, STATE_SPEC)
         self._models: dict[tuple[float, float], mujoco.MjModel] = {}
         self._pool = None
         self._datas: list[mujoco.MjData] = []
         self._lock = threading.Lock()
         self._last = None  # (damping and friction bytes, models) of the last call
+        self._bufs = None  # step_words' float64 buffers of the last batch size
         d = mujoco.MjData(m)
         mujoco.mj_resetDataKeyframe(m, d, 0)
         mujoco.mj_forward(m, d)
@@ -109,48 +126,81 @@ class Stepper:
             self._models[key] = m
         return m
 
-    def _models_for(self, damp: np.ndarray, mu: np.ndarray) -> list[mujoco.MjModel]:
-        """One model per robot; the list of the last call is reused while damping and friction stay the
-        same (every control step of a rollout between friction changes), sparing a per-robot lookup."""
-        key = (damp.tobytes(), mu.tobytes())
+    def _models_for(self, damp_mu: np.ndarray) -> list[mujoco.MjModel]:
+        """One model per robot from damp_mu (b, 2): damping and friction; the list of the last call is
+        reused while they stay the same (every control step of a rollout between friction changes),
+        sparing a per-robot lookup."""
+        key = damp_mu.tobytes()
         if self._last is not None and self._last[0] == key:
             return self._last[1]
-        models = [self.model_for(dv, fv) for dv, fv in zip(damp.tolist(), mu.tolist())]
+        models = [self.model_for(dv, fv) for dv, fv in damp_mu.tolist()]
         self._last = (key, models)
         return models
 
     def step(self, bits: np.ndarray, ctrl: np.ndarray, damping: np.ndarray, friction: np.ndarray):
         """bits (..., 2 nstate) uint32, ctrl (..., nu) held over the substeps or (..., substeps * nu) one
-        per substep, damping (...), friction (...) -> (bits, qpos, qvel)."""
+        per substep, damping (...), friction (...) -> (bits, qpos, qvel), qpos and qvel float64.
+
+        The numpy face of `step_words`, for tests and tools: packs the inputs as float64 words."""
+        bits = np.asarray(bits, np.uint32)
         batch_shape = bits.shape[:-1]
         b = int(np.prod(batch_shape, dtype=np.int64))
-        x = np.ascontiguousarray(bits, dtype=np.uint32).reshape(b, 2 * self.nstate).view(np.float64)
-        nu = self.m.nu
-        u = np.ascontiguousarray(ctrl, dtype=np.float64).reshape(b, -1, nu)  # (b, 1 or substeps, nu)
-        u = np.broadcast_to(u, (b, self.substeps, nu))
-        damp = np.asarray(damping, np.float64).reshape(b)
-        mu = np.asarray(friction, np.float64).reshape(b)
-        with self._lock:
-            self._ensure_pool(b)
-            models = self._models_for(damp, mu)
-            state = np.empty((b, self.substeps, self.nstate))
-            self._pool.rollout(models, self._datas, x, np.ascontiguousarray(u), nstep=self.substeps,
-                               state=state, skip_checks=True)
-        new = np.ascontiguousarray(state[:, -1])
+        ctrl = np.asarray(ctrl, np.float64).reshape(b, -1)
+        nums = np.concatenate([ctrl, np.asarray(damping, np.float64).reshape(b, 1),
+                               np.asarray(friction, np.float64).reshape(b, 1)], axis=1)
+        words = np.concatenate([bits.reshape(b, -1), nums.view(np.uint32)], axis=1)
+        out = self.step_words(words, ctrl.shape[1], np.float64)
+        n_bits = 2 * self.nstate
+        qv = out[:, n_bits:].view(np.float64)
         m = self.m
-        # mujoco.rollout stops a rollout at MuJoCo's first instability warning (after which MuJoCo resets
-        # it) and repeats its last state to the end of the call, so its clock falls behind.
-        dt = m.opt.timestep
-        reset = np.abs(new[:, 0] - (x[:, 0] + self.substeps * dt)) > 0.5 * dt
-        # What MJX would turn into NaN, native MuJoCo hides: it skips a NaN damping, zeroes a bad control
-        # and resets an unstable robot to qpos0. Such rollouts get NaN positions (the rollout's `invalid`),
-        # and a NaN state, so they stay invalid.
-        bad = reset | ~np.isfinite(damp) | ~np.isfinite(mu) | ~np.all(np.isfinite(u[:, 0]), axis=1) \
-            | ~np.all(np.isfinite(x), axis=1)
-        new[bad] = np.nan
-        qpos, qvel = _qpos_qvel(m, new)  # views of the fresh `new`, which nothing writes to after this
-        out_bits = new.view(np.uint32).reshape(batch_shape + (2 * self.nstate,))
-        return out_bits, qpos.reshape(batch_shape + (m.nq,)), qvel.reshape(batch_shape + (m.nv,))
+        return (out[:, :n_bits].reshape(batch_shape + (n_bits,)), qv[:, :m.nq].reshape(batch_shape + (m.nq,)),
+                qv[:, m.nq:].reshape(batch_shape + (m.nv,)))
+
+    def step_words(self, words: np.ndarray, n_u: int, dtype) -> np.ndarray:
+        """One control step of a batch, one uint32 buffer each way (the host side of `step`'s callback).
+
+        words (b, 2 nstate + (n_u + 2) w) uint32: each robot's float64 full-physics state bits, then its
+        torque (n_u = nu held, or substeps * nu one row per substep), hip damping and ground friction as
+        the words of `dtype` (w = itemsize / 4) -> (b, 2 nstate + (nq + nv) w) uint32: the new state's bits,
+        then its qpos and qvel as `dtype`. Copies per call: the states and torques into the pool's
+        float64 buffers (the casts included), the last substep's state and its qpos, qvel into the result.
+        """
+        m = self.m
+        b = words.shape[0]
+        n_bits = 2 * self.nstate
+        nu = m.nu
+        nums = words[:, n_bits:].view(dtype)  # (b, n_u + 2): torque, damping, friction
+        with self._lock:
+            x, u, state = self._buffers(b)
+            x.view(np.uint32)[:] = words[:, :n_bits]
+            u[:] = nums[:, :n_u].reshape(b, -1, nu)  # (b, 1 or substeps, nu) -> float64, held rows broadcast
+            self._ensure_pool(b)
+            models = self._models_for(nums[:, n_u:])
+            self._pool.rollout(models, self._datas, x, u, nstep=self.substeps, state=state, skip_checks=True)
+            new = state[:, -1]  # (b, nstate), a view into the buffer: rewritten by the next call only
+            # mujoco.rollout stops a rollout at MuJoCo's first instability warning (after which MuJoCo
+            # resets it) and repeats its last state to the end of the call, so its clock falls behind.
+            dt = m.opt.timestep
+            reset = np.abs(new[:, 0] - (x[:, 0] + self.substeps * dt)) > 0.5 * dt
+            # What MJX would turn into NaN, native MuJoCo hides: it skips a NaN damping, zeroes a bad
+            # control (the first substep's is checked) and resets an unstable robot to qpos0. Such rollouts
+            # get NaN positions (the rollout's `invalid`), and a NaN state, so they stay invalid.
+            finite = np.isfinite(nums)
+            bad = reset | ~(finite[:, :nu].all(axis=1) & finite[:, n_u:].all(axis=1) & np.isfinite(x).all(axis=1))
+            if bad.any():
+                new[bad] = np.nan
+            out = np.empty((b, n_bits + (m.nq + m.nv) * (np.dtype(dtype).itemsize // 4)), np.uint32)
+            out[:, :n_bits] = new.view(np.uint32)
+            out[:, n_bits:].view(dtype)[:] = new[:, 1:1 + m.nq + m.nv]  # time first, then qpos, qvel
+        return out
+
+    def _buffers(self, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The float64 buffers of a call of b robots: initial states (b, nstate), controls (b, substeps,
+        nu), states (b, substeps, nstate); kept for the last batch size (used under the lock)."""
+        if self._bufs is None or self._bufs[0].shape[0] != b:
+            self._bufs = (np.empty((b, self.nstate)), np.empty((b, self.substeps, self.m.nu)),
+                          np.empty((b, self.substeps, self.nstate)))
+        return self._bufs
 
     def close(self):
         if self._pool is not None:
@@ -182,10 +232,10 @@ def initial_state(stepper: Stepper, dtype) -> NativeState:
 
 def step(stepper: Stepper, state: NativeState, torque: jax.Array, damping: jax.Array, friction: jax.Array) -> NativeState:
     """`substeps` native physics steps with `torque` (nu,) held, or `torque` (substeps, nu) one row per
-    substep (pure from JAX's side; one callback per batch).
+    substep (pure from JAX's side; one FFI call or callback per batch).
 
-    Everything crosses the callback as one `uint32` array each way (state bits, then the torque, damping
-    and friction, or qpos and qvel, as the raw bits of the rollout's dtype): JAX converts every callback
+    Everything crosses as one `uint32` array each way (state bits, then the torque, damping and
+    friction, or qpos and qvel, as the raw bits of the rollout's dtype): JAX converts every callback
     argument separately (most of a small batch's callback cost, measured), and it would canonicalise a
     float64 result to float32 on the thread that runs the callback, where a caller's jax.enable_x64
     context does not reach.
@@ -201,15 +251,18 @@ def step(stepper: Stepper, state: NativeState, torque: jax.Array, damping: jax.A
     n_u = torque.shape[-1]
 
     def host(words):
-        words = np.ascontiguousarray(words, np.uint32)
+        words = np.asarray(words)
         batch = words.shape[:-1]
-        flat = words.reshape(-1, words.shape[-1])
-        nums = np.ascontiguousarray(flat[:, n_bits:]).view(dtype)
-        bits, q, v = stepper.step(flat[:, :n_bits], nums[:, :n_u], nums[:, n_u], nums[:, n_u + 1])
-        back = np.concatenate([q, v], axis=1).astype(dtype).view(np.uint32)
-        return np.concatenate([bits, back], axis=1).reshape(batch + (-1,))
+        return stepper.step_words(words.reshape(-1, words.shape[-1]), n_u, dtype).reshape(batch + (-1,))
 
-    out = jax.pure_callback(host, out_shape, packed, vmap_method="broadcast_all")
+    def callback(words):
+        return jax.pure_callback(host, out_shape, words, vmap_method="broadcast_all")
+
+    if stepper.ffi_key is None:
+        out = callback(packed)
+    else:  # the handler where the program runs on the CPU (it is registered there), else the callback
+        out = jax.lax.platform_dependent(packed, default=callback, cpu=lambda words: native_ffi.step_call(
+            stepper.ffi_key, words, n_u, width, out_shape.shape[0]))
     nums = _from_words(out[n_bits:], dtype)
     return NativeState(out[:n_bits], nums[:m.nq], nums[m.nq:])
 

@@ -1,6 +1,9 @@
 """The native MuJoCo backend (robot.backend: native): it steps like mj_step, a rollout's result does not
 depend on its batch or the thread count, a blow-up is flagged, the rollout's damping, friction and
-schedules reach the native models, and it agrees with MJX as far as the two physics agree."""
+schedules reach the native models, the FFI handler and the callback give the same bits, and it agrees
+with MJX as far as the two physics agree."""
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +13,7 @@ import pytest
 from mujoco import mjx
 
 from mjx_fable import config, genome, physics, robot, rollout
-from mjx_fable.physics import native
+from mjx_fable.physics import native, native_ffi
 from mjx_fable.experiments import _enable_x64
 
 # mujoco.rollout starts every call (one control step) with a zero warm start, where a continuous
@@ -171,3 +174,92 @@ def test_backend_resolution_and_config():
     assert config.load(None, ["robot.backend=native"]).robot.backend == "native"
     with pytest.raises(config.ConfigError, match="robot.backend"):
         config.load(None, ["robot.backend=gpu"])
+
+
+needs_ffi = pytest.mark.skipif(native_ffi.library() is None, reason=f"no native FFI handler: {native_ffi.reason()}")
+
+
+def _both(m, substeps):
+    """The native engine of model m crossing by the FFI handler, and by pure_callback."""
+    idx = robot.robot_index(m)
+    return {name: native.Engine(native.Stepper(m, idx, substeps, ffi=ffi)) for name, ffi in
+            (("ffi", True), ("callback", False))}
+
+
+def _same_bits(a, b, what):
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), what
+
+
+@needs_ffi
+@pytest.mark.parametrize("actuator", ["direct", "gazebo_effort"])
+def test_the_ffi_handler_gives_the_callbacks_rollouts_bit_for_bit(actuator):
+    """Four rollouts (dampings and friction schedules of their own, one NaN damping) crossing by the FFI
+    handler and by pure_callback: the same metrics and traced states, bit for bit, with the torque held
+    over the substeps (direct) or one row per substep (gazebo_effort)."""
+    rc = robot.RobotConfig(backend="native", actuator=actuator)
+    m = robot.load_model(rc)
+    spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=0.3, trace_every=1), m)
+    vs = [robot.make_variant(d, 0.05, ((0.0, 1.0), (0.1 * (i + 1), 0.3 * i)))
+          for i, d in enumerate([0.08, 0.15, float("nan"), 0.25])]
+    variants = jax.tree.map(lambda *a: jnp.stack(a), *vs)
+    keys = jax.random.split(jax.random.key(2), 4)
+    out, text = {}, {}
+    for name, engine in _both(m, rc.substeps).items():
+        s = dataclasses.replace(spec, engines={"native": engine})
+        f = jax.jit(jax.vmap(lambda v, k: rollout.rollout(s, None, v, _gait(False), k)))
+        text[name] = f.lower(variants, keys).as_text()
+        out[name] = jax.block_until_ready(f(variants, keys))
+    assert native_ffi.TARGET in text["ffi"] and native_ffi.TARGET not in text["callback"]
+    for path, a, b in zip(jax.tree_util.tree_flatten_with_path(out["ffi"])[0], jax.tree.leaves(out["ffi"]),
+                          jax.tree.leaves(out["callback"])):
+        _same_bits(a, b, jax.tree_util.keystr(path[0]))
+    met = out["ffi"][0]
+    assert np.asarray(met.invalid).tolist() == [False, False, True, False]
+    assert np.all(np.asarray(met.distance)[[0, 1, 3]] > 0)
+
+
+@needs_ffi
+@pytest.mark.parametrize("x64", [False, True])
+def test_the_ffi_handler_flags_blow_ups_like_the_callback(model, x64):
+    """A velocity MuJoCo refuses (it resets the robot), a NaN damping and an infinite torque give NaN
+    states through the handler as through the callback, and the next step keeps them NaN; the healthy
+    robot steps to the same bits (float32 and float64 rollouts)."""
+    rc, m = model
+    engines = _both(m, rc.substeps)
+    st = engines["callback"].stepper
+    x = np.tile(st.x0, (4, 1))
+    x[1, 1 + m.nq:1 + m.nq + m.nv] = 1e20
+    damping = np.array([0.15, 0.15, np.nan, 0.15])
+    torque = np.zeros((4, 4))
+    torque[3, 0] = np.inf
+    with _enable_x64(x64):
+        dtype = jnp.float64 if x64 else jnp.float32
+        state = native.NativeState(bits=jnp.asarray(x.view(np.uint32)), qpos=jnp.asarray(x[:, 1:1 + m.nq], dtype),
+                                   qvel=jnp.asarray(x[:, 1 + m.nq:1 + m.nq + m.nv], dtype))
+        got = {}
+        for name, engine in engines.items():
+            f = jax.jit(jax.vmap(engine.step))
+            s1 = f(state, jnp.asarray(torque, dtype), jnp.asarray(damping, dtype), jnp.ones(4, dtype))
+            s2 = f(s1, jnp.zeros((4, 4), dtype), jnp.full(4, 0.15, dtype), jnp.ones(4, dtype))
+            got[name] = jax.block_until_ready((s1, s2))
+    for a, b in zip(jax.tree.leaves(got["ffi"]), jax.tree.leaves(got["callback"])):
+        _same_bits(a, b, "state")
+    for s in got["ffi"]:
+        q = np.asarray(s.qpos)
+        assert np.all(np.isfinite(q[0])) and np.all(np.isnan(q[1:])) and q.dtype == dtype
+
+
+def test_the_ffi_key_names_the_model_substeps_and_threads(model):
+    """The key a compiled program names finds the same physics in any process: it follows the model's
+    bytes, the indices, the substeps and the thread count, and nothing else."""
+    rc, m = model
+    idx = robot.robot_index(m)
+    key = native_ffi.stepper_key(m, idx.hip_dof, idx.friction_geoms, rc.substeps, 2)
+    assert key == native_ffi.stepper_key(robot.load_model(rc), idx.hip_dof, idx.friction_geoms, rc.substeps, 2)
+    other = robot.load_model(rc)
+    other.dof_damping[idx.hip_dof] = 0.3
+    assert 0 <= key < 2**63
+    assert len({key, native_ffi.stepper_key(other, idx.hip_dof, idx.friction_geoms, rc.substeps, 2),
+                native_ffi.stepper_key(m, idx.hip_dof, idx.friction_geoms, rc.substeps + 1, 2),
+                native_ffi.stepper_key(m, idx.hip_dof, idx.friction_geoms, rc.substeps, 1)}) == 4
