@@ -5,6 +5,8 @@
 * `warm_start`: a cold and a warm start of the persistent compilation cache, in fresh processes;
 * `backends`: `robot.backend=mjx` against native per batch, and one paper generation natively;
 * `sweep`: the paper's two-arm sweep at S seeds per arm, per backend, projected to the paper's protocol;
+* `crossing`: what a native control step pays beyond the physics (the FFI handler, the callback), per
+  batch;
 * `common`: what they share (schema, machine metadata, timing, the benchmarked setup, number formats).
 
 Every part writes its JSON after every measurement, so a run cut off by a time limit keeps what it
@@ -19,7 +21,7 @@ from pathlib import Path
 from rich.console import Console
 
 from mjx_fable import _deprecated, files, physics
-from mjx_fable.bench import backends, common, settings, sweep, throughput, warm_start
+from mjx_fable.bench import backends, common, crossing, settings, sweep, throughput, warm_start
 from mjx_fable.errors import ConfigError
 
 
@@ -52,7 +54,8 @@ def _main(args) -> int:
     if show is not None:
         doc = files.read_json(Path(show), "bench results", keys=("meta",))
         other = {"settings": settings.settings_markdown, "backends": backends.backends_markdown,
-                 "warm-start": warm_start.warm_start_markdown, "sweep": sweep.sweep_markdown}
+                 "warm-start": warm_start.warm_start_markdown, "sweep": sweep.sweep_markdown,
+                 "crossing": crossing.crossing_markdown}
         if doc.get("part") in other:
             print(other[doc["part"]](doc))
         else:
@@ -86,11 +89,11 @@ def _main(args) -> int:
 
 
 
-PARTS = ("throughput", "settings", "warm-start", "backends", "sweep")
+PARTS = ("throughput", "settings", "warm-start", "backends", "sweep", "crossing")
 
 
 def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -> int:
-    """`--part settings | warm-start | backends | sweep` (their modules)."""
+    """`--part settings | warm-start | backends | sweep | crossing` (their modules)."""
     if part not in PARTS:
         raise ConfigError(f"--part: must be one of {list(PARTS)}, got {part!r}")
     out = Path(args.out)
@@ -131,6 +134,9 @@ def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -
                                          f"got {horizon}, {gens}")
         doc = sweep.run_sweep(out, seeds, horizon, gens, engines, console, overrides)
         print(sweep.sweep_markdown(doc))
+    elif part == "crossing":
+        doc = crossing.run_crossing(out, steps, batches, repeats, overrides, seed, console)
+        print(crossing.crossing_markdown(doc))
     else:
         gen = int(getattr(args, "gen_population", 10)) > 1
         doc = backends.run_backends(out, steps, batches, repeats, overrides, seed, console, gen)

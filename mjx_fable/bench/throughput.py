@@ -55,19 +55,38 @@ def _open_loop(t, phase):
     return OPEN_LOOP_AMPLITUDE * np.sin(2 * np.pi * OPEN_LOOP_HZ * t[..., None] + phase[..., None] + legs)
 
 
-def bench_rollout(s: common.Setup, batch: int, repeats: int, seed: int) -> dict:
+def rollout_args(s: common.Setup, batch: int, seed: int) -> tuple:
+    """The evaluation's arguments for B = batch individuals, each the initial genome perturbed by
+    N(0, sigma_init^2) in the search space (a first CMA-ES generation)."""
     p = s.problem
     k_z, k_eval = jax.random.split(jax.random.key(seed))
     z0 = jnp.asarray(genome.initial_search(p.gspec), jnp.float32)
     # z ~ N(z0, sigma_init^2 I): what CMA-ES's first generation evaluates.
     z = z0 + s.cfg.evolve.sigma_init * jax.random.normal(k_z, (batch, p.gspec.size))
     params = jax.block_until_ready(evolve.decode_population(p, z))
-    args = (p.model, p.variants, params, k_eval)
-    compiled, t_lower, t_compile = common.compile_timed(p.evaluate, *args)
+    return (p.model, p.variants, params, k_eval)
+
+
+def prepare_rollout(s: common.Setup, batch: int, seed: int) -> tuple[object, tuple, float, float]:
+    """(compiled evaluation, its arguments (`rollout_args`), trace+lower s, compile s)."""
+    args = rollout_args(s, batch, seed)
+    compiled, t_lower, t_compile = common.compile_timed(s.problem.evaluate, *args)
+    return compiled, args, t_lower, t_compile
+
+
+def bench_rollout(s: common.Setup, batch: int, repeats: int, seed: int) -> dict:
+    compiled, args, t_lower, t_compile = prepare_rollout(s, batch, seed)
     t0 = time.perf_counter()
     metrics, _ = jax.block_until_ready(compiled(*args))
     first = time.perf_counter() - t0
     walls = common.timed(lambda: compiled(*args), repeats)
+    return rollout_stats(s, batch, t_lower, t_compile, first, walls, metrics)
+
+
+def rollout_stats(s: common.Setup, batch: int, t_lower: float, t_compile: float, first: float, walls: list[float],
+                  metrics) -> dict:
+    """The fields of a timed rollout (bench_rollout): compile, first call, median wall and rates, and the
+    metrics' sanity counts."""
     wall = common.median(walls)
     n_120 = int(round(config_lib.ExperimentConfig().rollout.duration / s.cfg.robot.control_period))
     dist = np.asarray(metrics.distance)

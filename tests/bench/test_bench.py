@@ -131,3 +131,36 @@ def test_bench_sweep_bad_arguments_are_named(tmp_path, flags, message):
     args = cli.build_parser().parse_args(["bench", "--part", "sweep", *flags, "--out", str(tmp_path / "s.json")])
     with pytest.raises(config_lib.ConfigError, match=message):
         args.fn(args)
+
+
+def test_bench_crossing_part_splits_a_native_step(tmp_path):
+    """`--part crossing` at B = 1 over a few control steps: every column is timed, the physics columns
+    replay the rollout's own steps (its last state, bit for bit), the crossing is the rollout less the
+    physics and the controller, and the empty callback costs less than the rollout that holds one such
+    callback and the physics besides."""
+    out = tmp_path / "crossing.json"
+    args = cli.build_parser().parse_args(["bench", "--part", "crossing", "--batches", "1", "--steps", "20",
+                                          "--repeats", "3", "--out", str(out)])
+    assert args.fn(args) == 0
+    doc = json.loads(out.read_text())
+    c = doc["config"]
+    assert doc["part"] == "crossing" and c["steps"] == 20 and c["batches"] == [1]
+    assert {"robot.backend=native", "rollout.controller=pid"} <= set(c["overrides"])
+    (r,) = doc["results"]
+    ways = c["crossings"]
+    assert "callback" in ways and set(ways) <= {"ffi", "callback"}
+    names = [f"rollout_{w}" for w in ways] + ["physics", "host", "controller", "empty_callback"]
+    for name in names:
+        assert len(r[name]["wall_samples_s"]) == 3 and r[name]["us_per_control_step"] > 0, name
+    for name in ("physics", "host"):
+        assert r[name]["replays_rollout"], name
+    for w in ways:
+        assert r[f"rollout_{w}"]["invalid"] == 0
+        us = r[f"rollout_{w}"]["us_per_control_step"]
+        assert r[f"crossing_{w}_us"] == pytest.approx(us - r["physics"]["us_per_control_step"]
+                                                      - r["controller"]["us_per_control_step"])
+        assert r[f"crossing_{w}_share"] == pytest.approx(r[f"crossing_{w}_us"] / us)
+    assert r["empty_callback"]["us_per_control_step"] < r["rollout_callback"]["us_per_control_step"]
+    # Both ways step the same robots: the same distance, bit for bit.
+    assert len({r[f"rollout_{w}"]["mean_distance_m"] for w in ways}) == 1
+    assert cli.main(["bench", "--show", str(out)]) == 0
