@@ -491,13 +491,14 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--show", default=None, help="print the table of a saved bench JSON and run nothing")
     be.add_argument("--markdown", action="store_true", help="print the table as markdown (for BENCHMARKS.md)")
     be.add_argument("--part", default="throughput",
-                    choices=["throughput", "settings", "warm-start", "backends", "sweep", "crossing", "all"],
+                    choices=["throughput", "settings", "warm-start", "backends", "sweep", "crossing", "controller", "all"],
                     help="throughput (default): rollout vs bare mjx.step vs native per batch; settings: the physics "
                          "settings table (first batch = throughput batch, the others latency); warm-start: cold vs "
                          "warm compile in two fresh processes; backends: robot.backend=mjx vs native per batch; sweep: "
                          "the paper's two-arm sweep at --seeds per arm on each of --backends; crossing: what a native "
                          "control step pays beyond the physics, by FFI handler and by callback (try --batches "
-                         "1,10,64); all: every "
+                         "1,10,64); controller: PID + cerebellum against PID alone per control step, alternately in "
+                         "one process (try --batches 10,64 robot.backend=native); all: every "
                          "part, each into OUT_<part>.json")
     be.add_argument("--settings", default=None, help="with --part settings: indices into bench_settings.SETTINGS")
     be.add_argument("--controller", default=None, choices=["pid", "pid+cerebellum"],

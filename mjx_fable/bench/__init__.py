@@ -7,6 +7,7 @@
 * `sweep`: the paper's two-arm sweep at S seeds per arm, per backend, projected to the paper's protocol;
 * `crossing`: what a native control step pays beyond the physics (the FFI handler, the callback), per
   batch;
+* `controller`: PID + cerebellum against PID alone per control step, per batch, in one process;
 * `common`: what they share (schema, machine metadata, timing, the benchmarked setup, number formats).
 
 Every part writes its JSON after every measurement, so a run cut off by a time limit keeps what it
@@ -22,6 +23,7 @@ from rich.console import Console
 
 from mjx_fable import _deprecated, files, physics
 from mjx_fable.bench import backends, common, crossing, settings, sweep, throughput, warm_start
+from mjx_fable.bench import controller as controller_part  # (`controller` is also --controller's value below)
 from mjx_fable.errors import ConfigError
 
 
@@ -55,7 +57,7 @@ def _main(args) -> int:
         doc = files.read_json(Path(show), "bench results", keys=("meta",))
         other = {"settings": settings.settings_markdown, "backends": backends.backends_markdown,
                  "warm-start": warm_start.warm_start_markdown, "sweep": sweep.sweep_markdown,
-                 "crossing": crossing.crossing_markdown}
+                 "crossing": crossing.crossing_markdown, "controller": controller_part.controller_markdown}
         if doc.get("part") in other:
             print(other[doc["part"]](doc))
         else:
@@ -89,11 +91,11 @@ def _main(args) -> int:
 
 
 
-PARTS = ("throughput", "settings", "warm-start", "backends", "sweep", "crossing")
+PARTS = ("throughput", "settings", "warm-start", "backends", "sweep", "crossing", "controller")
 
 
 def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -> int:
-    """`--part settings | warm-start | backends | sweep | crossing` (their modules)."""
+    """`--part settings | warm-start | backends | sweep | crossing | controller` (their modules)."""
     if part not in PARTS:
         raise ConfigError(f"--part: must be one of {list(PARTS)}, got {part!r}")
     out = Path(args.out)
@@ -137,6 +139,9 @@ def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -
     elif part == "crossing":
         doc = crossing.run_crossing(out, steps, batches, repeats, overrides, seed, console)
         print(crossing.crossing_markdown(doc))
+    elif part == "controller":
+        doc = controller_part.run_controller(out, steps, batches, repeats, overrides, seed, console)
+        print(controller_part.controller_markdown(doc))
     else:
         gen = int(getattr(args, "gen_population", 10)) > 1
         doc = backends.run_backends(out, steps, batches, repeats, overrides, seed, console, gen)

@@ -164,3 +164,27 @@ def test_bench_crossing_part_splits_a_native_step(tmp_path):
     # Both ways step the same robots: the same distance, bit for bit.
     assert len({r[f"rollout_{w}"]["mean_distance_m"] for w in ways}) == 1
     assert cli.main(["bench", "--show", str(out)]) == 0
+
+
+def test_bench_controller_part_times_both_controllers_alternately(tmp_path, capsys):
+    """`--part controller` at B = 2 over a few control steps on native physics: both controllers timed
+    the asked number of times, the ratios are the medians' ratios, the cerebellum grew fields and PID
+    has none, and --show prints the row."""
+    out = tmp_path / "controller.json"
+    args = cli.build_parser().parse_args(["bench", "--part", "controller", "--batches", "2", "--steps", "10",
+                                          "--repeats", "2", "--out", str(out), "robot.backend=native"])
+    assert args.fn(args) == 0
+    doc = json.loads(out.read_text())
+    assert doc["part"] == "controller" and doc["config"]["batches"] == [2] and doc["config"]["steps"] == 10
+    (r,) = doc["results"]
+    assert r["physics"] == "native"
+    pid, cb = r["pid"], r["pid+cerebellum"]
+    for row in (pid, cb):
+        assert len(row["wall_samples_s"]) == 2 and len(row["cpu_samples_s"]) == 2 and row["invalid"] == 0
+        assert row["ms_per_control_step"] == pytest.approx(1e3 * row["wall_s"] / 10)
+    assert r["ratio_wall"] == pytest.approx(cb["wall_s"] / pid["wall_s"])
+    assert r["ratio_cpu"] == pytest.approx(cb["cpu_s"] / pid["cpu_s"])
+    assert cb["n_rfs_max"] >= 1 and pid["n_rfs_max"] == 0
+    capsys.readouterr()
+    assert cli.main(["bench", "--show", str(out)]) == 0
+    assert "| 2 | native |" in capsys.readouterr().out
