@@ -58,7 +58,7 @@ class RunPairs(NamedTuple):
 
     name: str
     ground: float | None
-    means: pd.DataFrame
+    means: "pandas.DataFrame"  # (pdoc resolves a NamedTuple's annotations in typing's namespace, without pd)
 
 
 def run_means_per_test(out, frictions) -> list[RunPairs]:
