@@ -53,6 +53,7 @@ class Problem(NamedTuple):
     model: mjx.Model  # batched over variants
     variants: robot.Variant
     evaluate: Callable
+    in_axes: mjx.Model = None  # the model's batch axes (robot.batch_model): 0 on the variant-batched leaves
 
 
 def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
@@ -78,6 +79,7 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
         model=model_b,
         variants=variants,
         evaluate=rollout.make_evaluate(spec, in_axes),
+        in_axes=in_axes,
     )
 
 
@@ -199,11 +201,21 @@ def init_state(problem: Problem, strategy, key: jax.Array) -> EvoState:
     return jax.tree.map(lambda x: x if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else jnp.asarray(x, dtype=x.dtype), state)
 
 
-def generation_fn(problem: Problem, strategy):
-    """One generation of all S runs, not jitted: (EvoState) -> (EvoState, GenLog).
+class _Asked(NamedTuple):
+    """A generation between ask and tell: what was asked, and the evaluation's inputs."""
 
-    `make_generation` jits it alone; a sweep (`run_sweep`) jits the generations of all its arms together.
-    """
+    key: jax.Array  # the state's key for the next generation
+    k_tell: jax.Array
+    z: jax.Array  # (S, P, n) search vectors
+    strategy: object  # the strategy states after ask, leading axis S
+    x: jax.Array  # (S, P, n) the physical genomes, as scored
+    params: rollout.Params  # leading (S, P)
+    keys: jax.Array  # (S,) one evaluation key per run
+
+
+def _ask_tell(problem: Problem, strategy):
+    """A generation's two halves around its evaluation, not jitted: `ask(state) -> _Asked` and
+    `tell(state, asked, metrics) -> (EvoState, GenLog)`, metrics leading (S, P, V)."""
     cfg = problem.cfg.evolve
     s, p = cfg.n_runs, cfg.population
     params = strategy_params(strategy, cfg)
@@ -217,7 +229,7 @@ def generation_fn(problem: Problem, strategy):
         population_sharding = NamedSharding(mesh, PartitionSpec(None, "batch"))
         replicated = NamedSharding(mesh, PartitionSpec())
 
-    def generation(state: EvoState):
+    def ask(state: EvoState) -> _Asked:
         key, k_ask, k_eval, k_tell = jax.random.split(state.key, 4)
         z, strat = jax.vmap(lambda k, st: strategy.ask(k, st, params))(jax.random.split(k_ask, s), state.strategy)
         x = jax.vmap(jax.vmap(lambda zi: genome.to_physical(problem.gspec, zi)))(z)  # (S, P, n), as scored
@@ -229,9 +241,10 @@ def generation_fn(problem: Problem, strategy):
             params_sp = jax.lax.with_sharding_constraint(params_sp, population_sharding)
         # One evaluation key per run: individuals of a run share noise draws (common random numbers),
         # independent runs do not.
-        metrics, _ = jax.vmap(problem.evaluate, in_axes=(None, None, 0, 0))(
-            problem.model, problem.variants, params_sp, jax.random.split(k_eval, s)
-        )
+        return _Asked(key, k_tell, z, strat, x, params_sp, jax.random.split(k_eval, s))
+
+    def tell(state: EvoState, asked: _Asked, metrics: rollout.Metrics) -> tuple[EvoState, GenLog]:
+        z, x, strat = asked.z, asked.x, asked.strategy
         if cfg.shard:
             metrics = jax.lax.with_sharding_constraint(metrics, replicated)
         fitness, distance, invalid = _fitness(metrics, cfg)
@@ -239,7 +252,7 @@ def generation_fn(problem: Problem, strategy):
         rmse_window = jnp.mean(metrics.rmse_window, axis=-1)
         fallen = jnp.any(metrics.fallen, axis=-1)
         told, _ = jax.vmap(lambda k, zz, f, st: strategy.tell(k, zz, f, st, params))(
-            jax.random.split(k_tell, s), z, fitness, strat
+            jax.random.split(asked.k_tell, s), z, fitness, strat
         )
         # A run with no valid rollout keeps its state (see the module docstring).
         any_valid = jnp.any(~invalid, axis=1)  # (S,)
@@ -251,7 +264,7 @@ def generation_fn(problem: Problem, strategy):
         better = (gen_best < state.best_fitness) & any_valid
         new = EvoState(
             strategy=strat,
-            key=key,
+            key=asked.key,
             best_fitness=jnp.where(better, gen_best, state.best_fitness),
             best_z=jnp.where(better[:, None], z[jnp.arange(s), i], state.best_z),
             best_x=jnp.where(better[:, None], x[jnp.arange(s), i], state.best_x),
@@ -267,7 +280,78 @@ def generation_fn(problem: Problem, strategy):
             invalid=invalid, fallen=fallen, std=std, told=any_valid, x=x,
         )
 
+    return ask, tell
+
+
+def generation_fn(problem: Problem, strategy):
+    """One generation of all S runs, not jitted: (EvoState) -> (EvoState, GenLog).
+
+    `make_generation` jits it alone; a sweep (`run_sweep`) jits the generations of all its arms together
+    (`sweep_generation_fn`).
+    """
+    ask, tell = _ask_tell(problem, strategy)
+
+    def generation(state: EvoState):
+        asked = ask(state)
+        metrics, _ = jax.vmap(problem.evaluate, in_axes=(None, None, 0, 0))(
+            problem.model, problem.variants, asked.params, asked.keys
+        )
+        return tell(state, asked, metrics)
+
     return generation
+
+
+def one_scan_problem(problems: dict[str, Problem]) -> str | None:
+    """Why a sweep's arms cannot evaluate in one scan (`sweep_generation_fn`), or None where they can:
+    rollout.one_scan_problem of their specs (one model, one engine on the JAX device, one length), and
+    no arm sharded (each splits its own population over the devices)."""
+    if len(problems) < 2:
+        return "one arm"
+    sharded = [name for name, p in problems.items() if p.cfg.evolve.shard]
+    if sharded:
+        return f"arms.{sharded[0]}.evolve.shard splits its own population over the devices"
+    return rollout.one_scan_problem([p.spec.with_backend(generation_batch(p.cfg)) for p in problems.values()])
+
+
+def sweep_generation_fn(problems: dict[str, Problem], strategies: dict, one_scan: bool = True):
+    """One generation of every arm, not jitted: ({arm: EvoState}) -> {arm: (EvoState, GenLog)}.
+
+    With `one_scan` (and `one_scan_problem` None) every arm asks, then one evaluation steps all arms'
+    rollouts in a single scan (rollout.make_evaluate_arms: each arm's controller over its own robots,
+    one physics step over all of them), then every arm is told: the same asks, rollouts and noise keys
+    as each arm's `generation_fn`, the metrics equal up to the rounding of another batch layout
+    (docs/decisions.md, "Sweeps on MJX: every arm in one scan"), and one scan's launches per control
+    step instead of one per arm. Otherwise each arm's generation runs as it would alone, their scans
+    one after the other inside the same program.
+    """
+    names = list(problems)
+    if not one_scan or one_scan_problem(problems) is not None:
+        fns = {name: generation_fn(problems[name], strategies[name]) for name in names}
+        return lambda states: {name: fns[name](st) for name, st in states.items()}
+    halves = {name: _ask_tell(problems[name], strategies[name]) for name in names}
+    evaluate = rollout.make_evaluate_arms([problems[n].spec for n in names], problems[names[0]].in_axes)
+
+    def generation(states):
+        asked = {name: halves[name][0](states[name]) for name in names}
+        metrics = evaluate([(problems[n].model, problems[n].variants, asked[n].params, asked[n].keys) for n in names])
+        return {n: halves[n][1](states[n], asked[n], m) for n, m in zip(names, metrics)}
+
+    return generation
+
+
+def sweep_program(sweep: config_lib.SweepConfig, one_scan: bool = True) -> tuple[Callable, dict, str]:
+    """One generation of every arm of `sweep`, jitted as `run_sweep` builds it, with the arms' initial
+    states and the backend chosen for the batch of all arms: (generation, {arm: EvoState}, backend).
+    For timing the program alone (`mjx-fable bench --part sweep`); nothing is written. Call it inside
+    `physics.device(backend)`."""
+    arms = [_Arm(name, cfg, Path()) for name, cfg in sweep.arms]
+    backend = arms_backend(arms)
+    with physics.device(backend):
+        problems = {a.name: build_problem(_with_backend(a.cfg, backend)) for a in arms}
+        strategies = {a.name: make_strategy(a.cfg.evolve, problems[a.name].gspec.size) for a in arms}
+        states = {a.name: init_state(problems[a.name], strategies[a.name], jax.random.key(a.cfg.evolve.seed))
+                  for a in arms}
+    return jax.jit(sweep_generation_fn(problems, strategies, one_scan)), states, backend
 
 
 def make_generation(problem: Problem, strategy):
@@ -333,6 +417,10 @@ def save_checkpoint(out: Path, state: EvoState | dict[str, EvoState], generation
 
 def _warn(message: str) -> None:
     print(f"mjx-fable: warning: {message}", file=sys.stderr)
+
+
+def _note(message: str) -> None:
+    print(f"mjx-fable: note: {message}", file=sys.stderr)
 
 
 def load_checkpoint(out: Path, template: EvoState | dict[str, EvoState],
@@ -570,18 +658,21 @@ def _run_arms(
     write_config: Callable[[], None],
     progress: Callable[[int, int, dict], None] | None,
     extend: bool = False,
+    one_scan: bool = True,
 ) -> dict[str, Result]:
     """Evolve every arm in lockstep: one jitted call per generation advances all of them.
 
     Arms may differ in genome, controller, population and runs; they share the generation count.
-    Files: each arm's generations.jsonl / best_genome.json / config.yaml in its folder, one checkpoint
-    for all of them in `out` (so a sweep resumes as one run). `extend`: a resume that raised
-    evolve.generations rewrites the saved configs once the checkpoint has loaded.
+    Where they share the physics (`one_scan_problem`), their rollouts step in one scan
+    (`sweep_generation_fn`), else (or without `one_scan`) one scan per arm, in series, and a note
+    on stderr says why. Files: each arm's generations.jsonl / best_genome.json / config.yaml in its
+    folder, one checkpoint for all of them in `out` (so a sweep resumes as one run). `extend`: a
+    resume that raised evolve.generations rewrites the saved configs once the checkpoint has loaded.
     """
     t0 = time.perf_counter()
     backend = arms_backend(arms)
     with physics.device(backend):  # native on a GPU machine: the whole evolution on the host
-        return _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend)
+        return _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend, one_scan)
 
 
 def generation_batch(cfg: config_lib.ExperimentConfig) -> int:
@@ -622,7 +713,8 @@ def _check_memory(arms: list[_Arm], problems: dict[str, Problem], backend: str) 
                  f"{key} (or evolve.n_runs, the variants)", extra_bytes=others)
 
 
-def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=False) -> dict[str, Result]:
+def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=False, one_scan=True
+                 ) -> dict[str, Result]:
     # Every config problem surfaces here, before anything is written.
     problems = {a.name: build_problem(_with_backend(a.cfg, backend)) for a in arms}
     # The engine each arm steps ("mixed": each arm's own), returned in its Result for the caller's record.
@@ -650,8 +742,12 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
             for a in arms:
                 files.atomic_write(a.folder / "config.yaml", config_lib.dump(a.cfg))
             write_config()
-    fns = {a.name: generation_fn(problems[a.name], strategies[a.name]) for a in arms}
-    generation = jax.jit(lambda sts: {name: fns[name](st) for name, st in sts.items()})
+    if len(arms) > 1:
+        reason = one_scan_problem(problems) if one_scan else "one scan per arm asked for"
+        if reason is not None:
+            _note(f"sweep arms {', '.join(a.name for a in arms)}: each arm's rollouts in its own scan, one after "
+                  f"the other ({reason})")
+    generation = jax.jit(sweep_generation_fn(problems, strategies, one_scan))
 
     for g in range(start, generations):
         tg = time.perf_counter()
@@ -767,11 +863,14 @@ def run_sweep(
     out: str | Path,
     resume: bool = False,
     progress: Callable[[int, int, dict], None] | None = None,
+    one_scan: bool = True,
 ) -> dict[str, Result]:
     """Run (or resume) a sweep of named arms into `out`: `out/sweep.yaml`, `out/checkpoint.npz` and one
     folder per arm (`out/<arm>/`: config.yaml, generations.jsonl, best_genome.json, readable on its own,
     e.g. by `mjx-fable evaluate out/<arm>`). progress(done, total, {arm: row}) after each generation.
-    Locked and resumed (evolve.generations raised in every arm included) as `run`."""
+    Locked and resumed (evolve.generations raised in every arm included) as `run`. The arms' rollouts
+    step in one scan where they can (`one_scan_problem`); `one_scan=False` keeps one scan per arm (the
+    same results: `mjx-fable bench --part sweep` times both)."""
     out = Path(out)
     sweep_path = out / SWEEP_FILE
     _check_saved(out, sweep_path, resume)
@@ -779,4 +878,4 @@ def run_sweep(
         extend = _check_resume(out, sweep_path, resume, lambda: config_lib.load_sweep(sweep_path), sweep)
         arms = [_Arm(name, cfg, out / name) for name, cfg in sweep.arms]
         return _run_arms(arms, out, resume, lambda: files.atomic_write(sweep_path, config_lib.dump_sweep(sweep)),
-                         progress, extend)
+                         progress, extend, one_scan)

@@ -276,6 +276,150 @@ def _up_z(qpos: jax.Array) -> jax.Array:
     return 1.0 - 2.0 * (qx * qx + qy * qy)
 
 
+class _Decision(NamedTuple):
+    """One control step up to the physics: what the CPG and the controller decided, and what the engine
+    is handed (the carry's parts before the physics, and the inputs of the step's records)."""
+
+    cpg: cpg.CPGState
+    ctrl: Any
+    sent: jax.Array  # (J, 4) the commands in flight after this one (actuator.step)
+    t: jax.Array  # s, the step's start
+    theta_ref: jax.Array  # (4,) rad
+    out: control.ControlOutput
+    applied: jax.Array  # (substeps, 4) N m, the torque applied at each substep
+    u: jax.Array  # what the engine steps with: the command (4,) held, or `applied` (robot.actuator)
+    friction: jax.Array  # the ground friction in force during the step (floored)
+
+
+def _start(spec: RolloutSpec, params: Params, data0: Any) -> _Carry:
+    """The carry before the first control step, from the engine's initial state `data0`."""
+    dtype = spec.data0.qpos.dtype  # float32 by default; float64 when the model was put under x64
+    zeros3 = jnp.zeros(3, dtype)
+    return _Carry(
+        data=data0,
+        cpg=cpg.init(params.cpg, spec.cfg.cpg_r0),
+        ctrl=spec.controller.init(dtype),
+        sent=actuator.init(spec.robot_cfg.actuator_weights, robot.N_LEGS, dtype),
+        acc=_Acc(
+            xy_start=data0.qpos[:2],
+            xy_end=data0.qpos[:2],
+            xy_fall=data0.qpos[:2],
+            fell_at=jnp.asarray(spec.n_steps + 1, jnp.int32),
+            sq_err=jnp.zeros(robot.N_LEGS, dtype),
+            sq_err_win=jnp.zeros(robot.N_LEGS, dtype),
+            abs_u=zeros3,
+            abs_u_win=zeros3,
+            abs_u_block=zeros3,
+            abs_torque=jnp.zeros((), dtype),
+            max_u_pl=jnp.zeros((), dtype),
+            max_applied=jnp.zeros((), dtype),
+            min_up=jnp.ones((), dtype),
+            n_rfs_max=jnp.zeros(robot.N_LEGS, jnp.int32),
+            n_overflow=jnp.zeros(robot.N_LEGS, jnp.int32),
+            invalid=jnp.zeros((), bool),
+        ),
+        k=jnp.zeros((), jnp.int32),
+    )
+
+
+def _decide(spec: RolloutSpec, variant: robot.Variant, params: Params, key: jax.Array, c: _Carry) -> _Decision:
+    """The control step before the physics: CPG, encoder, controller, the friction in force, actuator."""
+    idx = spec.index
+    dt = spec.robot_cfg.control_period
+    dtype = spec.data0.qpos.dtype
+    t = c.k.astype(dtype) * dt
+    cpg_state, theta = cpg.step(params.cpg, c.cpg, dt)
+    theta_ref = jnp.clip(theta, jnp.asarray(idx.joint_low, dtype), jnp.asarray(idx.joint_high, dtype))
+    q = c.data.qpos[idx.hip_qpos]
+    eps = jax.random.normal(jax.random.fold_in(key, c.k), (robot.N_LEGS,))  # N(0, 1), fresh every step
+    q_meas = q + variant.noise_level * jnp.abs(q) * eps
+    ctrl_state, out = spec.controller.step(params.pid, c.ctrl, theta_ref, q_meas, dt, params.cerebellum)
+    # The segment in force during this step: looked up at the step's midpoint, so a switch time
+    # that is a multiple of dt applies from that step on despite float rounding of k * dt.
+    friction = robot.floor_friction(robot.friction_at(variant, t + 0.5 * dt))
+    sent, applied = actuator.step(spec.robot_cfg.actuator_weights, c.sent, out.torque)  # applied: (substeps, 4)
+    u = out.torque if spec.robot_cfg.actuator == "direct" else applied
+    return _Decision(cpg_state, ctrl_state, sent, t, theta_ref, out, applied, u, friction)
+
+
+def _physics(spec: RolloutSpec, model: mjx.Model, data: Any, u: jax.Array, damping: jax.Array,
+             friction: jax.Array, scheduled: bool) -> Any:
+    """One control step of the engine. The model carries the friction in force when the schedule can
+    move (`scheduled`, for the engines that read it, MJX); a caller whose engine reads none (native) may
+    pass model=None."""
+    m = robot.set_friction(model, spec.index, friction) if scheduled and model is not None else model
+    return spec.engine.step(data, u, damping, friction, m)
+
+
+def _record(spec: RolloutSpec, c: _Carry, dec: _Decision, d: Any) -> tuple[_Carry, Trace]:
+    """The control step after the physics (`d`, the engine's new state): accumulators and the record."""
+    idx = spec.index
+    dt = spec.robot_cfg.control_period
+    k_start, k_end = spec.window
+    out = dec.out
+    k1 = c.k + 1
+    xy = d.qpos[:2]
+    q_after = d.qpos[idx.hip_qpos]
+    bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))) | (
+        jnp.max(jnp.abs(d.qvel)) > EXPLODED_QVEL
+    )
+    a = c.acc
+    sq = (dec.theta_ref - q_after) ** 2  # reference and angle at the same time t + dt
+    in_win = c.k >= spec.rmse_window_start
+    abs_u = jnp.stack([jnp.sum(jnp.abs(u)) for u in (out.u_fb, out.u_lwpr, out.u_pl)])
+    up = _up_z(d.qpos)
+    first_fall = (up < 0.0) & (a.fell_at > k1)
+    acc = _Acc(
+        xy_start=jnp.where(k1 == k_start, xy, a.xy_start),
+        xy_end=jnp.where(k1 == k_end, xy, a.xy_end),
+        xy_fall=jnp.where((k1 <= k_end) & (a.fell_at > k1) & (first_fall | (k1 == k_end)), xy, a.xy_fall),
+        fell_at=jnp.where(first_fall, k1, a.fell_at),
+        sq_err=a.sq_err + sq,
+        sq_err_win=a.sq_err_win + jnp.where(in_win, sq, 0.0),
+        abs_u=a.abs_u + abs_u,
+        abs_u_win=a.abs_u_win + jnp.where(in_win, abs_u, 0.0),
+        abs_u_block=a.abs_u_block + abs_u,
+        abs_torque=a.abs_torque + jnp.mean(jnp.abs(out.torque)),
+        max_u_pl=jnp.maximum(a.max_u_pl, jnp.max(jnp.abs(out.u_pl))),
+        max_applied=jnp.maximum(a.max_applied, jnp.max(jnp.abs(dec.applied))),
+        min_up=jnp.minimum(a.min_up, up),
+        n_rfs_max=jnp.maximum(a.n_rfs_max, out.n_rfs),
+        n_overflow=out.n_overflow,
+        invalid=a.invalid | bad,
+    )
+    record = Trace(dec.t + dt, dec.theta_ref, q_after, out.torque, jnp.mean(dec.applied, axis=0), out.u_fb,
+                   out.u_lwpr, out.u_pl, _share(acc.abs_u_block), out.n_rfs, d.qpos[2], d.qvel[2], dec.friction, xy,
+                   d.qpos)
+    return _Carry(d, dec.cpg, dec.ctrl, dec.sent, acc, k1), record
+
+
+def _metrics(spec: RolloutSpec, a: _Acc) -> Metrics:
+    """A rollout's metrics from its accumulators after the last control step."""
+    k_start, _ = spec.window
+    n = spec.n_steps
+    disp = a.xy_end - a.xy_start
+    invalid = a.invalid
+    return Metrics(
+        distance=jnp.where(invalid, 0.0, jnp.linalg.norm(disp)),
+        forward=jnp.where(invalid, 0.0, disp[0]),
+        distance_until_fall=jnp.where(invalid | (a.fell_at <= k_start), 0.0,
+                                      jnp.linalg.norm(a.xy_fall - a.xy_start)),
+        rmse=jnp.sqrt(jnp.mean(a.sq_err) / n),
+        rmse_legs=jnp.sqrt(a.sq_err / n),
+        rmse_window=jnp.sqrt(jnp.mean(a.sq_err_win) / (n - spec.rmse_window_start)),
+        share=_share(a.abs_u),
+        share_window=_share(a.abs_u_win),
+        n_rfs_max=a.n_rfs_max,
+        n_overflow=a.n_overflow,
+        mean_abs_torque=a.abs_torque / n,
+        max_abs_u_pl=a.max_u_pl,
+        max_abs_applied=a.max_applied,
+        min_up=a.min_up,
+        fallen=a.min_up < 0.0,
+        invalid=invalid,
+    )
+
+
 def rollout(
     spec: RolloutSpec,
     model: mjx.Model,
@@ -298,99 +442,15 @@ def rollout(
       nothing per step is stored at all.
     """
     spec = spec.with_backend(1)  # a no-op when the evaluator resolved it for its batch
-    engine = spec.engine
-    idx = spec.index
-    dt = spec.robot_cfg.control_period
-    k_start, k_end = spec.window
-    k_rmse = spec.rmse_window_start
-    ctrl = spec.controller
-    dtype = spec.data0.qpos.dtype  # float32 by default; float64 when the model was put under x64
-    low = jnp.asarray(idx.joint_low, dtype)
-    high = jnp.asarray(idx.joint_high, dtype)
-    scheduled = variant.n_segments > 1
-    act = spec.robot_cfg.actuator_weights  # (substeps, J), static
-    held = spec.robot_cfg.actuator == "direct"
-
-    data0 = engine.initial_state(dtype)
+    dtype = spec.data0.qpos.dtype
     zeros3 = jnp.zeros(3, dtype)
-    carry0 = _Carry(
-        data=data0,
-        cpg=cpg.init(params.cpg, spec.cfg.cpg_r0),
-        ctrl=ctrl.init(dtype),
-        sent=actuator.init(act, robot.N_LEGS, dtype),
-        acc=_Acc(
-            xy_start=data0.qpos[:2],
-            xy_end=data0.qpos[:2],
-            xy_fall=data0.qpos[:2],
-            fell_at=jnp.asarray(spec.n_steps + 1, jnp.int32),
-            sq_err=jnp.zeros(robot.N_LEGS, dtype),
-            sq_err_win=jnp.zeros(robot.N_LEGS, dtype),
-            abs_u=zeros3,
-            abs_u_win=zeros3,
-            abs_u_block=zeros3,
-            abs_torque=jnp.zeros((), dtype),
-            max_u_pl=jnp.zeros((), dtype),
-            max_applied=jnp.zeros((), dtype),
-            min_up=jnp.ones((), dtype),
-            n_rfs_max=jnp.zeros(robot.N_LEGS, jnp.int32),
-            n_overflow=jnp.zeros(robot.N_LEGS, jnp.int32),
-            invalid=jnp.zeros((), bool),
-        ),
-        k=jnp.zeros((), jnp.int32),
-    )
+    scheduled = variant.n_segments > 1
+    carry0 = _start(spec, params, spec.engine.initial_state(dtype))
 
     def control_step(c: _Carry, _):
-        t = c.k.astype(dtype) * dt
-        cpg_state, theta = cpg.step(params.cpg, c.cpg, dt)
-        theta_ref = jnp.clip(theta, low, high)
-        q = c.data.qpos[idx.hip_qpos]
-        eps = jax.random.normal(jax.random.fold_in(key, c.k), (robot.N_LEGS,))  # N(0, 1), fresh every step
-        q_meas = q + variant.noise_level * jnp.abs(q) * eps
-        ctrl_state, out = ctrl.step(params.pid, c.ctrl, theta_ref, q_meas, dt, params.cerebellum)
-        torque = out.torque
-
-        # The segment in force during this step: looked up at the step's midpoint, so a switch time
-        # that is a multiple of dt applies from that step on despite float rounding of k * dt.
-        friction = robot.floor_friction(robot.friction_at(variant, t + 0.5 * dt))
-        sent, applied = actuator.step(act, c.sent, torque)  # applied: (substeps, 4)
-        # The model carries the friction in force (for the engines that read it, MJX); a caller whose
-        # engine reads none (native) may pass model=None.
-        m = robot.set_friction(model, idx, friction) if scheduled and model is not None else model
-        d = engine.step(c.data, torque if held else applied, variant.hip_damping, friction, m)
-
-        k1 = c.k + 1
-        xy = d.qpos[:2]
-        q_after = d.qpos[idx.hip_qpos]
-        bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))) | (
-            jnp.max(jnp.abs(d.qvel)) > EXPLODED_QVEL
-        )
-        a = c.acc
-        sq = (theta_ref - q_after) ** 2  # reference and angle at the same time t + dt
-        in_win = c.k >= k_rmse
-        abs_u = jnp.stack([jnp.sum(jnp.abs(u)) for u in (out.u_fb, out.u_lwpr, out.u_pl)])
-        up = _up_z(d.qpos)
-        first_fall = (up < 0.0) & (a.fell_at > k1)
-        acc = _Acc(
-            xy_start=jnp.where(k1 == k_start, xy, a.xy_start),
-            xy_end=jnp.where(k1 == k_end, xy, a.xy_end),
-            xy_fall=jnp.where((k1 <= k_end) & (a.fell_at > k1) & (first_fall | (k1 == k_end)), xy, a.xy_fall),
-            fell_at=jnp.where(first_fall, k1, a.fell_at),
-            sq_err=a.sq_err + sq,
-            sq_err_win=a.sq_err_win + jnp.where(in_win, sq, 0.0),
-            abs_u=a.abs_u + abs_u,
-            abs_u_win=a.abs_u_win + jnp.where(in_win, abs_u, 0.0),
-            abs_u_block=a.abs_u_block + abs_u,
-            abs_torque=a.abs_torque + jnp.mean(jnp.abs(torque)),
-            max_u_pl=jnp.maximum(a.max_u_pl, jnp.max(jnp.abs(out.u_pl))),
-            max_applied=jnp.maximum(a.max_applied, jnp.max(jnp.abs(applied))),
-            min_up=jnp.minimum(a.min_up, up),
-            n_rfs_max=jnp.maximum(a.n_rfs_max, out.n_rfs),
-            n_overflow=out.n_overflow,
-            invalid=a.invalid | bad,
-        )
-        record = Trace(t + dt, theta_ref, q_after, torque, jnp.mean(applied, axis=0), out.u_fb, out.u_lwpr, out.u_pl,
-                       _share(acc.abs_u_block), out.n_rfs, d.qpos[2], d.qvel[2], friction, xy, d.qpos)
-        return _Carry(d, cpg_state, ctrl_state, sent, acc, k1), record
+        dec = _decide(spec, variant, params, key, c)
+        d = _physics(spec, model, c.data, dec.u, variant.hip_damping, dec.friction, scheduled)
+        return _record(spec, c, dec, d)
 
     if spec.cfg.trace_every:
         def block(c, _):
@@ -404,33 +464,7 @@ def rollout(
     else:
         final, _ = jax.lax.scan(lambda c, x: (control_step(c, x)[0], None), carry0, None, length=spec.n_steps)
         trace = None
-
-    a = final.acc
-    n = spec.n_steps
-    disp = a.xy_end - a.xy_start
-    rmse_legs = jnp.sqrt(a.sq_err / n)
-    n_win = n - k_rmse
-    invalid = a.invalid
-    metrics = Metrics(
-        distance=jnp.where(invalid, 0.0, jnp.linalg.norm(disp)),
-        forward=jnp.where(invalid, 0.0, disp[0]),
-        distance_until_fall=jnp.where(invalid | (a.fell_at <= k_start), 0.0,
-                                      jnp.linalg.norm(a.xy_fall - a.xy_start)),
-        rmse=jnp.sqrt(jnp.mean(a.sq_err) / n),
-        rmse_legs=rmse_legs,
-        rmse_window=jnp.sqrt(jnp.mean(a.sq_err_win) / n_win),
-        share=_share(a.abs_u),
-        share_window=_share(a.abs_u_win),
-        n_rfs_max=a.n_rfs_max,
-        n_overflow=a.n_overflow,
-        mean_abs_torque=a.abs_torque / n,
-        max_abs_u_pl=a.max_u_pl,
-        max_abs_applied=a.max_applied,
-        min_up=a.min_up,
-        fallen=a.min_up < 0.0,
-        invalid=invalid,
-    )
-    return metrics, trace
+    return _metrics(spec, final.acc), trace
 
 
 def make_evaluate(spec: RolloutSpec, in_axes: mjx.Model):
@@ -473,5 +507,120 @@ def make_evaluate_flat(spec: RolloutSpec):
             return rollout(s, robot.apply_variant(model, s.index, v), v, p, k)
 
         return jax.vmap(one)(variants, params, keys)
+
+    return jax.jit(evaluate)
+
+
+def one_scan_problem(specs: list[RolloutSpec]) -> str | None:
+    """Why the batches of `specs` (resolved, `with_backend`) cannot step in one scan
+    (`make_evaluate_arms`), or None where they can.
+
+    They can where the physics is the same: one engine that runs on the JAX device (an engine on the
+    host's cores, native, keeps one scan and one host crossing per spec: it steps each batch on the
+    host's thread pool already, and a shared crossing would save one per control step, not the
+    physics or the cerebellum that set the pace there), the same robot section (the model, timestep,
+    control period and actuator; the backend aside) and the same number of control steps, without a
+    trace. Controllers, genomes, gains, variants, windows and batch sizes may differ."""
+    specs = [s.with_backend(1) for s in specs]  # auto resolved as inside a program
+    first = specs[0]
+    for s in specs[1:]:
+        if s.backend != first.backend:
+            return f"robot.backend differs ({first.backend} and {s.backend})"
+        for f in dataclasses.fields(robot.RobotConfig):
+            a, b = getattr(first.robot_cfg, f.name), getattr(s.robot_cfg, f.name)
+            if f.name != "backend" and a != b:
+                return f"robot.{f.name} differs ({a} and {b}): another model"
+        if s.n_steps != first.n_steps:
+            return f"rollout.duration differs ({first.cfg.duration} s and {s.cfg.duration} s)"
+        if s.data0.qpos.dtype != first.data0.qpos.dtype:
+            return f"the precision differs ({first.data0.qpos.dtype} and {s.data0.qpos.dtype})"
+    if physics.ENGINES[first.backend].host:
+        return f"the {first.backend} engine steps each batch on the host, one crossing per arm"
+    if any(s.cfg.trace_every for s in specs):
+        return "a trace is kept"
+    return None
+
+
+def make_evaluate_arms(specs: list[RolloutSpec], in_axes: mjx.Model):
+    """The jitted evaluation of several batches (the arms of a sweep) in one `lax.scan` over control steps.
+
+    Returns `evaluate(arms) -> [Metrics]`, where `arms` holds one `(model, variants, params, keys)` per
+    spec: `model` batched over V_i as `in_axes` describes (robot.batch_model), `variants` leading V_i,
+    `params` leading (S_i, P_i) and `keys` (S_i,), one per run. Arm i's metrics, leading (S_i, P_i, V_i),
+    are those of `jax.vmap(make_evaluate(specs[i], in_axes), in_axes=(None, None, 0, 0))` on its inputs:
+    the same rollouts on the same noise draws, in another batch layout (one flat batch of every arm's
+    robots), which XLA may round differently (~1e-11 apart in float64, tests/test_evolve.py).
+
+    Each scan step runs every arm's controller over its own robots, side by side (an arm without a
+    cerebellum carries none), and then one engine step over all arms' robots together, so a small
+    sweep on a GPU costs one scan's launches per control step, not one per arm. The specs must pass
+    `one_scan_problem` (one model, one engine, one length); the models' unbatched leaves are the first
+    arm's.
+    """
+    reason = one_scan_problem(specs)
+    if reason is not None:
+        raise ValueError(f"make_evaluate_arms: the batches cannot share a scan: {reason}")
+    is_axis = lambda x: x is None  # noqa: E731  (in_axes' leaves: None, unbatched, or 0)
+
+    def flat(model, variants, params, keys):
+        """An arm's rollouts as a flat batch, run-major then individual, variant: (s, p, v) -> s*P*V + p*V + v."""
+        n_s, n_p = keys.shape[0], jax.tree.leaves(params)[0].shape[1]
+        n_v = variants.hip_damping.shape[0]
+        s_i, p_i, v_i = (a.reshape(-1) for a in np.indices((n_s, n_p, n_v)))
+        per_variant = jax.vmap(lambda k: jax.random.split(k, n_v))(keys)  # (S, V): make_evaluate's split
+        return dict(
+            shape=(n_s, n_p, n_v),
+            params=jax.tree.map(lambda a: a[s_i, p_i], params),
+            variants=jax.tree.map(lambda a: a[v_i], variants),
+            keys=per_variant[s_i, v_i],
+            model=jax.tree.map(lambda ax, a: a if ax is None else a[v_i], in_axes, model, is_leaf=is_axis),
+        )
+
+    def evaluate(arms):
+        total = sum(keys.shape[0] * jax.tree.leaves(params)[0].shape[1] * variants.hip_damping.shape[0]
+                    for _, variants, params, keys in arms)
+        ss = [s.with_backend(total) for s in specs]
+        lead = ss[0]
+        dtype = lead.data0.qpos.dtype
+        batches = [flat(*arm) for arm in arms]
+        sizes = [int(np.prod(b["shape"])) for b in batches]
+        ends = np.cumsum(sizes)
+        starts = ends - np.asarray(sizes)
+
+        def part(tree, i):
+            return jax.tree.map(lambda a: a[starts[i]:ends[i]], tree)
+
+        def cat(trees):
+            return jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
+
+        model = jax.tree.map(lambda ax, *ms: ms[0] if ax is None else jnp.concatenate(ms), in_axes,
+                             *(b["model"] for b in batches), is_leaf=is_axis)
+        damping = cat([b["variants"].hip_damping for b in batches])
+        # Where any arm's friction can move, every robot's is written each step (a steady arm's gets the
+        # value the model already holds: its first segment, floored).
+        scheduled = any(b["variants"].n_segments > 1 for b in batches)
+        data0 = lead.engine.initial_state(dtype)
+        data = jax.tree.map(lambda a: jnp.broadcast_to(a, (total, *jnp.shape(a))), data0)
+        carries = [jax.vmap(lambda p, s=s: _start(s, p, data0)._replace(data=None))(b["params"])
+                   for s, b in zip(ss, batches)]
+
+        def step(c, _):
+            data, carries = c
+            decisions = [
+                jax.vmap(lambda cc, d, v, p, k, s=s: _decide(s, v, p, k, cc._replace(data=d)))(
+                    carries[i], part(data, i), b["variants"], b["params"], b["keys"])
+                for i, (s, b) in enumerate(zip(ss, batches))]
+            u = jnp.concatenate([dec.u for dec in decisions])
+            friction = jnp.concatenate([dec.friction for dec in decisions])
+            data = jax.vmap(lambda m, d, uu, dmp, mu: _physics(lead, m, d, uu, dmp, mu, scheduled),
+                            in_axes=(in_axes, 0, 0, 0, 0))(model, data, u, damping, friction)
+            carries = [jax.vmap(lambda cc, dec, d, s=s: _record(s, cc, dec, d)[0]._replace(data=None))(
+                carries[i], decisions[i], part(data, i)) for i, s in enumerate(ss)]
+            return (data, carries), None
+
+        (_, carries), _ = jax.lax.scan(step, (data, carries), None, length=lead.n_steps)
+        return [jax.tree.map(lambda a, b=b: a.reshape(*b["shape"], *a.shape[1:]),
+                             jax.vmap(lambda acc, s=s: _metrics(s, acc))(c.acc))
+                for s, b, c in zip(ss, batches, carries)]
 
     return jax.jit(evaluate)

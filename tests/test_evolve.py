@@ -8,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.experimental import io_callback
+from jax.extend.core import jaxprs_in_params
 
-from _stubs import bowl, stub_problem
+from _stubs import bowl, stub_problem, use_bowl
 from mjx_fable import cli, config, evolve, experiments, genome, rollout
 
 TINY = ["name=tiny", "rollout.duration=0.2", "evolve.generations=2", "evolve.population=4"]
@@ -428,6 +429,88 @@ def test_sweep_of_two_arms_writes_every_arm_and_resumes_bit_for_bit(tmp_path):
         assert set(fa) == set(fb) and fa["in_evo/.strategy.mean"].shape == (2, 14)
         for k in fa:
             np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
+
+
+# A two-arm MJX sweep at a tiny batch and 3 control steps (the arms differ in controller, genome,
+# population, runs and variants, the noisy robots making every rollout's key count; they share the robot
+# and the duration, so they can share a scan).
+ONE_SCAN = {"name": "one_scan", "rollout": {"duration": 0.06}, "robot": {"backend": "mjx"},
+            "evolve": {"generations": 1, "population": 3, "n_runs": 2},
+            "arms": {"pid": {"evolve": {"evolve_pid": True},
+                             "variants": {"hip_damping": [0.15, 0.25], "noise_level": [0.05, 0.1],
+                                          "friction": [0.5, 1.0]}},
+                     "cb": {"evolve": {"evolve_pid": False, "population": 2, "n_runs": 1},
+                            "variants": {"noise_level": [0.05]},
+                            "rollout": {"controller": "pid+cerebellum"}, "cerebellum": {"max_rfs": 8}}}}
+# One scan steps every arm's robots as one flat batch where each arm's own scan steps its runs x
+# individuals x variants: the same arithmetic in another layout, which XLA:CPU rounds differently (in
+# float64 they differ by ~1e-11 after 3 control steps; in float32 the contact solver amplifies the same
+# last bits to ~1e-4 m within them, as any change of batch layout does, docs/reliability.md). Hence
+# float64 and this tolerance on the measured floats; what the strategies ask and keep (genomes, means,
+# covariances, keys) and every count and flag are equal bit for bit.
+ATOL_ONE_SCAN_X64 = 1e-8
+
+
+def _scans_of_length(jaxpr, n: int) -> int:
+    """How many `scan`s of `n` iterations a (closed) jaxpr holds, at any depth."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += eqn.primitive.name == "scan" and eqn.params["length"] == n
+        for sub in jaxprs_in_params(eqn.params):
+            count += _scans_of_length(sub, n)
+    return count
+
+
+def test_the_arms_of_an_mjx_sweep_step_in_one_scan_with_each_arms_own_results():
+    with jax.enable_x64(True):
+        sweep = config.sweep_from_data(ONE_SCAN, [], "the test sweep", "one_scan")
+        problems = {n: evolve.build_problem(c) for n, c in sweep.arms}
+        assert evolve.one_scan_problem(problems) is None
+        strategies = {n: evolve.make_strategy(c.evolve, problems[n].gspec.size) for n, c in sweep.arms}
+        states = {n: evolve.init_state(problems[n], strategies[n], jax.random.key(c.evolve.seed)) for n, c in sweep.arms}
+        out = {}
+        for one_scan in (True, False):
+            traced = jax.jit(evolve.sweep_generation_fn(problems, strategies, one_scan)).trace(states)
+            # One scan over the 3 control steps for both arms, or one per arm.
+            assert _scans_of_length(traced.jaxpr.jaxpr, 3) == (1 if one_scan else 2)
+            out[one_scan] = jax.device_get(traced.lower().compile()(states))
+    for arm in ("pid", "cb"):
+        (state, log), (state_ref, log_ref) = out[True][arm], out[False][arm]
+        assert log.distance.shape == log_ref.distance.shape == ((2, 3) if arm == "pid" else (1, 2))
+        for (path, a), b in zip(jax.tree_util.tree_flatten_with_path((state, log))[0], jax.tree.leaves((state_ref, log_ref))):
+            name = f"{arm}{jax.tree_util.keystr(path)}"
+            if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key):
+                np.testing.assert_array_equal(jax.random.key_data(a), jax.random.key_data(b), err_msg=name)
+            elif np.issubdtype(a.dtype, np.floating) and any(m in name for m in ("fitness", "distance", "rmse")):
+                np.testing.assert_allclose(a, b, rtol=0, atol=ATOL_ONE_SCAN_X64, err_msg=name)
+            else:
+                np.testing.assert_array_equal(a, b, err_msg=name)
+        assert np.all(log.distance > 0)  # the robots moved
+    # Each arm kept its own controller inside the shared scan: only the cerebellum grows fields.
+    assert np.all(out[True]["pid"][1].n_rfs_max == 0) and np.all(out[True]["cb"][1].n_rfs_max >= 1)
+
+
+@pytest.mark.parametrize("overrides, reason", [
+    (["arms.cb.robot.timestep=0.001"], "robot.timestep differs"),
+    (["arms.cb.robot.foot=sphere"], "robot.foot differs"),
+    (["arms.cb.rollout.duration=0.08"], "rollout.duration differs"),
+    (["robot.backend=native"], "the native engine steps each batch on the host"),
+    (["arms.cb.evolve.shard=true"], "arms.cb.evolve.shard"),
+])
+def test_arms_that_cannot_share_a_scan_run_one_scan_each_and_say_why(overrides, reason, monkeypatch, tmp_path,
+                                                                      capsys):
+    sweep = config.sweep_from_data(ONE_SCAN, overrides, "the test sweep", "one_scan")
+    assert reason in evolve.one_scan_problem({n: evolve.build_problem(c) for n, c in sweep.arms})
+
+    def refuse(*a, **k):
+        raise AssertionError("the arms were put in one scan")
+
+    monkeypatch.setattr(rollout, "make_evaluate_arms", refuse)
+    use_bowl(monkeypatch)  # the stub physics of each arm's own evaluation: nothing to compile
+    results = evolve.run_sweep(sweep, tmp_path / "sweep")
+    assert set(results) == {"pid", "cb"}
+    err = capsys.readouterr().err
+    assert "sweep arms pid, cb: each arm's rollouts in its own scan, one after the other" in err and reason in err
 
 
 def test_sweep_config_errors_name_the_arm(tmp_path, capsys):
