@@ -744,7 +744,9 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
             write_config()
     if len(arms) > 1:
         reason = one_scan_problem(problems) if one_scan else "one scan per arm asked for"
-        if reason is not None:
+        # Native (a host engine) steps each arm on its own by design, the CPU's default: no note there.
+        host = all(physics.ENGINES[p.spec.with_backend(generation_batch(p.cfg)).backend].host for p in problems.values())
+        if reason is not None and not (one_scan and host):
             _note(f"sweep arms {', '.join(a.name for a in arms)}: each arm's rollouts in its own scan, one after "
                   f"the other ({reason})")
     generation = jax.jit(sweep_generation_fn(problems, strategies, one_scan))

@@ -510,7 +510,10 @@ def test_arms_that_cannot_share_a_scan_run_one_scan_each_and_say_why(overrides, 
     results = evolve.run_sweep(sweep, tmp_path / "sweep")
     assert set(results) == {"pid", "cb"}
     err = capsys.readouterr().err
-    assert "sweep arms pid, cb: each arm's rollouts in its own scan, one after the other" in err and reason in err
+    if "native" in reason:  # the CPU's default: each arm on the host by design, nothing to note
+        assert "own scan" not in err
+    else:
+        assert "sweep arms pid, cb: each arm's rollouts in its own scan, one after the other" in err and reason in err
 
 
 def test_sweep_config_errors_name_the_arm(tmp_path, capsys):
