@@ -1,8 +1,8 @@
 """`mjx-fable bench --part controller`: PID + cerebellum against PID alone per control step.
 
 For each batch size B, in one process and on the config's physics (``robot.backend``, default auto):
-the rollout of a first CMA-ES generation (the initial genome perturbed by N(0, sigma_init^2), as
-`throughput.bench_rollout` draws it) with ``rollout.controller=pid`` and with ``pid+cerebellum``, every
+the rollout of a first CMA-ES generation (`throughput.rollout_args`: the initial genome perturbed by
+N(0, sigma_init^2)) with ``rollout.controller=pid`` and with ``pid+cerebellum``, every
 other setting the same. Both programs are compiled and run once first, then timed alternately
 (pid, cerebellum, pid, ...) so that a slow moment of a shared machine falls on both; the ratio is the
 cerebellum's median over PID's median. Process CPU seconds are recorded beside the wall (on a CPU
@@ -17,23 +17,18 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from mjx_fable import evolve, files, genome, physics
-from mjx_fable.bench import common
+from mjx_fable import files, physics
+from mjx_fable.bench import common, throughput
 from mjx_fable.physics import native
 
 CONTROLLERS = ("pid", "pid+cerebellum")
 
 
 def _program(s: common.Setup, batch: int, seed: int):
-    p = s.problem
-    k_z, k_eval = jax.random.split(jax.random.key(seed))
-    z0 = jnp.asarray(genome.initial_search(p.gspec), jnp.float32)
-    z = z0 + s.cfg.evolve.sigma_init * jax.random.normal(k_z, (batch, p.gspec.size))
-    args = (p.model, p.variants, jax.block_until_ready(evolve.decode_population(p, z)), k_eval)
-    compiled, t_lower, t_compile = common.compile_timed(p.evaluate, *args)
+    """(compiled evaluation, its arguments, compile facts and the warm-up's counts) of one controller."""
+    compiled, args, t_lower, t_compile = throughput.prepare_rollout(s, batch, seed)
     t0 = time.perf_counter()
     metrics, _ = jax.block_until_ready(compiled(*args))
     return compiled, args, {"trace_lower_s": t_lower, "compile_s": t_compile,

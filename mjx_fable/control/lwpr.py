@@ -501,14 +501,13 @@ def _prefix_map(fn, m: int, carry, extra, shared, n_rfs):
     dense path leaves there when ``fn`` keeps inactive slots as they are.
 
     Under ``vmap`` the pass count is the batch's largest, not each model's: a ``custom_vmap`` rule
-    folds every batch axis into one leading axis before the loop, so the loop bound and its slice
-    offsets stay unbatched (plain contiguous slices; a batched ``while_loop`` would select over the
+    hands each vmap's axis to the core as one more leading operand axis, so the loop bound and its
+    slice offsets stay unbatched (plain contiguous slices; a batched ``while_loop`` would select over the
     whole carry each pass and turn the slices into gathers).
     """
     return _prefix_op(fn, m)(carry, extra, shared, jnp.asarray(n_rfs))
 
 
-@functools.lru_cache(maxsize=None)
 def _prefix_op(fn, m: int):
     """The batched core of `_prefix_map` for (fn, m): every operand has the same leading batch axes
     (as many as ``n_rfs`` has), the slot axis next in ``carry`` and ``extra``."""
@@ -576,9 +575,9 @@ def _set_slot(rfs: ReceptiveFields, slot, do, value: ReceptiveFields) -> Recepti
                         rfs, value)
 
 
-def _create(config: LWPRConfig, rfs: ReceptiveFields, args) -> ReceptiveFields:
+def _create(config: LWPRConfig, rfs: ReceptiveFields, n_rfs, do_create, xn, yn, i_max, w_max, w_gen,
+            init_d, init_m, init_alpha) -> ReceptiveFields:
     """§3.9 creation in slot n_rfs if do_create, from the post-update best RF as template if trusted."""
-    n_rfs, do_create, xn, yn, i_max, w_max, w_gen, init_d, init_m, init_alpha = args
     k = config.max_rfs
     best = jax.tree.map(lambda a: a[i_max], rfs)
     template = (w_max > 0.1 * w_gen) & best.trustworthy
@@ -590,11 +589,10 @@ def _create(config: LWPRConfig, rfs: ReceptiveFields, args) -> ReceptiveFields:
     return _set_slot(rfs, jnp.minimum(n_rfs, k - 1), do_create, fresh)
 
 
-def _prune(config: LWPRConfig, carry, args):
+def _prune(config: LWPRConfig, rfs: ReceptiveFields, origin, n_rfs, prune, i_max, i_sec, xn, yn,
+           init_d, init_m, init_alpha):
     """§3.9 pruning if prune: the victim's slot takes the last RF, the last slot is emptied; the slot
     map `origin` follows with the same two writes in the same order (victim == i_last ends empty)."""
-    rfs, origin = carry
-    n_rfs, prune, i_max, i_sec, xn, yn, init_d, init_m, init_alpha = args
     trace = jnp.trace(rfs.D, axis1=1, axis2=2)
     victim = jnp.where(trace[i_max] < trace[i_sec], i_max, i_sec)
     i_last = jnp.maximum(n_rfs - 1, 0)
@@ -676,7 +674,7 @@ def update_with_origin(config: LWPRConfig, state: LWPRState, x, y, hyper: Hyper 
     create = w_max <= w_gen
     full = state.n_rfs >= capacity
     do_create = create & ~full
-    rfs = _create(config, rfs, (state.n_rfs, do_create, xn, yn, i_max, w_max, w_gen, init_d, init_m, init_alpha))
+    rfs = _create(config, rfs, state.n_rfs, do_create, xn, yn, i_max, w_max, w_gen, init_d, init_m, init_alpha)
     origin = jnp.where(slots < state.n_rfs, slots, -1)  # a created field's slot was empty before
 
     # §3.9 otherwise pruning (w_sec > w_prune): the RF with the smaller trace of D (the wider one,
@@ -684,7 +682,7 @@ def update_with_origin(config: LWPRConfig, state: LWPRState, x, y, hyper: Hyper 
     # activation exceeds 1, so w_prune = 1 (the library's default) never prunes: nothing to compute.
     prune = ~create & (w_sec > config.w_prune)
     if config.w_prune < 1.0:
-        rfs, origin = _prune(config, (rfs, origin), (state.n_rfs, prune, i_max, i_sec, xn, yn, init_d, init_m, init_alpha))
+        rfs, origin = _prune(config, rfs, origin, state.n_rfs, prune, i_max, i_sec, xn, yn, init_d, init_m, init_alpha)
 
     state = LWPRState(
         rfs=rfs,
