@@ -291,3 +291,27 @@ def test_a_stage_that_ran_native_beside_a_gpu_names_the_host_in_the_report():
     assert report.stage_device({"machine": gpu, "physics": ["mjx"]}) == "NVIDIA H200"
     assert report.stage_device({"machine": {"backend": "cpu", "device": "cpu"}, "physics": ["native"]}) == "cpu"
     assert report.stage_device({"machine": gpu}) == "NVIDIA H200"  # stages of older versions
+
+
+@pytest.mark.parametrize("video_runs, rendered_runs", [(0, []), (1, [0]), (2, [0, 1]), (5, [0, 1, 2])])
+def test_the_videos_stage_renders_the_winners_of_the_first_video_runs_runs(video_runs, rendered_runs, tmp_path,
+                                                                           monkeypatch):
+    """study.video_runs = V renders both arms' base and dynamic videos of runs 0 .. V-1 (all runs where
+    V exceeds them) and nothing at 0; the renderer is replaced by a recorder (no GL needed)."""
+    study = config.load_study(overrides=["evolve.n_runs=3", f"study.video_runs={video_runs}"])
+    ctx = reproduce.Context(study=study, out=tmp_path, x64=False, log=lambda msg: None)
+    labels = [f"{arm}/run{r}" for arm in ("adapt_in_evo", "adapt_after_evo") for r in range(3)]
+    monkeypatch.setattr(reproduce, "load_traces", lambda path: {label: {} for label in labels})
+    rendered = []
+
+    def record(model, trace, path, fps, title, size):
+        rendered.append(Path(path).name)
+        return {"file": str(path), "frames": 1}
+
+    monkeypatch.setattr(reproduce.render, "render_model", lambda robot_cfg: None)
+    monkeypatch.setattr(reproduce.render, "render_trace", record)
+    result = reproduce.stage_videos(ctx)
+    expected = sorted(f"{stage}_{arm}_run{r}.mp4" for stage in ("base", "dynamic")
+                      for arm in ("adapt_in_evo", "adapt_after_evo") for r in rendered_runs)
+    assert sorted(rendered) == expected
+    assert ("skipped" in result.summary) == (video_runs == 0)
