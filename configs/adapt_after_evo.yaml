@@ -42,7 +42,7 @@ cerebellum:
   w_gen: 0.6
   add_threshold: 0.95
   beta: 0.07
-  update_chunk: 0       # 0: every field slot per LWPR update; 16: only the gated ones, 16 at a time (CPU: faster at B >= 64)
+  update_chunk: 0       # 0: every field slot per LWPR update; m > 0: only the active ones, m at a time (no faster at K = 32 on the CPU; docs/decisions.md)
   # The loop as the DTU group's code runs it (docs/decisions.md, "The cerebellum as its authors' code runs it"):
   update_D: false         # no distance-metric learning (authors); diag_only and meta as the library's defaults
   diag_only: true
