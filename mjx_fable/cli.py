@@ -1,4 +1,4 @@
-"""Command line: `mjx-fable evolve | evaluate | reproduce | render | bench`.
+"""Command line: `mjx-fable evolve | evaluate | reproduce | render | bench | compare`.
 
 Every command runs with no arguments on the embedded default config (the paper's adapt-after-evo
 protocol); `--config FILE` and `section.key=value` overrides change it. Errors in the input (config
@@ -20,7 +20,7 @@ from rich.table import Table
 
 from mjx_fable import bench, cache, evolve, experiments, files, genome, render, robot
 from mjx_fable import config as config_lib
-from mjx_fable.study import reproduce
+from mjx_fable.study import compare, reproduce
 
 
 def _console(stderr: bool = True):
@@ -396,6 +396,18 @@ def cmd_bench(args) -> int:
     return bench.main(args)
 
 
+def cmd_compare(args) -> int:
+    console = _console()
+    out = Path(args.out)
+    doc = compare.compare(args.studies, out, args.force)
+    groups = len({r["group"] for r in doc["runs"]})
+    console.print(f"[bold]mjx-fable compare[/] {len(doc['studies'])} studies, {groups} groups"
+                  + ("" if doc["same_grid_robots"] else " (grids of other robots: no cell-by-cell test)")
+                  + (f", {len(doc['differences'])} test setting(s) differ" if doc["differences"] else ""))
+    _wrote(console, out / "compare.md", out / "compare.json", out / "runs.csv", out / "figures" / "compare_distance.png")
+    return 0
+
+
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -510,6 +522,12 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--force", action="store_true", help="let --out replace an existing file of a run or study")
     be.add_argument("overrides", nargs="*", help="config overrides for the benchmarked robot, e.g. robot.cone=pyramidal")
     be.set_defaults(fn=cmd_bench)
+
+    cp = sub.add_parser("compare", help="the winners of several reproduce folders side by side, test by test")
+    cp.add_argument("studies", nargs="+", help="reproduce folders, each FOLDER or FOLDER=LABEL (at least two)")
+    cp.add_argument("--out", default="compare", help="output folder: compare.md, compare.json, runs.csv, figures/")
+    cp.add_argument("--force", action="store_true", help="let --out replace a comparison inside a run or study folder")
+    cp.set_defaults(fn=cmd_compare)
     return p
 
 

@@ -52,7 +52,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("mjx_fable.experiments",),
     ("mjx_fable.render",),
     # The study (stages, statistics, report) and the benchmarks, side by side.
-    ("mjx_fable.study", "mjx_fable.study.records", "mjx_fable.study.stats", "mjx_fable.study.report",
+    ("mjx_fable.study", "mjx_fable.study.records", "mjx_fable.study.stats", "mjx_fable.study.report", "mjx_fable.study.compare",
      "mjx_fable.study.reproduce",
      "mjx_fable.bench", "mjx_fable.bench.common", "mjx_fable.bench.throughput", "mjx_fable.bench.settings",
      "mjx_fable.bench.warm_start", "mjx_fable.bench.backends", "mjx_fable.bench.sweep", "mjx_fable.bench.crossing",
