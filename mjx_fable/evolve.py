@@ -457,6 +457,7 @@ class Result:
     wall_s: float
     best_generation: list = dataclasses.field(default_factory=list)  # (S,) where each run's best was scored, or None
     physics: list = dataclasses.field(default_factory=list)  # the physics engine(s) its generations stepped
+    resumed_at: int = 0  # the generation this process resumed from (0: it ran them all); wall_s is this process's
 
 
 def _num(x) -> float | None:
@@ -784,6 +785,7 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
             wall_s=wall,
             best_generation=best_generations(histories[a.name]),
             physics=[engines[a.name]],
+            resumed_at=start,
         )
         for a in arms
     }

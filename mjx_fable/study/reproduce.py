@@ -117,8 +117,16 @@ def stage_evolve(ctx: Context) -> StageResult:
             f"{arm} best-so-far {row['best_so_far']:.3f} m" for arm, row in rows.items()))
 
     results = evolve.run_sweep(ctx.study.sweep, ctx.evolution, resume=resume, progress=progress)
-    return StageResult({arm: {"best_distance_m": r.best_distance.tolist()} for arm, r in results.items()},
-                       tuple(dict.fromkeys(e for r in results.values() for e in r.physics)))
+    summary = {arm: {"best_distance_m": r.best_distance.tolist()} for arm, r in results.items()}
+    start = max(r.resumed_at for r in results.values())
+    if start:
+        # The stage's wall time is this process's; the generations before the resume ran in another one, and
+        # their time is in the logs (a sweep's generation wall is the one call that stepped every arm).
+        first = next(iter(results.values()))
+        rows = files.read_jsonl(first.out / "generations.jsonl", "log", keys=("generation", "wall_s"))
+        summary["resume"] = {"resumed_at_generation": start,
+                             "wall_s_before": round(sum(r["wall_s"] for r in rows if r["generation"] < start), 2)}
+    return StageResult(summary, tuple(dict.fromkeys(e for r in results.values() for e in r.physics)))
 
 
 def _winner_in_evo(ctx: Context, run: int) -> experiments.Controller:

@@ -315,3 +315,27 @@ def test_the_videos_stage_renders_the_winners_of_the_first_video_runs_runs(video
                       for arm in ("adapt_in_evo", "adapt_after_evo") for r in rendered_runs)
     assert sorted(rendered) == expected
     assert ("skipped" in result.summary) == (video_runs == 0)
+
+
+def test_an_evolution_killed_and_resumed_counts_the_generations_before_the_resume_in_its_wall_time(tmp_path):
+    study = config.load_study(scale="quick", overrides=[*TINY, "evolve.generations=3", "rollout.duration=0.2"])
+    out = tmp_path / "study"
+
+    def log_and_kill_after_one(line):
+        if "generation 1/3" in line:
+            raise Killed  # after generation 0's log line and checkpoint: the resume starts at generation 1
+
+    with pytest.raises(Killed):
+        reproduce.run(study, out, log=log_and_kill_after_one, until="evolve")
+    before = json.loads((out / "stages.json").read_text()) if (out / "stages.json").exists() else {}
+    assert "evolve" not in before
+    reproduce.run(study, out, log=lambda line: None, until="evolve")
+    stage = json.loads((out / "stages.json").read_text())["evolve"]
+    rows = [json.loads(x) for x in (out / "evolution" / "adapt_after_evo" / "generations.jsonl").read_text().splitlines()]
+    assert [r["generation"] for r in rows] == [0, 1, 2]
+    assert stage["summary"]["resume"] == {"resumed_at_generation": 1, "wall_s_before": round(rows[0]["wall_s"], 2)}
+    assert reportlib.stage_wall(stage) == pytest.approx(stage["wall_s"] + round(rows[0]["wall_s"], 2), abs=1e-9)
+    assert set(stage["summary"]) == {"adapt_after_evo", "adapt_in_evo", "resume"}
+    # A study that ran its evolution in one go records no resume, and its wall is the stage's own.
+    fresh = {"wall_s": 3.0, "summary": {"adapt_after_evo": {}}}
+    assert reportlib.stage_wall(fresh) == 3.0
