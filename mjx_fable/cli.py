@@ -20,7 +20,7 @@ from rich.table import Table
 
 from mjx_fable import bench, cache, evolve, experiments, files, genome, render, robot
 from mjx_fable import config as config_lib
-from mjx_fable.study import compare, report, reproduce
+from mjx_fable.study import compare, reproduce
 
 
 def _console(stderr: bool = True):
@@ -320,7 +320,7 @@ def cmd_reproduce(args) -> int:
     except files.FileError:  # reproduce.run names the bad file
         before = {}
     stages = reproduce.run(study, out, redo=args.redo, x64=args.x64, log=console.print, until=args.until)
-    total = sum(report.stage_wall(s) for k, s in stages.items() if k != "machine")
+    total = sum(reproduce.stage_wall(s) for k, s in stages.items() if k != "machine")
     console.print(f"done: {total:.1f} s of stages; report in {out / 'report.md'}")
     # What this invocation wrote: the study file when new, and the output of every stage it ran.
     ran = [name for name in reproduce.STAGES if name in stages and stages[name] != before.get(name)]

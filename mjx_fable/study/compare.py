@@ -41,6 +41,9 @@ from mjx_fable.study import records
 
 ALPHA = 0.05  # the cell-by-cell test's significance level
 TESTS = ("base", "grid", "dynamic")  # the stage tables read, in report order
+GRID_ALL = "grid, all μ"  # the pooled grid's test name
+# Columns read beyond the stage table's own: falls, and the grid robots' damping and noise (matched grids).
+COLUMNS = (*records.TABLE_COLUMNS, "fallen", "hip_damping", "noise_level")
 # Study settings that change how a test is run, not what it measures: not listed as differences.
 OPERATIONAL = {"max_batch", "shard", "video_runs", "trace_every", "select_top", "select_repeats"}
 ROBOT_OPERATIONAL = {"backend"}
@@ -75,7 +78,7 @@ def load_tables(studies: list[tuple[str, Path]]) -> pd.DataFrame:
     frames = []
     for label, path in studies:
         for test in TESTS:
-            df = records.read_table(path / test / "table.csv", (*records.TABLE_COLUMNS, "fallen"))
+            df = records.read_table(path / test / "table.csv", COLUMNS)
             df = df.assign(study=label, group=[f"{label}: {a}" for a in df["arm"]], test=test)
             frames.append(df)
     return pd.concat(frames, ignore_index=True)
@@ -133,36 +136,38 @@ def _tests(table: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
     out = [("base", table[table["test"] == "base"])]
     for mu in sorted(pd.unique(grid["ground"].astype(float))):
         out.append((f"grid μ={mu:g}", grid[np.isclose(grid["ground"].astype(float), mu, rtol=0.0, atol=1e-12)]))
-    out += [("grid, all μ", grid), ("dynamic", table[table["test"] == "dynamic"])]
+    out += [(GRID_ALL, grid), ("dynamic", table[table["test"] == "dynamic"])]
     return out
 
 
-def run_values(table: pd.DataFrame) -> pd.DataFrame:
+def grid_cells(table: pd.DataFrame) -> pd.Series:
+    """Each grid robot x friction cell's mean distance over its repetitions, indexed by group, run,
+    robot and ground: what the grid's lower quartile and the cell-by-cell test read."""
+    grid = table[table["test"] == "grid"]
+    return grid.groupby(["group", "run", "robot", "ground"])["distance"].mean()  # sorted: fast .loc
+
+
+def run_values(table: pd.DataFrame, cells: pd.Series) -> pd.DataFrame:
     """One row per test, group and run: `distance` (the winner's mean over the test's rollouts),
     `fallen` and `rollouts` (counts), `rmse` (mean), and for the pooled grid `grid_q25` (the lower
-    quartile of its robot x friction cell means; NaN elsewhere)."""
+    quartile of its robot x friction cell means, `cells` from grid_cells; NaN elsewhere)."""
     rows = []
     for name, sub in _tests(table):
         for (group, run), r in sub.groupby(["group", "run"], sort=False):
             q25 = np.nan
-            if name == "grid, all μ":
-                q25 = float(np.percentile(r.groupby(["robot", "ground"])["distance"].mean(), 25.0))
+            if name == GRID_ALL:
+                q25 = float(np.percentile(cells.loc[(group, run)], 25.0))
             rows.append({"test": name, "group": group, "run": int(run), "distance": float(r["distance"].mean()),
                          "fallen": int(r["fallen"].astype(bool).sum()), "rollouts": int(len(r)),
                          "rmse": float(r["rmse"].mean()), "grid_q25": q25})
     return pd.DataFrame(rows)
 
 
-def _cells(table: pd.DataFrame, group: str, run: int) -> pd.Series:
-    sub = table[(table["test"] == "grid") & (table["group"] == group) & (table["run"] == run)]
-    return sub.groupby(["robot", "ground"])["distance"].mean()
-
-
-def pairwise(table: pd.DataFrame, values: pd.DataFrame, cell_test: bool) -> list[dict]:
+def pairwise(cells: pd.Series, values: pd.DataFrame, cell_test: bool) -> list[dict]:
     """Per pair of groups (in order of appearance) and test: `wins` / `losses` / `ties` of A over B
     across all S_A x S_B pairs of runs, the Mann-Whitney p over their run means (None when both hold one
     run), and for the pooled grid with `cell_test` the Wilcoxon counts `cells_a`, `cells_b`,
-    `cells_neither` over the pairs of runs (None without it)."""
+    `cells_neither` over the pairs of runs (None without it), on `cells` (grid_cells)."""
     groups = list(pd.unique(values["group"]))
     out = []
     for a, b in itertools.combinations(groups, 2):
@@ -175,10 +180,10 @@ def pairwise(table: pd.DataFrame, values: pd.DataFrame, cell_test: bool) -> list
                    "cells_a": None, "cells_b": None, "cells_neither": None}
             if len(va) + len(vb) > 2:
                 row["mann_whitney_p"] = float(scipy.stats.mannwhitneyu(va, vb, alternative="two-sided").pvalue)
-            if cell_test and name == "grid, all μ":
+            if cell_test and name == GRID_ALL:
                 counts = {"cells_a": 0, "cells_b": 0, "cells_neither": 0}
                 for ra, rb in itertools.product(va.index, vb.index):
-                    d = (_cells(table, a, ra) - _cells(table, b, rb)).to_numpy()
+                    d = (cells.loc[(a, ra)] - cells.loc[(b, rb)]).to_numpy()
                     p = 1.0 if np.all(d == 0) else float(scipy.stats.wilcoxon(d).pvalue)
                     key = "cells_neither" if p >= ALPHA else ("cells_a" if np.median(d) > 0 else "cells_b")
                     counts[key] += 1
@@ -215,15 +220,15 @@ def render(studies, values: pd.DataFrame, pairs: list[dict], differences: list[s
     for g in groups:
         v = values[values["group"] == g]
         cells = [_cell(v[v["test"] == t]["distance"]) for t in tests]
-        q25 = _cell(v[v["test"] == "grid, all μ"]["grid_q25"])
+        q25 = _cell(v[v["test"] == GRID_ALL]["grid_q25"])
         lines.append(f"| {g} | {runs[g]} | " + " | ".join(cells) + f" | {q25} |")
     lines += ["", "## Falls", "", "Rollouts that ended fallen (over all of a group's runs) / rollouts.", "",
-              "| group | " + " | ".join(t for t in tests if t != "grid, all μ") + " |",
+              "| group | " + " | ".join(t for t in tests if t != GRID_ALL) + " |",
               "|---|" + "---:|" * (len(tests) - 1)]
     for g in groups:
         v = values[values["group"] == g]
         cells = [f"{int(v[v['test'] == t]['fallen'].sum())} / {int(v[v['test'] == t]['rollouts'].sum())}"
-                 for t in tests if t != "grid, all μ"]
+                 for t in tests if t != GRID_ALL]
         lines.append(f"| {g} | " + " | ".join(cells) + " |")
     lines += ["", "## Head to head", "",
               "Per pair of groups A, B and test: of all pairs of their runs (S_A x S_B, not paired by run index), "
@@ -243,7 +248,7 @@ def render(studies, values: pd.DataFrame, pairs: list[dict], differences: list[s
             r = mine[t]
             p = "" if r["mann_whitney_p"] is None else f" ({r['mann_whitney_p']:.2g})"
             cells.append(f"{r['wins']} / {r['pairs']}{p}")
-        g = mine["grid, all μ"]
+        g = mine[GRID_ALL]
         grid = "–" if g["cells_a"] is None else f"{g['cells_a']} / {g['cells_b']} / {g['cells_neither']}"
         lines.append(f"| {a} | {b} | " + " | ".join(cells) + f" | {grid} |")
     lines += ["", "Figure: `figures/compare_distance.png` (per test and group: box over the runs' means, a dot "
@@ -261,10 +266,10 @@ def compare(specs: list[str], out: Path, force: bool = False) -> dict:
     table = load_tables(studies)
     differences = setting_differences(studies)
     same, why = same_grid_robots(table)
-    values = run_values(table)
-    pairs = pairwise(table, values, same)
-    files.check_writable(out)
-    with files.folder_lock(out):
+    cells = grid_cells(table)
+    values = run_values(table, cells)
+    pairs = pairwise(cells, values, same)
+    with files.folder_lock(out):  # (creates the folder and proves it writable)
         files.atomic_write(out / "compare.md", render(studies, values, pairs, differences, why))
         files.atomic_write(out / "runs.csv", values.to_csv(index=False))
         plots.run_distribution(values[["test", "group", "run", "distance"]], out / "figures" / "compare_distance",

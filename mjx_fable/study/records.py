@@ -23,6 +23,14 @@ STAGES_FILE = "stages.json"
 TABLE_COLUMNS = ("controller", "arm", "run", "robot", "ground", "distance", "rmse")
 
 
+def stage_wall(stage: dict) -> float:
+    """A stage's wall time over every process that ran it: the one that finished it, plus, for an evolution
+    resumed from a checkpoint, its generations before the resume (their logged walls; what a killed process
+    spent compiling and on its unfinished generation is lost)."""
+    resumed = (stage.get("summary") or {}).get("resume") or {}
+    return float(stage["wall_s"]) + float(resumed.get("wall_s_before", 0.0))
+
+
 def _missing(path: Path) -> FileNotFoundError:
     return FileNotFoundError(f"{path}: missing (its stage has not run; rerun with --redo)")
 

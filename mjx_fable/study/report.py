@@ -136,14 +136,6 @@ def distribution_section(tests: list[RunPairs], n_runs: int) -> list[str]:
     return lines
 
 
-def stage_wall(stage: dict) -> float:
-    """A stage's wall time over every process that ran it: the one that finished it, plus, for an evolution
-    resumed from a checkpoint, its generations before the resume (their logged walls; what a killed process
-    spent compiling and on its unfinished generation is lost)."""
-    resumed = (stage.get("summary") or {}).get("resume") or {}
-    return float(stage["wall_s"]) + float(resumed.get("wall_s_before", 0.0))
-
-
 def stage_device(stage: dict) -> str:
     """What a stage ran on, for the wall-time table: the machine's device, or its host CPU where the
     stage stepped native physics beside an accelerator (physics.choose)."""
@@ -216,7 +208,7 @@ def render(ctx, paper: dict) -> str:
                 physics = ", ".join(s["physics"])
             if name not in SIMULATING:
                 physics = ""
-            wall = f"{stage_wall(s):.1f}"
+            wall = f"{records.stage_wall(s):.1f}"
             resumed = (s.get("summary") or {}).get("resume")
             if resumed:
                 wall += (f" ({resumed['wall_s_before']:.1f} before the resume at generation "
@@ -224,7 +216,7 @@ def render(ctx, paper: dict) -> str:
             lines.append(f"| {name} | {wall} | {s['finished']} | {stage_device(s)} | {physics} |")
         elif name == "report":
             lines.append("| report | (this file) | | | |")
-    total = sum(stage_wall(s) for k, s in stages.items() if k != "machine" and s.get("done"))
+    total = sum(records.stage_wall(s) for k, s in stages.items() if k != "machine" and s.get("done"))
     lines += [f"| **total** | **{total:.1f}** | | | |", ""]
 
     # Evolution

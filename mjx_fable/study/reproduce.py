@@ -41,7 +41,8 @@ from mjx_fable import actuator, budget, evolve, experiments, files, genome, phys
 from mjx_fable import config as config_lib
 from mjx_fable.study import report, stats
 from mjx_fable.study.records import (STAGES, STAGES_FILE, STUDY_FILE, TABLE_COLUMNS, load_stages,  # noqa: F401
-                                     load_traces, read_anova, read_table, save_traces, write_table)  # (re-exported)
+                                     load_traces, read_anova, read_table, save_traces, stage_wall,
+                                     write_table)  # (re-exported)
 
 VIDEO_SIZE = (480, 352)  # px; every frame of a 60-120 s trace is rendered, so smaller than render's default
 

@@ -129,10 +129,13 @@ def test_bad_input_is_named(tmp_path, capsys):
     a = _copy_study(S1, tmp_path / "a")
     b = _copy_study(S1, tmp_path / "b")
     (b / "dynamic" / "table.csv").unlink()
+    c = _copy_study(S1, tmp_path / "c")
+    pd.read_csv(c / "grid" / "table.csv").drop(columns=["hip_damping"]).to_csv(c / "grid" / "table.csv", index=False)
     cases = [([str(a)], "need two or more study folders, got 1"),
              ([str(a), str(tmp_path)], f"{tmp_path}: no study.yaml: not a `mjx-fable reproduce` folder"),
              ([f"{a}=x", f"{b}=x"], "the label(s) ['x'] name more than one study"),
-             ([str(a), str(b)], f"{b / 'dynamic' / 'table.csv'}: missing (its stage has not run")]
+             ([str(a), str(b)], f"{b / 'dynamic' / 'table.csv'}: missing (its stage has not run"),
+             ([str(a), str(c)], f"{c / 'grid' / 'table.csv'}: lacks the column(s) hip_damping")]
     for studies, message in cases:
         assert cli.main(["compare", *studies, "--out", str(tmp_path / "cmp")]) == 2
         assert message in capsys.readouterr().err, message

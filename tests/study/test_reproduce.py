@@ -334,8 +334,8 @@ def test_an_evolution_killed_and_resumed_counts_the_generations_before_the_resum
     rows = [json.loads(x) for x in (out / "evolution" / "adapt_after_evo" / "generations.jsonl").read_text().splitlines()]
     assert [r["generation"] for r in rows] == [0, 1, 2]
     assert stage["summary"]["resume"] == {"resumed_at_generation": 1, "wall_s_before": round(rows[0]["wall_s"], 2)}
-    assert reportlib.stage_wall(stage) == pytest.approx(stage["wall_s"] + round(rows[0]["wall_s"], 2), abs=1e-9)
+    assert reproduce.stage_wall(stage) == pytest.approx(stage["wall_s"] + round(rows[0]["wall_s"], 2), abs=1e-9)
     assert set(stage["summary"]) == {"adapt_after_evo", "adapt_in_evo", "resume"}
     # A study that ran its evolution in one go records no resume, and its wall is the stage's own.
     fresh = {"wall_s": 3.0, "summary": {"adapt_after_evo": {}}}
-    assert reportlib.stage_wall(fresh) == 3.0
+    assert reproduce.stage_wall(fresh) == 3.0
