@@ -12,6 +12,8 @@ Batching follows mujoco_playground's domain randomisation: `batch_model` returns
 
 
 import dataclasses
+import functools
+import json
 import math
 from pathlib import Path
 from typing import NamedTuple
@@ -38,7 +40,8 @@ MIN_FRICTION = 1e-4  # floor on the friction written into MJX (0 itself gives Na
 
 HIP_CONVENTIONS = ("nrp", "uniform")
 FEET_SHAPES = ("box", "sphere")
-COLLISIONS = ("feet", "sdf_boxes")
+COLLISIONS = ("sdf_hulls", "sdf_boxes", "feet")
+HULLS_PATH = Path(__file__).parent / "models" / "sdf_hulls.json"
 LEG_ORDERS = ("table1", "sdf")
 # The NRP model's collision meshes as boxes (stolu/DTU_Neurorobotics fable_model/4_legs_model.sdf and its
 # meshes' bounding boxes, measured from the .dae vertices): each leg link's top.dae spans 7.4 x 7.4 cm
@@ -91,9 +94,11 @@ class RobotConfig:
     backend: who steps the physics (mjx_fable.physics) — "mjx" (MJX, on the JAX device: a GPU pays at
     large batches), "native" (C MuJoCo on the host's cores through one callback per control step) or
     "auto" (`physics.choose`: native on a CPU, MJX on an accelerator). It changes nothing in the model.
-    collision: what touches the floor besides the torso box: "feet" (the 1 cm foot boxes) or
-    "sdf_boxes" (as well, the bounding boxes of the NRP model's collision meshes: a 7.4 cm block on each
-    leg and the four module bases on the body; LEG_BLOCK_*, BASE_BLOCK_*).
+    collision: what touches the floor: "sdf_hulls" (the default: the NRP model's collision geometry — the
+    body, the four module bases, each neck and each leg block as the convex hulls of their meshes, and
+    the 1 cm feet; `sdf_hulls`, docs/physics.md "Contact"), "sdf_boxes" (the torso box, the feet, and the
+    bounding boxes of the leg blocks and module bases, which over-reach the meshes; LEG_BLOCK_*,
+    BASE_BLOCK_*) or "feet" (the torso box and the 1 cm foot boxes only, mjx_fable before issue 25).
     leg_order: where the genome's legs 1-4 stand: "table1" (Table 1's names: 1 left front, 2 right
     front, 3 left hind, 4 right hind, with +x forward) or "sdf" (where the NRP model's leg1..leg4 are:
     1 and 3 on the -y side, 2 and 4 on the +y side, i.e. left and right swapped), the hip axes following
@@ -120,10 +125,10 @@ class RobotConfig:
     foot: str = "box"
     torso_contact: bool = True
     backend: str = "auto"
-    actuator: str = "direct"
+    actuator: str = "gazebo_effort"
     effort_duration: float = 0.08
-    collision: str = "feet"
-    leg_order: str = "table1"
+    collision: str = "sdf_hulls"
+    leg_order: str = "sdf"
 
     def __post_init__(self):
         _check(0.0 < self.timestep <= 0.01, "timestep", f"must lie in (0, 0.01] s, got {self.timestep}")
@@ -217,6 +222,60 @@ def _set_leg_inertial(body, kind: str) -> None:
         body.inertia = list(OFFSET_LEG_INERTIA)
 
 
+def _collide_geom(body, pos=(0.0, 0.0, 0.0), size=None, mesh: str | None = None, name: str = ""):
+    """A collision-only geom on `body`: a box of half sizes `size` at `pos`, or the convex mesh `mesh` (its
+    vertices in the body frame). It collides with the floor only (the MJCF's "collide" class) and has no
+    mass: the SDF's masses and inertias stay where the MJCF puts them."""
+    g = body.add_geom()
+    if name:
+        g.name = name
+    if mesh is None:
+        g.type, g.pos, g.size = mujoco.mjtGeom.mjGEOM_BOX, list(pos), list(size)
+    else:
+        g.type, g.meshname = mujoco.mjtGeom.mjGEOM_MESH, mesh
+    g.contype, g.conaffinity, g.condim = 1, 2, 3
+    g.density = 0.0
+    g.rgba = [0.2, 0.2, 0.2, 0.35]
+    return g
+
+
+@functools.cache
+def sdf_hulls() -> tuple[dict, ...]:
+    """The NRP model's collision meshes as reduced convex hulls (mjx_fable/models/sdf_hulls.json, written by
+    scripts/measure_sdf_collision.py): each part's frame ("torso", "module", "leg"), its quadrant (sign of x,
+    sign of y of the leg or base it belongs to; None for the body) and its vertices in that frame, m."""
+    try:
+        doc = json.loads(HULLS_PATH.read_text())
+        parts = tuple(doc["parts"])
+    except (OSError, ValueError, KeyError) as e:
+        raise FileNotFoundError(f"robot.collision=sdf_hulls: cannot read {HULLS_PATH}: {e}") from None
+    return parts
+
+
+def _add_sdf_hulls(spec: mujoco.MjSpec) -> None:
+    """`robot.collision=sdf_hulls`: the SDF's collision meshes as convex hulls, each on the body it moves
+    with — the body's own shape on the torso (replacing the torso box's contact), the four module bases on
+    the torso, each neck on its module, each leg block on its leg — matched to our legs by where they
+    stand (quadrant), so that `leg_order` moves the SDF's parts with the legs that own them."""
+    spec.geom("torso").contype = 0
+    spec.geom("torso").conaffinity = 0
+    where = {}
+    for leg, module in zip(LEGS, MODULES):
+        x, y, _ = spec.body(module).pos
+        where[(int(np.sign(x)), int(np.sign(y)))] = leg
+    for i, part in enumerate(sdf_hulls()):
+        mesh = spec.add_mesh()
+        mesh.name = f"sdf_hull_{i}"
+        mesh.uservert = np.asarray(part["vertices_m"], np.float64).reshape(-1).tolist()
+        if part["frame"] == "torso":
+            body = spec.body("torso")
+        else:
+            leg = where[tuple(part["quadrant"])]
+            body = spec.body(f"{leg}_module" if part["frame"] == "module" else f"{leg}_leg")
+        name = "torso_hull" if part["frame"] == "torso" and part["quadrant"] is None else ""
+        _collide_geom(body, mesh=mesh.name, name=name)
+
+
 def load_model(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -> mujoco.MjModel:
     """Compile the Fable MJCF with the physics options of `cfg` (native MuJoCo, float64)."""
     return load_spec(cfg, path).compile()
@@ -253,25 +312,24 @@ def load_spec(cfg: RobotConfig = RobotConfig(), path: str | Path = MODEL_PATH) -
             geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
             geom.size = [FOOT_HALF, 0.0, 0.0]
     if cfg.collision == "sdf_boxes":
-        def block(body, pos, half):
-            g = body.add_geom()
-            g.type, g.pos, g.size = mujoco.mjtGeom.mjGEOM_BOX, list(pos), list(half)
-            g.contype, g.conaffinity, g.condim = 1, 2, 3  # the MJCF's "collide" class
-            g.density = 0.0  # collision only: the SDF's masses stay where they are
         for leg in LEGS:
-            block(spec.body(f"{leg}_leg"), LEG_BLOCK_POS, LEG_BLOCK_HALF)
+            _collide_geom(spec.body(f"{leg}_leg"), pos=LEG_BLOCK_POS, size=LEG_BLOCK_HALF)
         for sx in (1.0, -1.0):
             for sy in (1.0, -1.0):
                 x, y, z = BASE_BLOCK_POS
-                block(spec.body("torso"), (sx * x, sy * y, z), BASE_BLOCK_HALF)
+                _collide_geom(spec.body("torso"), pos=(sx * x, sy * y, z), size=BASE_BLOCK_HALF)
+    elif cfg.collision == "sdf_hulls":
+        _add_sdf_hulls(spec)
     # Overlapping effort jobs sum past one command's limit; MuJoCo's ctrlrange must let them through.
     reach = actuator_lib.peak_gain(cfg.actuator_weights) * MOTOR_LIMIT
     for name in HIP_JOINTS:
         spec.actuator(name).ctrlrange = [-reach, reach]
     if not cfg.torso_contact:
-        torso = spec.geom("torso")
-        torso.contype = 0
-        torso.conaffinity = 0
+        for name in ("torso", "torso_hull"):
+            geom = spec.geom(name)
+            if geom is not None:
+                geom.contype = 0
+                geom.conaffinity = 0
     # Standing height: the feet just touch the floor for the chosen joint-1 angle.
     height = LEG_LENGTH * math.sin(math.radians(cfg.fixed_joint_deg)) + FOOT_HALF
     key = spec.keys[0]

@@ -1,5 +1,8 @@
 """Robot model facts (DESIGN.md numbers) and variant construction."""
 
+import json
+from pathlib import Path
+
 import jax
 import mujoco
 import numpy as np
@@ -21,7 +24,9 @@ def test_masses_and_geometry_match_design(model):
     d = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, d, 0)
     mujoco.mj_forward(model, d)
-    for leg, (sx, sy) in zip(robot.LEGS, [(1, 1), (1, -1), (-1, 1), (-1, -1)]):
+    # Legs 1-4 where the NRP model's leg1..leg4 stand (robot.leg_order = "sdf", the default since issue 25).
+    assert robot.RobotConfig().leg_order == "sdf"
+    for leg, (sx, sy) in zip(robot.LEGS, [(1, -1), (1, 1), (-1, -1), (-1, 1)]):
         hip = d.xanchor[model.body_jntadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{leg}_leg")]]
         foot = d.geom_xpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{leg}_foot")]
         np.testing.assert_allclose(hip, [sx * 0.055, sy * 0.1445, 0.1107 - 0.0457], atol=1e-9)
@@ -50,11 +55,12 @@ def _foot_dx(m, hip_angles):
     return d.geom_xpos[feet, 0] - x0
 
 
-def test_nrp_convention_positive_hip_swings_left_feet_forward_right_feet_back(model):
-    # DESIGN.md "Hip sign": the NRP model's mirrored joint-2 axes (legs lf, rf, lh, rh).
+def test_nrp_convention_positive_hip_swings_the_plus_y_feet_forward_the_minus_y_feet_back(model):
+    # DESIGN.md "Hip sign": the NRP model's mirrored joint-2 axes. With the SDF's leg numbering (the
+    # default) legs 1 and 3 stand on the -y side and swing back for a positive angle, 2 and 4 forward.
     assert robot.RobotConfig().hip_convention == "nrp"
     dx = _foot_dx(model, 0.3)
-    assert np.all(dx[[0, 2]] > 0.01) and np.all(dx[[1, 3]] < -0.01), dx
+    assert np.all(dx[[1, 3]] > 0.01) and np.all(dx[[0, 2]] < -0.01), dx
 
 
 def test_nrp_convention_positive_torque_accelerates_as_the_angle_says(model):
@@ -68,13 +74,16 @@ def test_nrp_convention_positive_torque_accelerates_as_the_angle_says(model):
     assert np.all(d.qacc[idx.hip_dof] > 0)
 
 
-def test_table1_initial_offsets_stand_with_every_foot_swung_back(model):
-    # Table 1's initial offsets LF -20.8, RF +18.53, LH -17.96, RH +52.72 deg: one posture (all feet behind
-    # the hips, +x forward) in the NRP convention, a scissor stance in the uniform one.
+def test_table1_initial_offsets_stand_with_every_foot_swung_the_same_way(model):
+    # Table 1's initial offsets legs 1-4 -20.8, +18.53, -17.96, +52.72 deg: one posture in the NRP
+    # convention (every foot ahead of its hip with the SDF's numbering, every foot behind with Table 1's
+    # names' sides: the same posture turned about), a scissor stance in the uniform one.
     offsets = np.radians([-20.8, 18.53, -17.96, 52.72])
     dx = _foot_dx(model, offsets)
-    assert np.all(dx < -0.015), dx  # 0.06 m * sin(18 deg) = 0.0185 m at the smallest
-    uniform = robot.load_model(robot.RobotConfig(hip_convention="uniform"))
+    assert np.all(dx > 0.015), dx  # 0.06 m * sin(18 deg) = 0.0185 m at the smallest
+    table1 = robot.load_model(robot.RobotConfig(leg_order="table1"))
+    assert np.all(_foot_dx(table1, offsets) < -0.015)
+    uniform = robot.load_model(robot.RobotConfig(hip_convention="uniform", leg_order="table1"))
     dx_u = _foot_dx(uniform, offsets)
     assert np.all(dx_u[[0, 2]] < -0.015) and np.all(dx_u[[1, 3]] > 0.015), dx_u
 
@@ -126,7 +135,8 @@ def test_fixed_joint_angle_option_turns_the_legs_out():
     lf = d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "lf_foot")]
     rf = d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "rf_foot")]
     out = robot.LEG_LENGTH * np.cos(np.radians(30.0))
-    assert lf[1] == pytest.approx(0.1445 + out, abs=1e-9) and rf[1] == pytest.approx(-0.1445 - out, abs=1e-9)
+    # leg 1 (lf_*) on the SDF's -y side, leg 2 on +y: each turns out on its own side
+    assert lf[1] == pytest.approx(-0.1445 - out, abs=1e-9) and rf[1] == pytest.approx(0.1445 + out, abs=1e-9)
     assert lf[2] == pytest.approx(robot.FOOT_HALF, abs=1e-9)  # standing height follows the angle
     with pytest.raises(ValueError, match="robot.fixed_joint_deg"):
         robot.RobotConfig(fixed_joint_deg=120.0)
@@ -195,3 +205,92 @@ def test_sdf_boxes_collide_where_the_nrp_collision_meshes_are():
         blocks = {g for g in touching if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
                   and np.allclose(m.geom_size[g], robot.LEG_BLOCK_HALF)}
         assert len(blocks) == want and touching == blocks, (collision, touching)
+
+
+def _sdf_collision():
+    return json.loads((Path(__file__).resolve().parents[1] / "docs" / "fidelity" / "sdf_collision.json").read_text())
+
+
+def test_default_robot_collides_as_the_sdf_with_the_hulls_of_its_collision_meshes():
+    # The facts (docs/fidelity/sdf_collision.json, scripts/measure_sdf_collision.py from the NRP model's SDF and
+    # meshes): every collision element's bounds in its frame, with joint 1 at +90 deg. The default robot must
+    # collide with exactly those parts (the body, 4 module bases, 4 necks, 4 leg blocks as convex hulls, and
+    # the 4 one-centimetre feet) at those bounds, each on the body that moves with it; the reduced hulls keep
+    # each mesh's six axis extremes, so the bounds are exact up to float32 vertex storage (1e-6 m).
+    facts = _sdf_collision()
+    assert robot.RobotConfig().collision == "sdf_hulls"
+    m = robot.load_model()
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    mujoco.mj_forward(m, d)
+    torso = m.body("torso").id
+    rot = d.xmat[torso].reshape(3, 3)
+
+    def torso_frame(points):
+        return (points - d.xpos[torso]) @ rot
+
+    collide = [g for g in range(m.ngeom) if (m.geom_contype[g] or m.geom_conaffinity[g]) and m.geom_bodyid[g] != 0]
+    meshes = [g for g in collide if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH]
+    boxes = [g for g in collide if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX]
+    assert len(meshes) == 13 and sorted(m.geom(g).name for g in boxes) == sorted(robot.FEET)
+    measured = []  # (low, high) in the torso frame of every mesh geom of the model
+    for g in meshes:
+        mid = m.geom_dataid[g]
+        v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+        world = d.geom_xpos[g] + v @ d.geom_xmat[g].reshape(3, 3).T
+        tf = torso_frame(world)
+        measured.append((tf.min(0), tf.max(0), m.geom_bodyid[g]))
+    expected = []  # the SDF's parts in the torso frame: each frame's origin at the keyframe + its bounds
+    for name, link in facts["links"].items():
+        for cname, c in link["collisions"].items():
+            if not c["geometry"].startswith("mesh"):
+                continue
+            if link["frame"] == "torso":
+                origin, body = np.zeros(3), "torso"
+            else:
+                sx, sy = link["quadrant"]
+                anchor = np.array([0.055 * sx, 0.1445 * sy, 0.0])
+                leg = next(lg for lg, mod in zip(robot.LEGS, robot.MODULES)
+                           if np.allclose(np.sign(m.body(mod).pos[:2]), [sx, sy]))
+                origin = anchor + (np.array([0.0, 0.0, -0.0457]) if link["frame"] == "leg" else 0.0)
+                body = f"{leg}_leg" if link["frame"] == "leg" else f"{leg}_module"
+            expected.append((origin + np.array(c["low_m"]), origin + np.array(c["high_m"]), m.body(body).id, cname))
+    assert len(expected) == len(measured) == 13
+    for low, high, body, cname in expected:
+        match = [i for i, (lo, hi, b) in enumerate(measured)
+                 if b == body and np.allclose(lo, low, atol=2e-5) and np.allclose(hi, high, atol=2e-5)]
+        assert len(match) == 1, (cname, low, high, [(lo, hi, b) for lo, hi, b in measured if b == body])
+    # The torso box and the SDF's 1 mm placeholder boxes do not collide; the feet are the SDF's 1 cm boxes.
+    assert m.geom("torso").contype == 0 and m.geom("torso").conaffinity == 0
+    for f in robot.FEET:
+        np.testing.assert_allclose(m.geom(f).size, [0.005] * 3)
+    # What the hulls change against boxes, as measured: a leg block's mesh reaches below its foot beyond
+    # 15.5 deg of swing (its bounding box beyond 14.75 deg), and the meshes fill half their boxes.
+    block = facts["links"]["leg1_top"]["collisions"]["leg1_top_collision"]
+    assert block["below_foot_beyond_deg"] == pytest.approx(15.5) and block["hull_over_box"] < 0.6
+
+
+def test_sdf_hulls_leg_block_reaches_below_the_foot_beyond_its_swing_angle():
+    # With every hip at 0.2 rad (11.5 deg) each foot is the lowest point of its leg; at 0.35 rad (20 deg),
+    # beyond the 15.5 deg at which the block mesh's corner reaches below the foot (sdf_collision.json), the
+    # block is lower: the leg then stands on its block, as the NRP model's does.
+    m = robot.load_model()
+    d = mujoco.MjData(m)
+    idx = robot.robot_index(m)
+
+    def lowest(g):
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            mid = m.geom_dataid[g]
+            v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+        else:
+            v = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * m.geom_size[g]
+        return float(np.min((d.geom_xpos[g] + v @ d.geom_xmat[g].reshape(3, 3).T)[:, 2]))
+
+    for angle, block_lower in ((0.2, False), (0.35, True)):
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        d.qpos[idx.hip_qpos] = angle
+        mujoco.mj_kinematics(m, d)
+        for leg, foot in zip(robot.LEGS, robot.FEET):
+            body = m.body(f"{leg}_leg").id
+            block = next(g for g in range(m.ngeom) if m.geom_bodyid[g] == body and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH)
+            assert (lowest(block) < lowest(m.geom(foot).id)) == block_lower, (leg, angle)

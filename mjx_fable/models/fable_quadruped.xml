@@ -20,15 +20,27 @@
     1e-3 kg m^2 (the SDF has none; docs/decisions.md says why it is kept).
   * Leg link as in the SDF: 0.1 kg with its centre of mass on the hip axis, 2.45e-4 kg m^2 about that
     axis (the body's y); RobotConfig.leg_inertial="offset" gives the earlier 3 cm offset instead.
-  * Only the feet and the torso collide, and only with the floor (contype 1 / conaffinity 2 on the
-    robot, contype 2 / conaffinity 1 on the floor).
-  Leg order follows the paper's Table 1: 1 = left front, 2 = right front, 3 = left hind, 4 = right hind.
+  * What collides (only with the floor: contype 1 / conaffinity 2 on the robot, contype 2 / conaffinity 1
+    on the floor) is set by RobotConfig.collision: by default mjx_fable.robot adds the NRP model's
+    collision meshes as convex hulls (models/sdf_hulls.json) and turns the torso box's contact off; this
+    file alone collides the feet and the torso box.
+  The bodies are named by Table 1's labels (1 = lf, 2 = rf, 3 = lh, 4 = rh) at Table 1's sides;
+  RobotConfig.leg_order moves them (default "sdf": where the NRP model's leg1..leg4 stand).
 -->
 <mujoco model="fable_quadruped">
   <compiler angle="degree" autolimits="true"/>
   <option timestep="0.002" iterations="8" ls_iterations="8" integrator="Euler">
     <flag eulerdamp="enable"/>
   </option>
+
+  <custom>
+    <!-- MJX solves a fixed number of contacts, 4 per convex pair whether they touch or not; with the SDF's
+         collision hulls (robot.collision=sdf_hulls: 13 convex meshes + 4 feet) that is 68, and the solver
+         then costs 3x what the feet alone do. MJX keeps the 32 closest; native MuJoCo, which only makes the
+         contacts that touch, made at most 14 in 24 random gaits x 30 s (fallen robots included), so the cap
+         never binds in these rollouts (docs/physics.md, "Contact"). Native MuJoCo ignores this number. -->
+    <numeric name="max_contact_points" data="32"/>
+  </custom>
 
   <default>
     <geom contype="0" conaffinity="0" friction="1 0.005 0.0001" rgba="0.85 0.85 0.8 1"/>
