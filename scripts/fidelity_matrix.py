@@ -47,11 +47,39 @@ OLD_CB = dict(update_D=True, lwpr_target="clipped", purkinje_order="before", pur
               purkinje_output="pl", purkinje_leak=0.0, purkinje_antiwindup=False)
 AUTHORS_CB = dict(update_D=False, lwpr_target="unclipped", purkinje_order="after", purkinje_fields="trusted",
                   purkinje_output="pl", purkinje_leak=0.0, purkinje_antiwindup=False)
+# Issue 25: the SDF's contact (convex hulls of the collision meshes) and its leg numbering are the robot;
+# the pre-issue-25 robot (1 cm feet, Table 1's leg names) is pinned where a setting means it.
+SDF = dict(collision="sdf_hulls", leg_order="sdf")
 OLD_ROBOT = dict(control_period=0.01, actuator="direct", collision="feet", leg_order="table1")
+SHIPPED_CB = dict(update_D=False, lwpr_target="clipped", purkinje_order="after", purkinje_fields="trusted",
+                  purkinje_output="pl", purkinje_leak=1e-3, purkinje_antiwindup=False)
 GAZEBO = dict(control_period=0.02, actuator="gazebo_effort", effort_duration=0.08, collision="feet", leg_order="table1")
 DIRECT_20 = dict(control_period=0.02, actuator="direct", collision="feet", leg_order="table1")
 
 SETTINGS = {
+    # Issue 25 (docs/fidelity.md section 6): the new default robot, PID alone and the cerebellum with its
+    # LWPR indexed by the measured or the desired angles, under each actuator; every other loop choice as
+    # shipped (authors' loop, clipped target, leak 1e-3).
+    "sdf:pid_direct": ({**DIRECT_20, **SDF}, {}, "pid"),
+    "sdf:pid_gazebo": ({**GAZEBO, **SDF}, {}, "pid"),
+    "sdf:cb_measured_direct": ({**DIRECT_20, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "measured"}, "pid+cerebellum"),
+    "sdf:cb_desired_direct": ({**DIRECT_20, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired"}, "pid+cerebellum"),
+    "sdf:cb_measured_gazebo": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "measured"}, "pid+cerebellum"),
+    "sdf:cb_desired_gazebo": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired"}, "pid+cerebellum"),
+    "sdf:cb_desired_gazebo+no_leak": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired", "purkinje_leak": 0.0},
+                                      "pid+cerebellum"),
+    "sdf:cb_desired_gazebo+unclipped": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired",
+                                                            "lwpr_target": "unclipped"}, "pid+cerebellum"),
+    "sdf:cb_desired_gazebo+beta0.02": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired", "beta": 0.02},
+                                       "pid+cerebellum"),
+    "sdf:cb_desired_gazebo+no_purkinje": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired", "beta": 0.0},
+                                          "pid+cerebellum"),
+    # The same robot with one of issue 25's choices undone, PID + gazebo (the tracking actuator).
+    "feet_table1:pid_gazebo": ({**GAZEBO, "collision": "feet", "leg_order": "table1"}, {}, "pid"),
+    "hulls_table1:pid_gazebo": ({**GAZEBO, "collision": "sdf_hulls", "leg_order": "table1"}, {}, "pid"),
+    "boxes_sdf:pid_gazebo": ({**GAZEBO, "collision": "sdf_boxes", "leg_order": "sdf"}, {}, "pid"),
+    "feet_table1:cb_measured_direct": ({**DIRECT_20, "collision": "feet", "leg_order": "table1"},
+                                       {**SHIPPED_CB, "lwpr_inputs": "measured"}, "pid+cerebellum"),
     # PID alone under each actuator / period.
     "pid_10ms": (OLD_ROBOT, {}, "pid"),
     "pid_20ms": (DIRECT_20, {}, "pid"),
@@ -111,6 +139,17 @@ def load_genomes(n_random: int, seed: int) -> list[tuple[str, bool, dict]]:
     return out
 
 
+PITCH_EVERY = 5  # control steps between the trace records the torso's pitch is read from (10 Hz at 20 ms)
+
+
+def torso_pitch_deg(qpos: np.ndarray) -> np.ndarray:
+    """The torso's pitch from the free joint's quaternion (w, x, y, z) in qpos[..., 3:7], deg: the angle of
+    its long axis (the nose, body +x) above the horizontal, nose up > 0."""
+    w, x, y, z = (qpos[..., i] for i in range(3, 7))
+    nose_z = 2.0 * (x * z - w * y)  # z-component of R e_x
+    return np.degrees(np.arcsin(np.clip(nose_z, -1.0, 1.0)))
+
+
 def params_of(genomes, rcfg: rollout.RolloutConfig) -> rollout.Params:
     g17 = genome.genome_spec(evolve_pid=True)
     rows = []
@@ -128,7 +167,7 @@ def run_setting(name, genomes, args) -> dict:
     short = args.duration < 50.0  # a smoke run: the window and learning phase scale with it
     rcfg = rollout.RolloutConfig(duration=args.duration, window_start=0.6 * args.duration if short else 30.0,
                                  window_end=args.duration if short else 50.0, controller=controller,
-                                 rmse_window_start=args.duration / 3 if short else 20.0)
+                                 rmse_window_start=args.duration / 3 if short else 20.0, trace_every=PITCH_EVERY)
     m = robot.load_model(rc)
     spec = rollout.make_spec(rc, rcfg, m, cb)
     n_g, n_d = len(genomes), args.draws
@@ -139,20 +178,29 @@ def run_setting(name, genomes, args) -> dict:
     t0 = time.time()
     with physics.device(spec.backend):
         fn = rollout.make_evaluate_flat(spec)
-        met, _ = fn(*physics.to_device(spec.backend, (mjx.put_model(m), variants, params, keys)))
+        met, trace = fn(*physics.to_device(spec.backend, (mjx.put_model(m), variants, params, keys)))
         met = jax.tree.map(np.asarray, met)
+        qpos = np.asarray(trace.qpos)
+        pitch = torso_pitch_deg(qpos)  # (B, records), nose up > 0
+        flipped = 1.0 - 2.0 * (qpos[..., 4] ** 2 + qpos[..., 5] ** 2) < 0.0  # the torso's up axis below horizontal
+        t_rec = np.asarray(trace.t)[0]
+        fall_time = np.where(flipped.any(axis=1), t_rec[np.argmax(flipped, axis=1)], np.nan)
     wall = time.time() - t0
     per = {
         "rmse_window": met.rmse_window, "distance": met.distance, "forward": met.forward,
         "fields_max": np.max(met.n_rfs_max, axis=-1), "overflow": np.sum(met.n_overflow, axis=-1),
         "max_abs_u_pl": met.max_abs_u_pl, "max_abs_applied": met.max_abs_applied,
         "fallen": met.fallen.astype(float), "invalid": met.invalid.astype(float),
+        "pitch_max_deg": np.max(np.abs(pitch), axis=1), "pitch_mean_deg": np.mean(np.abs(pitch), axis=1),
+        "nose_up_max_deg": np.max(pitch, axis=1),
+        "fall_time_s": fall_time,  # first trace record (10 Hz) with the torso flipped; NaN: never
     }
     rows = {}
     for gi, (gname, _, _) in enumerate(genomes):
         sl = slice(gi * n_d, (gi + 1) * n_d)
-        rows[gname] = {k: {"mean": float(np.mean(v[sl])), "std": float(np.std(v[sl])),
-                           "values": [float(a) for a in v[sl]]} for k, v in per.items()}
+        rows[gname] = {k: {"mean": float(np.nanmean(v[sl])) if np.isfinite(v[sl]).any() else None,
+                           "std": float(np.nanstd(v[sl])) if np.isfinite(v[sl]).any() else None,
+                           "values": [float(a) if np.isfinite(a) else None for a in v[sl]]} for k, v in per.items()}
         rows[gname]["fields_per_leg_max"] = np.max(met.n_rfs_max[sl], axis=0).tolist()
     groups = {"winners": [g for g, *_ in genomes if g.startswith("reproduce")],
               "paper_table1": [g for g, *_ in genomes if g.startswith("paper")],
@@ -162,7 +210,9 @@ def run_setting(name, genomes, args) -> dict:
         idx = np.concatenate([np.arange(i * n_d, (i + 1) * n_d) for i, (g, *_) in enumerate(genomes) if g in names]) \
             if names else np.zeros(0, int)
         if idx.size:
-            summary[grp] = {k: {"mean": float(np.mean(v[idx])), "std": float(np.std(v[idx]))} for k, v in per.items()}
+            summary[grp] = {k: {"mean": float(np.nanmean(v[idx])) if np.isfinite(v[idx]).any() else None,
+                                "std": float(np.nanstd(v[idx])) if np.isfinite(v[idx]).any() else None}
+                            for k, v in per.items()}
             summary[grp]["falls"] = int(np.sum(per["fallen"][idx]))
             summary[grp]["rollouts"] = int(idx.size)
     return {"robot": dataclasses.asdict(rc), "cerebellum": dataclasses.asdict(cb), "controller": controller,
@@ -172,13 +222,17 @@ def run_setting(name, genomes, args) -> dict:
 def markdown(doc: dict) -> str:
     """One row per setting and genome group: mean ± std over the group's rollouts, falls counted."""
     lines = ["| setting | genomes | RMSE after 20 s (rad) | distance 30-50 s (m) | fields per leg (max) | overflow | "
-             "max abs u_pl (N m) | max applied (N m) | falls |", "|---|---|---|---|---|---|---|---|---|"]
+             "max abs u_pl (N m) | max applied (N m) | max abs pitch (deg) | falls |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    def pitch(v):  # matrices measured before issue 25 have no pitch
+        return f"{v['pitch_max_deg']['mean']:.0f} ± {v['pitch_max_deg']['std']:.0f}" if "pitch_max_deg" in v else "-"
+
     for name, st in doc["settings"].items():
         for grp, v in st["summary"].items():
             f = lambda k, d=2: f"{v[k]['mean']:.{d}f} ± {v[k]['std']:.{d}f}"  # noqa: E731
             lines.append(f"| {name} | {grp} | {f('rmse_window', 3)} | {f('distance')} | {v['fields_max']['mean']:.0f} | "
                          f"{v['overflow']['mean']:.0f} | {f('max_abs_u_pl', 1)} | {v['max_abs_applied']['mean']:.2f} | "
-                         f"{v['falls']}/{v['rollouts']} |")
+                         f"{pitch(v)} | {v['falls']}/{v['rollouts']} |")
     return "\n".join(lines)
 
 
@@ -213,7 +267,8 @@ def main():
         s = doc["settings"][name]["summary"]
         line = " | ".join(f"{g}: rmse {v['rmse_window']['mean']:.3f}±{v['rmse_window']['std']:.3f} "
                           f"d {v['distance']['mean']:.2f} fields {v['fields_max']['mean']:.0f} "
-                          f"ovf {v['overflow']['mean']:.0f} upl {v['max_abs_u_pl']['mean']:.2f} falls {v['falls']}/{v['rollouts']}"
+                          f"ovf {v['overflow']['mean']:.0f} upl {v['max_abs_u_pl']['mean']:.2f} "
+                          f"pitch {v['pitch_max_deg']['mean']:.0f} falls {v['falls']}/{v['rollouts']}"
                           for g, v in s.items())
         print(f"{name:18s} {doc['settings'][name]['wall_s']:6.1f}s  {line}", flush=True)
 

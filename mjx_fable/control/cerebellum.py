@@ -1,8 +1,8 @@
 """The cerebellum-like module: one unit learning machine (ULM) per leg (Massi et al. 2019, §2.2).
 
 A ULM is one LWPR model (the granular/cortical layer, ``mjx_fable.control.lwpr``) plus a Purkinje layer over
-the same receptive fields. For leg i, with x = (theta_ref_i, q_meas_1..4) (rad, shape (5,)) and the
-PID's torque u_fb,i (N m)::
+the same receptive fields. For leg i, with x = (theta_ref_i, q_meas_1..4) (rad, shape (5,); with
+``lwpr_inputs="desired"`` x = (theta_ref_i, theta_ref_1..4)) and the PID's torque u_fb,i (N m)::
 
     p_k      = exp(-1/2 (x - c_k)^T D_k (x - c_k))             activations of the LWPR fields  (Eq. 5)
     u_lwpr   = sum_k p_k y_k(x) / sum_k p_k                     LWPR prediction                 (Eq. 7)
@@ -47,6 +47,7 @@ N_IN = 1 + N_LEGS  # this leg's reference angle and the four measured hip angles
 
 
 LWPR_TARGETS = ("unclipped", "clipped")
+LWPR_INPUTS = ("measured", "desired")
 PURKINJE_ORDERS = ("after", "before")
 PURKINJE_FIELDS = ("trusted", "all")
 PURKINJE_OUTPUTS = ("pl", "dcn")
@@ -73,6 +74,12 @@ class CerebellumConfig:
     beta: Purkinje learning rate of Eq. 9 (0 turns the Purkinje layer off).
     update_D, diag_only, meta: the LWPR's distance-metric learning (off / diagonal / no meta learning
       in the authors' code; the library's default learns D).
+    lwpr_inputs: what the four angles of x are: "measured" (the encoders' q_meas_1..4, as the paper's §2.2
+      and the authors' code feed them) or "desired" (the references theta_ref_1..4: Kawato's
+      feedback-error learning, where the inverse model is a function of the desired trajectory, so what it
+      learns stays feedforward). With measured inputs the LWPR, trained on a target that holds u_fb, learns
+      the PID's state feedback and raises the loop's gain each update; docs/decisions.md ("The LWPR's
+      inputs") has the measurements that chose the default.
     lwpr_target: what the LWPR is trained on: "clipped" (the command clipped to the motor limit, the
       efference copy of what the motor can do; the default, a measured departure) or "unclipped"
       u_fb + u_lwpr + u_pl (Eq. 10 as written and the authors' code).
@@ -101,6 +108,7 @@ class CerebellumConfig:
     update_D: bool = False
     diag_only: bool = True
     meta: bool = False
+    lwpr_inputs: str = "desired"
     lwpr_target: str = "clipped"
     purkinje_order: str = "after"
     purkinje_fields: str = "trusted"
@@ -115,7 +123,7 @@ class CerebellumConfig:
             raise ValueError(f"cerebellum.purkinje_leak: must lie in [0, 1), got {self.purkinje_leak}")
         if not isinstance(self.purkinje_antiwindup, (bool, np.bool_)):
             raise ValueError(f"cerebellum.purkinje_antiwindup: must be a bool, got {self.purkinje_antiwindup!r}")
-        for key, allowed in (("lwpr_target", LWPR_TARGETS), ("purkinje_order", PURKINJE_ORDERS),
+        for key, allowed in (("lwpr_inputs", LWPR_INPUTS), ("lwpr_target", LWPR_TARGETS), ("purkinje_order", PURKINJE_ORDERS),
                              ("purkinje_fields", PURKINJE_FIELDS), ("purkinje_output", PURKINJE_OUTPUTS)):
             if getattr(self, key) not in allowed:
                 raise ValueError(f"cerebellum.{key}: must be one of {list(allowed)}, got {getattr(self, key)!r}")
@@ -140,6 +148,7 @@ class CerebellumSpec:
     lwpr: lwpr.LWPRConfig
     beta: float
     motor_limit: float
+    lwpr_inputs: str = CerebellumConfig.lwpr_inputs
     lwpr_target: str = CerebellumConfig.lwpr_target  # the loop's choices default to the config's
     purkinje_order: str = CerebellumConfig.purkinje_order
     purkinje_fields: str = CerebellumConfig.purkinje_fields
@@ -150,7 +159,7 @@ class CerebellumSpec:
 
 def make_spec(cfg: CerebellumConfig, motor_limit: float) -> CerebellumSpec:
     return CerebellumSpec(lwpr=cfg.lwpr_config(), beta=float(cfg.beta), motor_limit=float(motor_limit),
-                          lwpr_target=cfg.lwpr_target, purkinje_order=cfg.purkinje_order,
+                          lwpr_inputs=cfg.lwpr_inputs, lwpr_target=cfg.lwpr_target, purkinje_order=cfg.purkinje_order,
                           purkinje_fields=cfg.purkinje_fields, purkinje_output=cfg.purkinje_output,
                           purkinje_antiwindup=bool(cfg.purkinje_antiwindup), purkinje_leak=float(cfg.purkinje_leak))
 
@@ -181,9 +190,11 @@ def init(spec: CerebellumSpec, dtype=jnp.float32) -> ULMState:
     return jax.tree.map(lambda a: jnp.broadcast_to(a, (N_LEGS,) + a.shape), one)
 
 
-def inputs(theta_ref: jax.Array, q_meas: jax.Array) -> jax.Array:
-    """LWPR inputs of the four legs, shape (4, 5): row i = (theta_ref_i, q_meas_1..4), rad."""
-    return jnp.concatenate([theta_ref[:, None], jnp.broadcast_to(q_meas, (N_LEGS, N_LEGS))], axis=1)
+def inputs(theta_ref: jax.Array, q_meas: jax.Array, source: str = "measured") -> jax.Array:
+    """LWPR inputs of the four legs, shape (4, 5): row i = (theta_ref_i, a_1..4), rad, where a is q_meas
+    (source "measured", the paper) or theta_ref (source "desired", CerebellumConfig.lwpr_inputs)."""
+    angles = q_meas if source == "measured" else theta_ref
+    return jnp.concatenate([theta_ref[:, None], jnp.broadcast_to(angles, (N_LEGS, N_LEGS))], axis=1)
 
 
 class Hyper(NamedTuple):
@@ -285,6 +296,6 @@ def step(spec: CerebellumSpec, state: ULMState, theta_ref: jax.Array, q_meas: ja
     """All four legs at once (vmap). theta_ref, q_meas: shape (4,) rad; u_fb: shape (4,) N m; `hyper`
     (the same for the four legs) replaces the config's hyper-parameters."""
     state, (u_lwpr, u_pl, u_t) = jax.vmap(lambda s, x, u: ulm_step(spec, s, x, u, hyper))(
-        state, inputs(theta_ref, q_meas), u_fb)
+        state, inputs(theta_ref, q_meas, spec.lwpr_inputs), u_fb)
     return state, Output(u_lwpr=u_lwpr, u_pl=u_pl, u_t=u_t, n_rfs=state.lwpr.n_rfs,
                          n_overflow=state.lwpr.n_overflow)

@@ -196,7 +196,7 @@ def test_vmap_over_legs_and_robots_equals_a_loop():
     states = jax.tree.map(lambda a, b: jnp.stack([a, b]), base, cerebellum.init(SPEC))
     th, qq, uu = theta[0] * 0.5, q[0] * 0.7, u[0]
     batched = jax.jit(jax.vmap(lambda s: cerebellum.step(SPEC, s, th, qq, uu)))(states)
-    x = cerebellum.inputs(th, qq)
+    x = cerebellum.inputs(th, qq, SPEC.lwpr_inputs)
     for b in range(2):
         for leg in range(4):
             s = jax.tree.map(lambda a: a[b, leg], states)
@@ -208,25 +208,30 @@ def test_vmap_over_legs_and_robots_equals_a_loop():
                 np.testing.assert_allclose(v, getattr(batched[1], name)[b, leg], atol=1e-6)
 
 
-def test_a_legs_input_row_is_its_own_reference_then_the_four_measured_angles():
-    """Section 2.2: leg i's ULM sees x = (theta_ref_i, q_meas_1, ..., q_meas_4). The rows are built here
-    by hand, with values that are all distinct, so any swap of columns or legs shows."""
+@pytest.mark.parametrize("source", cerebellum.LWPR_INPUTS)
+def test_a_legs_input_row_is_its_own_reference_then_the_four_measured_or_desired_angles(source):
+    """Section 2.2: leg i's ULM sees x = (theta_ref_i, q_meas_1, ..., q_meas_4) ("measured"); with
+    cerebellum.lwpr_inputs = "desired" x = (theta_ref_i, theta_ref_1, ..., theta_ref_4). The rows are
+    built here by hand, with values that are all distinct, so any swap of columns, legs or source shows."""
+    spec = dataclasses.replace(SPEC, lwpr_inputs=source)
     theta = np.array([0.11, 0.22, 0.33, 0.44], np.float32)
     q = np.array([-0.51, -0.62, -0.73, -0.84], np.float32)
-    by_hand = np.array([[theta[i], *q] for i in range(4)], np.float32)
-    np.testing.assert_array_equal(cerebellum.inputs(jnp.asarray(theta), jnp.asarray(q)), by_hand)
+    angles = q if source == "measured" else theta
+    by_hand = np.array([[theta[i], *angles] for i in range(4)], np.float32)
+    np.testing.assert_array_equal(cerebellum.inputs(jnp.asarray(theta), jnp.asarray(q), source), by_hand)
     # And the four-leg step feeds each ULM exactly its row: step equals ulm_step on the hand-built rows,
     # from a trained state (the prediction and the update both depend on x).
-    state = _run_jit(SPEC, cerebellum.init(SPEC), *_stream(jax.random.key(5), 60))
+    state = _run_jit(spec, cerebellum.init(spec), *_stream(jax.random.key(5), 60))
     u = jnp.array([0.3, -0.2, 0.5, -0.4])
-    new, out = jax.jit(lambda s: cerebellum.step(SPEC, s, jnp.asarray(theta), jnp.asarray(q), u))(state)
+    new, out = jax.jit(lambda s: cerebellum.step(spec, s, jnp.asarray(theta), jnp.asarray(q), u))(state)
     for leg in range(4):
-        one, (u_lwpr, u_pl, u_t) = _ulm_jit(SPEC, jax.tree.map(lambda a: a[leg], state), jnp.asarray(by_hand[leg]), u[leg])
+        one, (u_lwpr, u_pl, u_t) = _ulm_jit(spec, jax.tree.map(lambda a: a[leg], state), jnp.asarray(by_hand[leg]), u[leg])
         for a1, a2 in zip(jax.tree.leaves(one), jax.tree.leaves(jax.tree.map(lambda a: a[leg], new))):
             np.testing.assert_allclose(a1, a2, atol=1e-6)
         for name, v in zip(("u_lwpr", "u_pl", "u_t"), (u_lwpr, u_pl, u_t)):
             np.testing.assert_allclose(v, getattr(out, name)[leg], atol=1e-6, err_msg=f"{name} leg {leg}")
     assert float(jnp.max(jnp.abs(out.u_lwpr))) > 1e-3  # the prediction is not trivially 0 (x matters)
+    assert cerebellum.CerebellumConfig().lwpr_inputs == "desired"  # the default since issue 25
 
 
 def test_overflow_is_counted_not_fatal():
@@ -284,6 +289,7 @@ LEARN_S = 10.0  # s; see test_it_learns for why not the paper's 60 s
 LEARN_WINDOW_S = 5.0  # s; the RMSE is compared over LEARN_WINDOW_S..LEARN_S
 CORNER_S = 0.5  # s, horizon of the corner check
 CORNER_K = 2  # receptive fields per leg there: small, so that overflow happens and must be harmless
+CORNER_INIT_D = 50.0  # narrow fields (1/rad^2; Table 2's 0.7 covers the 0.5 s of references with one field)
 # (name, hip damping N m s/rad, noise fraction, friction): the extremes of the paper's robot population.
 CORNER_VARIANTS = (("low_damping_noisy_slippery", 0.08, 0.10, 0.3), ("high_damping_grippy", 0.25, 0.0, 1.0),
                    ("noisy_frictionless", 0.15, 0.10, 0.0))
@@ -310,16 +316,16 @@ def test_it_learns():
     """Table 1's initial gait on the nominal robot: with the cerebellum the error after learning is
     lower, u_lwpr's share grows and u_fb's shrinks (the paper's Fig. 5A/B and E/F trends).
 
-    Measured (2-core CPU, float32, default config, K = 128, no overflow): RMSE over 5-10 s PID alone
-    0.590 rad, PID + cerebellum 0.176 rad (ratio 0.30); shares (fb, lwpr, pl) whole run (0.164, 0.693,
-    0.142), window (0.126, 0.729, 0.145). Over 40-60 s of a 60 s run: 0.575 vs 0.194 rad (K = 32 then).
-    10 s instead of 60 s: the run costs ~2 s instead of ~13 s per controller (compiles ~25 s and ~35 s
-    either way) and the gap is already a factor ~3 after 5 s, so the shorter horizon shows the same.
-    The bound 0.5 leaves room for platform rounding without letting a non-learning cerebellum pass.
+    Measured (2-core CPU, float32, the default config since issue 25: gazebo_effort, the LWPR indexed by
+    the desired angles, K = 32, no overflow): RMSE over 5-10 s PID alone 0.148 rad, PID + cerebellum 0.096
+    rad (ratio 0.65); shares (fb, lwpr, pl) whole run (0.340, 0.546, 0.115), window (0.292, 0.569,
+    0.140). (Before issue 25, direct actuator and measured inputs: 0.590 vs 0.176 rad.) 10 s instead of
+    60 s: the run costs ~2 s instead of ~13 s per controller and the gap is there after 5 s. The bound 0.8
+    leaves room for platform rounding; a cerebellum that learns nothing is the PID (ratio 1).
     """
     pid_only, cereb = _nominal_run("pid"), _nominal_run("pid+cerebellum")
     assert not bool(pid_only.invalid) and not bool(cereb.invalid)
-    assert float(cereb.rmse_window) < 0.5 * float(pid_only.rmse_window), (cereb.rmse_window, pid_only.rmse_window)
+    assert float(cereb.rmse_window) < 0.8 * float(pid_only.rmse_window), (cereb.rmse_window, pid_only.rmse_window)
     assert int(np.sum(cereb.n_overflow)) == 0  # the default capacity suffices here
     # The whole run's ratio is a mediant of the first part's and the window's, so window > whole run
     # means the share grew from the first part to the window (and < means it shrank).
@@ -335,7 +341,7 @@ def corners():
     rc = robot.RobotConfig()
     rcfg = rollout.RolloutConfig(duration=CORNER_S, controller="pid+cerebellum")
     m = robot.load_model(rc)
-    spec = rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=CORNER_K))
+    spec = rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=CORNER_K, init_D=CORNER_INIT_D))
     names, x = vp.corner_genomes(n_random=2, seed=0)
     params = vp.decode_genomes(x, rcfg)
     variants = robot.stack_variants([robot.make_variant(c, n, ((0.0, mu),)) for _, c, n, mu in CORNER_VARIANTS])
