@@ -17,10 +17,10 @@ robot:
   foot: box
   torso_contact: true
   backend: auto  # auto: native MuJoCo on a CPU, MJX on a GPU (mjx | native | auto)
-  actuator: direct        # direct | gazebo_effort (summed apply_joint_effort jobs, docs/decisions.md "Actuator")
+  actuator: gazebo_effort # gazebo_effort (the authors' summed apply_joint_effort jobs) | direct (docs/decisions.md "Actuator")
   effort_duration: 0.08   # s, each gazebo_effort job's duration
-  collision: feet         # feet | sdf_boxes (the NRP collision meshes' bounding boxes as well)
-  leg_order: table1       # table1 | sdf (legs 1-4 where the NRP model has them)
+  collision: sdf_hulls    # sdf_hulls (the NRP model's collision meshes as convex hulls) | sdf_boxes | feet
+  leg_order: sdf          # sdf (legs 1-4 where the NRP model's leg1..leg4 stand) | table1 (Table 1's names' sides)
 rollout:
   duration: 120.0
   window_start: 0.0
@@ -47,6 +47,7 @@ cerebellum:
   update_D: false         # no distance-metric learning (authors); diag_only and meta as the library's defaults
   diag_only: true
   meta: false
+  lwpr_inputs: desired    # desired (the references: feedback-error learning) | measured (the paper's text, the authors' code)
   lwpr_target: clipped    # clipped | unclipped (the authors'; measured worse here)
   purkinje_order: after   # Eq. 8 from the r Eq. 9 just updated (authors) | before
   purkinje_fields: trusted  # p_k of the fields the prediction used (authors) | all
@@ -78,6 +79,7 @@ evolve:
   seed: 0
   fitness: mean
   fitness_quantile: 0.25
-  fitness_fall: ignore  # ignore (the paper's plain distance) | until_fall (the distance when the torso flipped)
+  fitness_draws: 1     # encoder-noise draws per individual and robot (1: the paper; > 1 needs variants.noise_level > 0)
+  fitness_fall: until_fall  # until_fall (the distance walked until the torso flipped) | ignore (the plain distance)
   learning_rate: 0.05  # Open_ES only (optax Adam on the mean)
   shard: false         # true: split the population over all devices

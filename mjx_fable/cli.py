@@ -54,7 +54,7 @@ def _describe(cfg: config_lib.ExperimentConfig) -> str:
     e = cfg.evolve
     return (
         f"{e.population} individuals x {cfg.variants.n_robots * len(cfg.variants.friction)} variants"
-        f" x {cfg.rollout.duration:g} s ({e.n_runs} run{'s' if e.n_runs > 1 else ''}, {e.strategy})"
+        f"{f' x {e.fitness_draws} noise draws' if e.fitness_draws > 1 else ''} x {cfg.rollout.duration:g} s ({e.n_runs} run{'s' if e.n_runs > 1 else ''}, {e.strategy})"
     )
 
 

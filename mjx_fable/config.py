@@ -114,6 +114,9 @@ class VariantsConfig:
                 raise ConfigError(f"variants.{key}: must be (low, high) with {lo} <= low <= high <= {hi}, got {list(r)}")
 
 
+MAX_FITNESS_DRAWS = 1000
+
+
 @dataclasses.dataclass(frozen=True)
 class EvolveConfig:
     """The evolution loop. sigma_init is in the normalised search space, where [0, 1] spans each
@@ -133,7 +136,10 @@ class EvolveConfig:
     fitness_quantile: float = 0.25
     # What a rollout that flipped over scores: "ignore" (its distance over the whole window, the paper's
     # plain distance) or "until_fall" (the distance it had covered when the torso first flipped).
-    fitness_fall: str = "ignore"
+    fitness_fall: str = "until_fall"
+    # Encoder-noise draws per individual and variant: its score is the statistic above over all its
+    # variants x fitness_draws rollouts, evaluated in the same vmapped call (1: one draw, the paper).
+    fitness_draws: int = 1
     learning_rate: float = 0.05  # Open_ES only: optax Adam's step on the mean (normalised search space)
     # Split each generation's population over all of jax.devices() (jax.sharding); population must be a
     # multiple of the device count.
@@ -148,6 +154,9 @@ class EvolveConfig:
             raise ConfigError(f"evolve.fitness: must be mean or quantile, got {self.fitness!r}")
         if self.fitness_fall not in ("ignore", "until_fall"):
             raise ConfigError(f"evolve.fitness_fall: must be ignore or until_fall, got {self.fitness_fall!r}")
+        if isinstance(self.fitness_draws, bool) or not isinstance(self.fitness_draws, int) \
+                or not 1 <= self.fitness_draws <= MAX_FITNESS_DRAWS:
+            raise ConfigError(f"evolve.fitness_draws: must be an integer in [1, {MAX_FITNESS_DRAWS}], got {self.fitness_draws!r}")
         if not 0.0 <= self.fitness_quantile <= 1.0:
             raise ConfigError(f"evolve.fitness_quantile: must lie in [0, 1], got {self.fitness_quantile}")
         if self.strategy not in STRATEGIES:
@@ -188,6 +197,12 @@ class ExperimentConfig:
             check_cone_friction(self.robot.cone, self.variants.friction, "variants.friction")
         except ValueError as e:
             raise ConfigError(str(e)) from None
+        _, noise = self.variants.robots() if not self.variants.random_robots else ((), self.variants.random_noise)
+        if self.evolve.fitness_draws > 1 and max(noise) <= 0.0:
+            raise ConfigError(
+                f"evolve.fitness_draws={self.evolve.fitness_draws} draws each robot's encoder noise that many times, but "
+                "every evolution robot has none (variants.noise_level 0), so the draws would be copies of one rollout: "
+                "give the robots encoder noise (variants.noise_level, or variants.random_robots with random_noise)")
         n = round(r.duration / dt)
         if r.trace_every and n % r.trace_every:
             raise ConfigError(f"rollout.trace_every: must divide the number of control steps ({n}), got {r.trace_every}")
@@ -364,7 +379,32 @@ def _read_yaml(path: Path) -> dict:
     except files.FileError as e:
         raise ConfigError(str(e)) from None
     data = dict(data)
-    data.pop(files.VERSION_KEY, None)
+    if data.pop(files.VERSION_KEY, None) is not None:
+        data = _as_it_ran(data)
+    return data
+
+
+# Keys added after files of the current format were first written, with the behaviour such a file's run had
+# before the key existed (its default then), by section: a resolved config.yaml / sweep.yaml / study.yaml
+# (written by the tool, with every key it knew) that lacks one is read as it ran, not with today's default.
+AS_IT_RAN = {
+    "cerebellum": {"lwpr_inputs": "measured"},  # issue 25: the LWPR read the measured angles
+    "study": {"selection": "paper"},  # issue 25: adapt-in-evo's winner as scored, adapt-after-evo's by 1 draw
+}
+
+
+def _as_it_ran(data: dict) -> dict:
+    """A resolved file's mapping with AS_IT_RAN's values where its sections lack those keys (every arm's)."""
+    def fill(doc: dict) -> dict:
+        doc = dict(doc)
+        for section, keys in AS_IT_RAN.items():
+            if isinstance(doc.get(section), dict):
+                doc[section] = {**keys, **doc[section]}
+        return doc
+
+    data = fill(data)
+    if isinstance(data.get(ARMS_KEY), dict):
+        data[ARMS_KEY] = {k: fill(v) if isinstance(v, dict) else v for k, v in data[ARMS_KEY].items()}
     return data
 
 
@@ -466,13 +506,20 @@ def dump(cfg: ExperimentConfig) -> str:
 Window = tuple[float, ...]  # (start, end) in s
 
 
+SELECTIONS = ("repeats", "paper")  # StudyConfig.selection
+
+
 @dataclasses.dataclass(frozen=True)
 class StudyConfig:
     """The tests after the evolutions (Massi et al. 2019, Sect. 3). Times in s, noise as a fraction.
 
-    select_*: the cerebellum is plugged into the `select_top` best adapt-after-evo individuals of each
-    run, each evaluated `select_repeats` times on the evolution's own robots and horizon; the best is that
-    run's adapt-after-evo winner. base_*: both winners (with the cerebellum) on the nominal robot
+    selection: how each run's winners are chosen. "repeats" (the default): the `select_top` best
+    individuals of each run of **both** arms, with the cerebellum, each re-evaluated over `select_repeats`
+    encoder-noise draws (at least `select_noise` of noise on the evolution's own robots) and horizon,
+    ranked fall-aware (fewer falls first, then the mean distance); the best is that run's winner (so no
+    winner is one lucky draw, docs/decisions.md "Winners"). "paper": Sect. 3's rule — adapt-in-evo's
+    winner is its evolution's best individual as scored, adapt-after-evo's the best of its `select_top`
+    individuals with the cerebellum, `select_repeats` evaluations on the evolution's robots as they are. base_*: both winners (with the cerebellum) on the nominal robot
     (damping 0.15, `base_noise`, friction 1). grid_*: `grid_robots` robots drawn from `grid_seed`
     (damping ~ U(grid_damping), noise ~ U(grid_noise)) x `grid_frictions` x `grid_repeats`. dynamic_*:
     one robot under the friction schedule ((t0 = 0, mu0), (t1, mu1), ...). *_window: the distance window.
@@ -484,8 +531,10 @@ class StudyConfig:
     CPU, so a study of many runs renders the first).
     """
 
+    selection: str = "repeats"
     select_top: int = 3
-    select_repeats: int = 1
+    select_repeats: int = 10
+    select_noise: float = 0.02
     base_repeats: int = 10
     base_duration: float = 60.0
     base_window: Window = (30.0, 50.0)
@@ -534,6 +583,10 @@ class StudyConfig:
             bad("grid_frictions", f"needs coefficients in [0, 5], got {list(self.grid_frictions)}")
         if len(set(self.grid_frictions)) != len(self.grid_frictions):
             bad("grid_frictions", f"has a repeated value: {list(self.grid_frictions)}")
+        if self.selection not in SELECTIONS:
+            bad("selection", f"must be one of {list(SELECTIONS)}, got {self.selection!r}")
+        if not 0.0 <= self.select_noise <= 1.0:
+            bad("select_noise", f"must lie in [0, 1] (a fraction of the signal), got {self.select_noise}")
         if not 0.0 <= self.base_noise <= 1.0 or not 0.0 <= self.dynamic_noise <= 1.0:
             bad("base_noise / dynamic_noise", "must lie in [0, 1] (a fraction of the signal)")
         if self.dynamic_damping < 0:
@@ -586,7 +639,7 @@ QUICK = {
     "evolve": {"generations": 3, "population": 6},
     "rollout": {"duration": 6.0},
     "study": {
-        "select_top": 2, "base_repeats": 2, "base_duration": 6.0, "base_window": [3.0, 5.0],
+        "select_top": 2, "select_repeats": 3, "base_repeats": 2, "base_duration": 6.0, "base_window": [3.0, 5.0],
         "grid_robots": 4, "grid_repeats": 2, "grid_duration": 6.0, "grid_window": [3.0, 5.0],
         "dynamic_repeats": 2, "dynamic_duration": 6.0, "dynamic_window": [2.5, 6.0],
         "dynamic_schedule": [[0.0, 1.0], [2.5, 0.0], [5.0, 0.5]], "trace_every": 10,

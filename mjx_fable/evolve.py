@@ -68,9 +68,7 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
     # mjx.put_* commit to the default device; a native run on a GPU machine keeps everything on the host.
     spec = dataclasses.replace(spec, data0=physics.to_device(spec.backend, spec.data0))
     mx = physics.to_device(spec.backend, mjx.put_model(m))
-    v = cfg.variants
-    damping, noise = v.robots()
-    variants = robot.grid(damping, noise, v.friction)
+    variants = evolution_variants(cfg)
     model_b, in_axes = robot.batch_model(mx, spec.index, variants)
     return Problem(
         cfg=cfg,
@@ -81,6 +79,17 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
         evaluate=rollout.make_evaluate(spec, in_axes),
         in_axes=in_axes,
     )
+
+
+def evolution_variants(cfg: config_lib.ExperimentConfig) -> robot.Variant:
+    """The variants every individual of an evolution is scored on: the robots x frictions grid
+    (robot-major), repeated evolve.fitness_draws times (draw-major). The evaluator draws each variant's
+    encoder noise from its own key (rollout.make_evaluate), so the copies are independent noise draws,
+    and the individual's score is evolve.fitness over all of them (`_fitness`), in the same call."""
+    damping, noise = cfg.variants.robots()
+    base = robot.grid(damping, noise, cfg.variants.friction)
+    r = cfg.evolve.fitness_draws
+    return base if r == 1 else jax.tree.map(lambda a: jnp.concatenate([a] * r), base)
 
 
 def _sharded_backend(spec: rollout.RolloutSpec, key: str) -> rollout.RolloutSpec:
@@ -677,9 +686,10 @@ def _run_arms(
 
 
 def generation_batch(cfg: config_lib.ExperimentConfig) -> int:
-    """Rollouts one generation of `cfg` evaluates: runs x population x variants (robots x frictions)."""
-    damping, _ = cfg.variants.robots()
-    return cfg.evolve.n_runs * cfg.evolve.population * len(damping) * len(cfg.variants.friction)
+    """Rollouts one generation of `cfg` evaluates: runs x population x variants (robots x frictions x
+    evolve.fitness_draws)."""
+    return (cfg.evolve.n_runs * cfg.evolve.population * cfg.variants.n_robots * len(cfg.variants.friction)
+            * cfg.evolve.fitness_draws)
 
 
 def arms_backend(arms: list[_Arm]) -> str:

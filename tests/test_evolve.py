@@ -582,3 +582,35 @@ def test_every_strategy_runs_as_an_arm_of_one_sweep_and_resumes(monkeypatch, tmp
         assert [r["generation"] for r in rows] == [0, 1], name
         assert (rows[0]["std"] is None) == (name == "RandomSearch"), name
         assert len(rows[0]["best_distance_per_run"]) == 2
+
+
+def test_fitness_draws_score_each_individual_over_independent_noise_draws_in_one_call(monkeypatch):
+    # evolve.fitness_draws = R: the robots x frictions grid repeated R times (draw-major), each copy with its
+    # own noise key, all in the generation's one evaluation call; an individual's distance is the mean over
+    # the R draws, which differ (5 % encoder noise).
+    cfg = config.load(None, [*TINY, "variants.noise_level=[0.05]", "evolve.fitness_draws=3"])
+    problem = evolve.build_problem(cfg)
+    assert problem.variants.hip_damping.shape == (3,) and evolve.generation_batch(cfg) == 4 * 3
+    calls = []
+    inner = problem.evaluate
+
+    def counted(model, variants, params, key):
+        calls.append(variants.hip_damping.shape)
+        return inner(model, variants, params, key)
+
+    problem = problem._replace(evaluate=counted)
+    strategy = evolve.make_strategy(cfg.evolve, problem.gspec.size)
+    state = evolve.init_state(problem, strategy, jax.random.key(0))
+    _, log = evolve.make_generation(problem, strategy)(state)
+    assert calls == [(3,)]  # traced once: one call over individuals x 3 draws (vmapped over the runs)
+    ask, _ = evolve._ask_tell(problem, strategy)
+    asked = ask(state)
+    per_draw, _ = inner(problem.model, problem.variants, jax.tree.map(lambda a: a[0], asked.params), asked.keys[0])
+    d = np.asarray(per_draw.distance)  # (P, 3)
+    assert np.all(np.ptp(d, axis=1) > 0), d  # the draws differ
+    np.testing.assert_allclose(np.asarray(log.distance[0]), d.mean(axis=1), rtol=1e-5)
+    with pytest.raises(config.ConfigError, match="evolve.fitness_draws=2 .*no.*noise"):
+        config.load(None, [*TINY, "evolve.fitness_draws=2"])  # a noise-free robot: every draw one rollout
+    for bad in ("0", "1001", "1.5", "true"):
+        with pytest.raises(config.ConfigError, match="evolve.fitness_draws"):
+            config.load(None, [*TINY, "variants.noise_level=[0.05]", f"evolve.fitness_draws={bad}"])
