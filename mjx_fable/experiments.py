@@ -161,9 +161,10 @@ def controller_params(c: Controller) -> rollout.Params:
 
 
 def _test_config(controllers: list[Controller], duration: float, window: tuple[float, float],
-                 trace_every: int) -> config_lib.ExperimentConfig:
+                 trace_every: int, controller: str = "pid+cerebellum") -> config_lib.ExperimentConfig:
     """The rollout settings of a test: the controllers' robot and cerebellum (they must agree), the
-    cerebellum on, the test's horizon, distance window and trace."""
+    `controller` (the cerebellum on, as in every test of the paper), the test's horizon, distance window
+    and trace."""
     first = controllers[0].cfg
     for c in controllers[1:]:
         for section in ("robot", "cerebellum"):
@@ -174,7 +175,7 @@ def _test_config(controllers: list[Controller], duration: float, window: tuple[f
                 )
     r = dataclasses.replace(
         first.rollout, duration=float(duration), window_start=float(window[0]), window_end=float(window[1]),
-        controller="pid+cerebellum", trace_every=int(trace_every), rmse_window_start=None,
+        controller=controller, trace_every=int(trace_every), rmse_window_start=None,
     )
     return dataclasses.replace(first, rollout=r)
 
@@ -213,12 +214,14 @@ def study_test_sizes(study: config_lib.StudyConfig, n_controllers: int) -> dict[
     }
 
 
-def _select_size(cfg: config_lib.ExperimentConfig, study: config_lib.StudyConfig, n_candidates: int) -> tuple[int, int]:
-    """(rollouts, trace_every) of the adapt-after-evo selection of `n_candidates` on `cfg`'s variants."""
+def _select_size(cfg: config_lib.ExperimentConfig, study: config_lib.StudyConfig, n_candidates: int,
+                 repeats: int | None = None) -> tuple[int, int]:
+    """(rollouts, trace_every) of a selection of `n_candidates` on `cfg`'s variants, `repeats` draws each
+    (None: study.select_repeats)."""
     steps = int(round(cfg.rollout.duration / cfg.robot.control_period))
     trace_every = study.trace_every if study.trace_every and steps % study.trace_every == 0 else 0
-    damping, _ = cfg.variants.robots()
-    return n_candidates * len(damping) * len(cfg.variants.friction) * study.select_repeats, trace_every
+    repeats = study.select_repeats if repeats is None else repeats
+    return n_candidates * cfg.variants.n_robots * len(cfg.variants.friction) * repeats, trace_every
 
 
 def check_study_sizes(study: config_lib.Study, x64: bool = False) -> None:
@@ -228,8 +231,10 @@ def check_study_sizes(study: config_lib.Study, x64: bool = False) -> None:
     after = study.sweep.arm("adapt_after_evo")
     n_runs = after.evolve.n_runs
     dt = after.robot.control_period
+    arms = 2 if st.selection == "repeats" else 1  # both arms' candidates, or adapt-after-evo's alone
     n, trace_every = _select_size(after, st, n_runs * st.select_top)
-    check_test_size("selection", n, after.rollout.duration, trace_every, dt, x64, ("study.select_top", "study.select_repeats"))
+    check_test_size("selection", arms * n, after.rollout.duration, trace_every, dt, x64,
+                    ("study.select_top", "study.select_repeats"))
     for test, (n, duration, keys) in study_test_sizes(st, 2 * n_runs).items():
         check_test_size(test, n, duration, st.trace_every, dt, x64, keys)
 
@@ -345,8 +350,10 @@ def robot_population(n: int, seed: int, damping_range=robot.PERTURBED_DAMPING,
 def run_test(controllers: list[Controller], damping, noise, schedules: list[tuple[tuple[float, float], ...]],
              ground_labels: list, repeats: int, duration: float, window: tuple[float, float], seed: int,
              trace_every: int = 0, max_batch: int = 0, x64: bool = False,
-             progress: Callable[[int, int], None] | None = None, shard: bool = False) -> tuple[dict[str, np.ndarray], dict | None]:
-    """Every controller on every robot x ground x repetition, with the cerebellum, as one batch.
+             progress: Callable[[int, int], None] | None = None, shard: bool = False,
+             controller: str = "pid+cerebellum") -> tuple[dict[str, np.ndarray], dict | None]:
+    """Every controller on every robot x ground x repetition, with the cerebellum (`controller`: the
+    rollout controller every genome runs with), as one batch.
 
     Robots are (damping[r], noise[r]); a ground is a friction schedule ((0, mu0), (t1, mu1), ...), all
     with the same number of segments. Repetition n of robot r on ground f draws the same encoder noise
@@ -367,7 +374,7 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
     if not controllers:
         raise config_lib.ConfigError("a test needs at least one controller")
     n_c, n_r, n_f, n_n = len(controllers), damping.size, len(schedules), int(repeats)
-    cfg = _test_config(controllers, duration, window, trace_every)
+    cfg = _test_config(controllers, duration, window, trace_every, controller)
     for sched in schedules:
         try:
             robot.check_cone_friction(cfg.robot.cone, [mu for _, mu in sched], "friction")
@@ -432,41 +439,81 @@ def _rows(table: dict, mask: np.ndarray) -> dict:
     return {k: v[mask] for k, v in table.items()}
 
 
-def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
-                     max_batch: int = 0, progress: Callable[[int, int], None] | None = None
-                     ) -> tuple[dict[str, np.ndarray], dict[int, int]]:
-    """The paper's adapt-after-evo selection (Sect. 3): the cerebellum plugged into the best evolved
-    individuals of each run, each re-evaluated study.select_repeats times on its evolution's own robots
-    and horizon (score = mean distance over the whole run, the fitness). All candidates of all runs go in
-    one batch. Returns (table with a `candidate` column = index into `candidates`, {run: index of its best}).
-    """
+SELECTIONS = config_lib.SELECTIONS
+
+
+def selection_robots(cfg: config_lib.ExperimentConfig, noise_floor: float = 0.0) -> tuple[list[float], list[float]]:
+    """The robots a selection re-evaluates on: the evolution's own (`cfg.variants`), each with at least
+    `noise_floor` encoder noise, so that repeated evaluations are draws (a noise-free robot's would be
+    copies of one deterministic rollout)."""
+    damping, noise = cfg.variants.robots()
+    return list(damping), [max(float(n), float(noise_floor)) for n in noise]
+
+
+def reevaluate(candidates: list[Controller], study: config_lib.StudyConfig, repeats: int, noise_floor: float,
+               controller: str = "pid+cerebellum", x64: bool = False, max_batch: int = 0,
+               progress: Callable[[int, int], None] | None = None, seed_offset: int = 0) -> dict[str, np.ndarray]:
+    """Every candidate (genomes of one arm) on its evolution's robots and frictions (`selection_robots`)
+    and horizon, `repeats` encoder-noise draws each, distance over the whole run (the fitness's window),
+    with `controller`. All candidates go in one batch, and candidate i meets the same draws as every other
+    (paired). Returns the table (run_test's) with a `candidate` column = index into `candidates`."""
     cfg = candidates[0].cfg
     v = cfg.variants
     schedules = [((0.0, float(mu)),) for mu in v.friction]
     labelled = [c._replace(label=f"{c.label}#{i}") for i, c in enumerate(candidates)]
     # The study's trace setting when it fits the horizon (the trace is dropped; a test of the same horizon
     # then reuses this program), else none.
-    n, trace_every = _select_size(cfg, study, len(candidates))
+    n, trace_every = _select_size(cfg, study, len(candidates), repeats)
     check_test_size("selection", n, cfg.rollout.duration, trace_every, cfg.robot.control_period, x64,
                     ("study.select_top", "study.select_repeats"))
-    damping, noise = v.robots()
-    table, _ = run_test(labelled, damping, noise, schedules, list(v.friction), study.select_repeats,
-                        cfg.rollout.duration, (0.0, cfg.rollout.duration), study.seed, trace_every, max_batch, x64,
-                        progress, shard=study.shard)
+    damping, noise = selection_robots(cfg, noise_floor)
+    table, _ = run_test(labelled, damping, noise, schedules, list(v.friction), repeats,
+                        cfg.rollout.duration, (0.0, cfg.rollout.duration), study.seed + seed_offset, trace_every,
+                        max_batch, x64, progress, shard=study.shard, controller=controller)
     table["candidate"] = np.asarray([int(lbl.rsplit("#", 1)[1]) for lbl in table["controller"]])
-    # A candidate with any invalid (NaN or exploded) rollout ranks below every valid one, and one whose
-    # robot flipped in any repetition below every one that stayed upright; distance decides within a rank.
-    def rank(i):
-        mine = table["candidate"] == i
-        tier = 0 if table["invalid"][mine].any() else (1 if table["fallen"][mine].any() else 2)
-        return tier, float(np.mean(table["distance"][mine]))
+    return table
 
-    ranks = [rank(i) for i in range(len(candidates))]
+
+def candidate_scores(table: dict[str, np.ndarray], n_candidates: int, fall_mode: str = "ignore") -> list[dict]:
+    """Per candidate of a `reevaluate` table: its mean and std of the distance (`distance_until_fall` under
+    evolve.fitness_fall = until_fall, as its fitness counted it), the rollouts, the falls and the invalid
+    ones."""
+    column = "distance_until_fall" if fall_mode == "until_fall" and "distance_until_fall" in table else "distance"
+    out = []
+    for i in range(n_candidates):
+        mine = table["candidate"] == i
+        d = np.asarray(table[column][mine], np.float64)
+        out.append({"mean": float(np.mean(d)), "std": float(np.std(d)), "rollouts": int(np.sum(mine)),
+                    "fallen": int(np.sum(table["fallen"][mine])), "invalid": int(np.sum(table["invalid"][mine]))})
+    return out
+
+
+def rank_key(score: dict) -> tuple:
+    """A candidate's rank (larger is better): any invalid (NaN or exploded) rollout ranks it below every
+    valid candidate; among valid ones, fewer falls rank higher (a candidate whose robot flipped in any of
+    its rollouts ranks below every one that never flipped); the mean distance decides within equal falls."""
+    return (score["invalid"] == 0, -score["fallen"], score["mean"])
+
+
+def choose_winners(candidates: list[Controller], scores: list[dict]) -> dict[int, int]:
+    """{run: index of its best candidate by `rank_key`}."""
     best = {}
     for run in sorted({c.run for c in candidates}):
         mine = [i for i, c in enumerate(candidates) if c.run == run]
-        best[run] = max(mine, key=lambda i: ranks[i])
-    return table, best
+        best[run] = max(mine, key=lambda i: rank_key(scores[i]))
+    return best
+
+
+def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
+                     max_batch: int = 0, progress: Callable[[int, int], None] | None = None
+                     ) -> tuple[dict[str, np.ndarray], dict[int, int]]:
+    """The paper's adapt-after-evo selection (Sect. 3, study.selection = "paper"): the cerebellum plugged
+    into the best evolved individuals of each run, each re-evaluated study.select_repeats times on its
+    evolution's own robots and horizon (score = mean distance over the whole run, the fitness), ranked
+    fall-aware (`rank_key`). All candidates of all runs go in one batch. Returns (table with a `candidate`
+    column = index into `candidates`, {run: index of its best})."""
+    table = reevaluate(candidates, study, study.select_repeats, 0.0, x64=x64, max_batch=max_batch, progress=progress)
+    return table, choose_winners(candidates, candidate_scores(table, len(candidates)))
 
 
 def base_comparison(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False,

@@ -118,6 +118,86 @@ def ordering_section(tests: list[RunPairs], n_runs: int) -> list[str]:
     return lines
 
 
+def effect_section(tests: list[RunPairs], n_runs: int) -> list[str]:
+    """Per test, the effect over runs (adapt-in-evo minus adapt-after-evo, paired by run) with its 95 %
+    confidence interval, the paired t-test, and the runs per arm needed for 80 % power at the observed
+    effect (stats.paired_effect); empty for one run."""
+    if n_runs == 1:
+        return []
+    lines = ["", "### The effect over runs and the power of this study", "",
+             f"Per test, d = adapt-in-evo's winner's mean distance minus adapt-after-evo's, per run (paired by run "
+             f"index, {n_runs} runs): its mean with the 95 % confidence interval (Student's t), the standardised "
+             "effect d_z = mean / sd, the paired t-test's p, and the runs per arm a paired t-test needs for "
+             f"{100 * stats.POWER:.0f} % power at alpha = {stats.ALPHA:g} (two-sided) if the true effect were the "
+             "observed d_z (statsmodels' TTestPower). An observed effect of this few runs is itself uncertain: the "
+             "number plans a study, it does not promise one.", "",
+             "| test | mean d (m) | 95 % CI | d_z | paired t p | runs per arm for 80 % power |",
+             "|---|---:|---|---:|---:|---:|"]
+    for test in tests:
+        e = stats.paired_effect(test.means[FARTHER], test.means[NEARER])
+        ci = "–" if e["ci"] is None else f"[{e['ci'][0]:+.3f}, {e['ci'][1]:+.3f}]"
+        dz = "–" if e["dz"] is None else f"{e['dz']:+.2f}"
+        need = (f"> {stats.MAX_PLANNED_RUNS:,}" if e["dz"] not in (None, 0.0) and e["runs_for_power"] is None
+                else ("–" if e["runs_for_power"] is None else str(e["runs_for_power"])))
+        lines.append(f"| {test.name} | {e['mean']:+.3f} | {ci} | {dz} | {_fmt_p(e['p'])} | {need} |")
+    return lines
+
+
+def selection_section(sel: dict, st) -> list[str]:
+    """How the winners were chosen (study.selection; a winners.json of before issue 25 is the paper's rule)
+    and every candidate's evolution fitness beside its re-evaluated mean ± std and falls."""
+    mode = sel.get("selection", "paper")
+    if mode == "repeats":
+        head = (f"Winners (study.selection = repeats): each run's {st.select_top} best individuals of **both** arms, "
+                f"the cerebellum on, each re-evaluated over {sel.get('repeats')} encoder-noise draws (at least "
+                f"{100 * sel.get('noise_floor', 0.0):g} % noise) on the evolution's robots and horizon; the winner has "
+                "the fewest falls, then the highest mean distance (docs/decisions.md, \"Winners that are not luck\").")
+    else:
+        head = ("Winners (study.selection = paper, Sect. 3): adapt-in-evo's is its evolution's best individual as scored "
+                f"(not re-evaluated); adapt-after-evo's is the best of its {st.select_top} best individuals with the "
+                f"cerebellum added, re-evaluated {sel.get('repeats', st.select_repeats)} time(s) on the evolution's robots.")
+    lines = ["", head, "",
+             "| arm | run | candidate | generation | fitness in evolution | re-evaluated, cerebellum on | falls | chosen |",
+             "|---|---:|---:|---:|---:|---:|---:|---|"]
+    chosen = {(w.get("arm", NEARER), w["run"], w["candidate"]) for w in sel["winners"]}
+    rows = list(sel["candidates"]) + [w for w in sel["winners"] if "distance_with_cerebellum_m" not in w]
+    for c in rows:
+        arm = c.get("arm", NEARER)
+        mark = "yes" if (arm, c["run"], c["candidate"]) in chosen else ""
+        gen = "best ever" if c["generation"] is None else c["generation"]
+        if "distance_with_cerebellum_m" in c:
+            std = c.get("distance_with_cerebellum_std_m")
+            again = f"{c['distance_with_cerebellum_m']:.3f}" + ("" if std is None else f" ± {std:.3f}")
+            falls = f"{c['fallen_rollouts']} / {c['rollouts']}" if "rollouts" in c else "–"
+        else:
+            again, falls = "not re-evaluated", "–"
+        lines.append(f"| {arm} | {c['run']} | {c['candidate']} | {gen} | {c['distance_evolution_m']:.3f} | {again} | "
+                     f"{falls} | {mark} |")
+    return lines
+
+
+def curse_section(sel: dict) -> list[str]:
+    """The winner's curse (selection "repeats"): each run's best-ever individual's fitness against its mean
+    over the re-evaluation's draws with its own evolution's controller; empty where not measured."""
+    curse = sel.get("curse")
+    if not curse:
+        return []
+    lines = ["", "### The winner's curse", "",
+             "Each run's best individual is the maximum of every score its evolution drew, so its fitness overstates "
+             "it. Here its fitness beside its mean ± std over the selection's draws with its own evolution's "
+             "controller (adapt-after-evo: PID alone; adapt-in-evo: PID + cerebellum); curse = fitness - mean.", "",
+             "| arm | run | controller | fitness | re-evaluated | falls | curse |", "|---|---:|---|---:|---:|---:|---:|"]
+    for c in curse:
+        lines.append(f"| {c['arm']} | {c['run']} | {c['controller']} | {c['fitness_m']:.3f} | "
+                     f"{c['reevaluated_mean_m']:.3f} ± {c['reevaluated_std_m']:.3f} | {c['fallen_rollouts']} / {c['draws']} | "
+                     f"{c['curse_m']:+.3f} |")
+    for arm in (NEARER, FARTHER):
+        mine = [c["curse_m"] for c in curse if c["arm"] == arm]
+        if mine:
+            lines.append(f"| {arm} | mean over {len(mine)} run(s) | | | | | {np.mean(mine):+.3f} |")
+    return lines
+
+
 def distribution_section(tests: list[RunPairs], n_runs: int) -> list[str]:
     """The winners' mean distances over the runs, per test and arm (stats.run_summary); empty for one run."""
     if n_runs == 1:
@@ -228,15 +308,8 @@ def render(ctx, paper: dict) -> str:
             f = lambda v: "–" if v is None else f"{v:.3f}"  # noqa: E731
             lines.append(f"| {arm} | {r['run']} | {f(r['distance_m'])} | {f(r['rmse_rad'])} | {f(r.get('rmse_window_rad'))} |")
     sel = files.read_json(out / "select" / "winners.json", "selection", keys=("winners", "candidates"))
-    lines += ["", "adapt-after-evo selection (the cerebellum added to the "
-              f"{st.select_top} best individuals of each run, re-evaluated):", ""]
-    lines += ["| run | candidate | generation | distance in evolution | with the cerebellum | chosen |", "|---:|---:|---:|---:|---:|---|"]
-    chosen = {(w["run"], w["candidate"]) for w in sel["winners"]}
-    for c in sel["candidates"]:
-        mark = "yes" if (c["run"], c["candidate"]) in chosen else ""
-        gen = "best ever" if c["generation"] is None else c["generation"]
-        lines.append(f"| {c['run']} | {c['candidate']} | {gen} | {c['distance_evolution_m']:.3f} | "
-                     f"{c['distance_with_cerebellum_m']:.3f} | {mark} |")
+    lines += selection_section(sel, st)
+    lines += curse_section(sel)
 
     # Base comparison
     base = records.read_table(out / "base" / "table.csv")
@@ -349,7 +422,7 @@ def render(ctx, paper: dict) -> str:
 
     # Orderings across runs
     tests = run_means_per_test(out, st.grid_frictions)
-    lines += ["", *ordering_section(tests, n_runs), *distribution_section(tests, n_runs),
+    lines += ["", *ordering_section(tests, n_runs), *effect_section(tests, n_runs), *distribution_section(tests, n_runs),
               "", "Figures: `figures/` (PNG + the CSV behind each). Tables: `*/table.csv` (one row per rollout).", ""]
     videos = stages.get("videos", {}).get("summary", {})
     if videos.get("files"):

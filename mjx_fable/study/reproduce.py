@@ -130,24 +130,20 @@ def stage_evolve(ctx: Context) -> StageResult:
     return StageResult(summary, tuple(dict.fromkeys(e for r in results.values() for e in r.physics)))
 
 
-def _winner_in_evo(ctx: Context, run: int) -> experiments.Controller:
-    cfg = ctx.study.sweep.arm("adapt_in_evo")
-    x, _ = experiments.load_genome(ctx.evolution / "adapt_in_evo" / "best_genome.json",
-                                   genome.genome_spec(evolve_pid=False), run)
-    return experiments.Controller(ctx.label("adapt_in_evo", run), "adapt_in_evo", run, cfg, np.asarray(x, np.float32))
-
-
-def stage_select(ctx: Context) -> StageResult:
-    cfg = ctx.study.sweep.arm("adapt_after_evo")
-    folder = ctx.evolution / "adapt_after_evo"
-    candidates, origin = [], []
-    gspec = genome.genome_spec(evolve_pid=True)
+def _candidates(ctx: Context, arm: str) -> tuple[list[experiments.Controller], list[dict]]:
+    """Each run's `study.select_top` best distinct individuals of `arm`, best first: the run's best ever
+    (best_genome.json, always a candidate, marked best_of_run) and the next best from the individuals log
+    (it can lack early generations, e.g. of a run resumed by an older version). Returns (controllers,
+    origins: arm, run, generation, the distance the evolution scored, best_of_run)."""
+    cfg = ctx.study.sweep.arm(arm)
+    folder = ctx.evolution / arm
+    gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
     k = ctx.study.study.select_top
+    candidates, origin = [], []
     for run in range(ctx.n_runs):
-        # The run's best ever (best_genome.json) is always a candidate; the individuals log adds the next
-        # best (it can lack early generations, e.g. of a run resumed by an older version).
         best_x, best_rec = experiments.load_genome(folder / "best_genome.json", gspec, run)
-        found = [(np.asarray(best_x, np.float32), float(best_rec["distance_m"] or 0.0), None)]
+        best_x = np.asarray(best_x, np.float32)
+        found = [(best_x, float(best_rec["distance_m"] or 0.0), None)]
         try:
             xs, dist, gens = evolve.top_individuals(folder, run, k)
             found += [(x, float(d), int(g)) for x, d, g in zip(xs, dist, gens)]
@@ -158,39 +154,95 @@ def stage_select(ctx: Context) -> StageResult:
             if x.tobytes() in seen or len(seen) == k:
                 continue
             seen.add(x.tobytes())
-            candidates.append(experiments.Controller(ctx.label("adapt_after_evo", run), "adapt_after_evo", run, cfg, x))
-            origin.append({"run": run, "generation": g, "distance_evolution_m": d})
-    table, best = experiments.select_after_evo(candidates, ctx.study.study, ctx.x64, ctx.study.study.max_batch)
-    engines = experiments.pop_physics(table)
+            candidates.append(experiments.Controller(ctx.label(arm, run), arm, run, cfg, x))
+            origin.append({"arm": arm, "run": run, "generation": g, "distance_evolution_m": d,
+                           "best_of_run": bool(x.tobytes() == best_x.tobytes())})
+    return candidates, origin
+
+
+def _winner_record(c: experiments.Controller, origin: dict, i: int, score: dict | None) -> dict:
+    gspec = genome.genome_spec(evolve_pid=c.cfg.evolve.evolve_pid)
+    rec = {**origin, "candidate": i, "params": genome.as_dict(gspec, np.asarray(c.x, np.float64))}
+    if score is not None:
+        rec.update({"distance_with_cerebellum_m": score["mean"], "distance_with_cerebellum_std_m": score["std"],
+                    "rollouts": score["rollouts"], "fallen_rollouts": score["fallen"],
+                    "invalid_rollouts": score["invalid"]})
+    return rec
+
+
+def stage_select(ctx: Context) -> StageResult:
+    """Each run's winners (study.selection): "repeats" re-evaluates the best individuals of both arms with
+    the cerebellum over study.select_repeats noise draws and picks fall-aware; "paper" does so for the
+    adapt-after-evo arm alone, on the evolution's own robots, and takes adapt-in-evo's best as scored.
+    Under "repeats" the stage also re-evaluates every run's best-ever individual of each arm with its own
+    evolution's controller over the same draws: its fitness against that mean is the winner's curse."""
+    st = ctx.study.study
+    repeats_mode = st.selection == "repeats"
+    noise = st.select_noise if repeats_mode else 0.0
+    tables, winners_doc, candidates_doc, curse, engines = [], [], [], [], []
+    for arm in (report.NEARER, report.FARTHER) if repeats_mode else (report.NEARER,):
+        cands, origin = _candidates(ctx, arm)
+        ctx.log(f"  select: {arm}: {len(cands)} candidates x {st.select_repeats} draws")
+        table = experiments.reevaluate(cands, st, st.select_repeats, noise, x64=ctx.x64, max_batch=st.max_batch)
+        engines += experiments.pop_physics(table)
+        fall_mode = ctx.study.sweep.arm(arm).evolve.fitness_fall
+        scores = experiments.candidate_scores(table, len(cands), fall_mode)
+        best = experiments.choose_winners(cands, scores)
+        tables.append(table)
+        winners_doc += [_winner_record(cands[best[run]], origin[best[run]], best[run], scores[best[run]])
+                        for run in range(ctx.n_runs)]
+        candidates_doc += [{k: v for k, v in _winner_record(c, o, i, sc).items() if k != "params"}
+                           for i, (c, o, sc) in enumerate(zip(cands, origin, scores))]
+        if repeats_mode:
+            own = ctx.study.sweep.arm(arm).rollout.controller
+            bests = [i for i, o in enumerate(origin) if o["best_of_run"]]
+            if own == "pid+cerebellum":  # its evolution's controller is the test's: the same rollouts
+                own_scores = [scores[i] for i in bests]
+            else:
+                own_table = experiments.reevaluate([cands[i] for i in bests], st, st.select_repeats, noise, own,
+                                                   ctx.x64, st.max_batch, seed_offset=0)
+                engines += experiments.pop_physics(own_table)
+                own_scores = experiments.candidate_scores(own_table, len(bests), fall_mode)
+            curse += [{"arm": arm, "run": origin[i]["run"], "controller": own, "fitness_m": origin[i]["distance_evolution_m"],
+                       "reevaluated_mean_m": sc["mean"], "reevaluated_std_m": sc["std"], "draws": sc["rollouts"],
+                       "fallen_rollouts": sc["fallen"],
+                       "curse_m": origin[i]["distance_evolution_m"] - sc["mean"]} for i, sc in zip(bests, own_scores)]
+    if not repeats_mode:  # the paper: adapt-in-evo's winner is its evolution's best, as scored
+        cands, origin = _candidates(ctx, report.FARTHER)
+        winners_doc += [_winner_record(c, o, i, None) for i, (c, o) in enumerate(zip(cands, origin)) if o["best_of_run"]]
+    table = {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
     write_table(ctx.out / "select" / "table.csv", table)
-    winners = []
-    for run in range(ctx.n_runs):
-        i = best[run]
-        scored = float(np.mean(table["distance"][table["candidate"] == i]))
-        winners.append({**origin[i], "candidate": i, "distance_with_cerebellum_m": scored,
-                        "params": genome.as_dict(gspec, np.asarray(candidates[i].x, np.float64))})
-    candidates_doc = [{**o, "candidate": i, "distance_with_cerebellum_m": float(np.mean(table["distance"][table["candidate"] == i])),
-                       "invalid_rollouts": int(np.sum(table["invalid"][table["candidate"] == i]))} for i, o in enumerate(origin)]
-    doc = {"winners": winners, "candidates": candidates_doc}
+    doc = {"selection": st.selection, "repeats": st.select_repeats, "noise_floor": noise, "winners": winners_doc,
+           "candidates": candidates_doc}
+    if curse:
+        doc["curse"] = curse
     files.write_json(ctx.out / "select" / "winners.json", doc)
-    return StageResult({"winners": [{k: w[k] for k in ("run", "candidate", "generation", "distance_with_cerebellum_m")}
-                                    for w in winners]}, tuple(engines))
+    keep = ("arm", "run", "candidate", "generation", "distance_evolution_m", "distance_with_cerebellum_m")
+    return StageResult({"selection": st.selection,
+                        "winners": [{k: w[k] for k in keep if k in w} for w in winners_doc]},
+                       tuple(dict.fromkeys(engines)))
 
 
 def winners(ctx: Context) -> list[experiments.Controller]:
-    """Every run's two winners: adapt-after-evo (from the selection) then adapt-in-evo."""
+    """Every run's two winners, adapt-after-evo then adapt-in-evo, from the selection (winners.json; one
+    written before issue 25 lists adapt-after-evo's alone, and adapt-in-evo's is its best genome)."""
     path = ctx.out / "select" / "winners.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing (the select stage has not run)")
     doc = files.read_json(path, "selection", keys=("winners",))
-    cfg = ctx.study.sweep.arm("adapt_after_evo")
-    gspec = genome.genome_spec(evolve_pid=True)
+    chosen = {(w.get("arm", report.NEARER), int(w["run"])): w for w in doc["winners"]}
     out = []
-    for w in doc["winners"]:
-        run = int(w["run"])
-        x = np.asarray(genome.from_dict(gspec, w["params"]), np.float32)
-        out.append(experiments.Controller(ctx.label("adapt_after_evo", run), "adapt_after_evo", run, cfg, x))
-        out.append(_winner_in_evo(ctx, run))
+    for run in range(ctx.n_runs):
+        for arm in (report.NEARER, report.FARTHER):
+            cfg = ctx.study.sweep.arm(arm)
+            gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
+            if (arm, run) in chosen:
+                x = genome.from_dict(gspec, chosen[(arm, run)]["params"])
+            elif arm == report.FARTHER:
+                x, _ = experiments.load_genome(ctx.evolution / arm / "best_genome.json", gspec, run)
+            else:
+                raise config_lib.ConfigError(f"{path}: no {arm} winner for run {run}; rerun with --redo select")
+            out.append(experiments.Controller(ctx.label(arm, run), arm, run, cfg, np.asarray(x, np.float32)))
     return out
 
 

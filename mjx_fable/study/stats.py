@@ -53,7 +53,15 @@ With S independent evolutions per arm (`evolve.n_runs`), the unit of replication
   runs that differ. A tie counts as neither (the test's n is wins + losses). It assumes nothing about
   the distances' distribution; with S runs its smallest p is 2 / 2^S (0.25 at S = 3, 0.0020 at S = 10);
 - `run_summary` describes one arm's values over the runs: median, quartiles (linear interpolation,
-  numpy's default), min and max.
+  numpy's default), min and max;
+- `paired_effect` gives the size of the difference and the study's power: the mean over runs of the
+  paired difference d_s = a_s - b_s with its 95 % confidence interval (Student's t with S - 1 degrees of
+  freedom, `scipy.stats.t`), the standardised effect d_z = mean(d) / sd(d) (sample sd; Cohen's d for
+  paired samples), the paired t-test's p (`scipy.stats.ttest_rel`), and the runs per arm a paired t-test
+  needs for 80 % power at alpha = 0.05, two-sided, if the true effect were the observed d_z
+  (`statsmodels.stats.power.TTestPower().solve_power`, the noncentral t). The observed effect of a
+  small study is itself uncertain (and, where it is the significant one, inflated), so this number is
+  a planning estimate, not a promise.
 """
 
 from __future__ import annotations
@@ -65,8 +73,11 @@ import pandas as pd
 import pingouin as pg
 import scipy.stats
 import statsmodels.api as sm
+from statsmodels.stats.power import TTestPower
 
-ALPHA = 0.05  # significance level of the "spherical" and "normal" flags
+ALPHA = 0.05  # significance level of the "spherical" and "normal" flags, and of the power analysis
+POWER = 0.80  # the power `paired_effect` plans for
+MAX_PLANNED_RUNS = 100_000  # `paired_effect` reports a need beyond this as None (an effect near zero)
 OUTLIER_LIMIT = 3.0  # |studentized residual| above this is an outlier (paper: "greater than ±3")
 
 
@@ -422,3 +433,54 @@ def run_means(table, dv="distance", run="run", arm="arm", by=()) -> pd.DataFrame
                          f"({int(where.sum())} missing run x arm cell(s)); every {run} needs every {arm}")
     wide.columns = [_py(c) for c in wide.columns]
     return wide
+
+
+def paired_effect(a, b, confidence: float = 0.95, power: float = POWER, alpha: float = ALPHA) -> dict:
+    """The paired difference a[s] - b[s] over the runs s and the runs a study needs to detect it (module
+    docstring). a, b: 1-D, equal length S >= 1, finite.
+
+    Returns a JSON-able dict: "n" (S), "mean" (mean difference), "ci" ([low, high] at `confidence`;
+    None for S < 2), "sd" (sample sd of the differences; None for S < 2), "dz" (mean / sd; None where sd
+    is 0 or S < 2), "p" (paired t-test; None where it is undefined) and "runs_for_power" (the smallest
+    integer number of runs per arm whose two-sided paired t-test at `alpha` has at least `power` at the
+    observed dz; None where dz is None or 0, or where more than MAX_PLANNED_RUNS would be needed).
+    E.g. differences [1, 2, 3]: mean 2, sd 1, dz 2, ci 2 ± t(0.975, 2) / sqrt(3) = [-0.484, 4.484].
+    Raises ValueError as sign_test does.
+    """
+    a, b = _finite_1d("a", a), _finite_1d("b", b)
+    if a.shape != b.shape:
+        raise ValueError(f"a and b: need one value per run in each, got {a.size} and {b.size}")
+    d = a - b
+    n = int(d.size)
+    out = {"n": n, "mean": float(np.mean(d)), "ci": None, "sd": None, "dz": None, "p": None, "runs_for_power": None,
+           "confidence": confidence, "power": power, "alpha": alpha}
+    if n < 2:
+        return out
+    sd = float(np.std(d, ddof=1))
+    out["sd"] = sd
+    half = float(scipy.stats.t.ppf(0.5 + confidence / 2.0, n - 1)) * sd / math.sqrt(n)
+    out["ci"] = [out["mean"] - half, out["mean"] + half]
+    if sd == 0.0:
+        return out
+    out["dz"] = out["mean"] / sd
+    out["p"] = float(scipy.stats.ttest_rel(a, b).pvalue)
+    if out["dz"] != 0.0:
+        out["runs_for_power"] = runs_for_power(out["dz"], power, alpha)
+    return out
+
+
+def runs_for_power(dz: float, power: float = POWER, alpha: float = ALPHA) -> int | None:
+    """The smallest whole number of runs (pairs) at which a two-sided paired t-test at `alpha` reaches
+    `power` for a true standardised effect dz (statsmodels' TTestPower, rounded up; at least 2), or None
+    beyond MAX_PLANNED_RUNS."""
+    analysis = TTestPower()
+    if analysis.power(effect_size=abs(dz), nobs=MAX_PLANNED_RUNS, alpha=alpha, alternative="two-sided") < power:
+        return None
+    n = analysis.solve_power(effect_size=abs(dz), nobs=None, alpha=alpha, power=power, alternative="two-sided")
+    n = max(2, int(math.ceil(float(np.asarray(n).reshape(-1)[0]) - 1e-9)))
+    # solve_power's root is approximate; step to the exact smallest integer with the power.
+    while n > 2 and analysis.power(effect_size=abs(dz), nobs=n - 1, alpha=alpha, alternative="two-sided") >= power:
+        n -= 1
+    while analysis.power(effect_size=abs(dz), nobs=n, alpha=alpha, alternative="two-sided") < power:
+        n += 1
+    return n

@@ -113,11 +113,24 @@ def test_tiny_reproduce_writes_everything_skips_done_stages_and_redoes(tmp_path,
     grid = reproduce.read_table(out / "grid" / "table.csv")
     assert len(grid) == 2 * 3 * 3 * 2 and set(grid["arm"]) == {"adapt_after_evo", "adapt_in_evo"}
     winners = json.loads((out / "select" / "winners.json").read_text())
-    assert len(winners["winners"]) == 1 and len(winners["candidates"]) == 2
-    chosen = winners["winners"][0]
-    assert chosen["distance_with_cerebellum_m"] == max(c["distance_with_cerebellum_m"] for c in winners["candidates"])
+    # study.selection = repeats: each arm's 2 best individuals re-evaluated over 2 draws with the cerebellum;
+    # each arm's winner is its candidate of the best rank (fewest falls, then the farthest), and beside it
+    # the winner's curse of each arm's best-ever individual under its own evolution's controller.
+    assert winners["selection"] == "repeats" and winners["repeats"] == 2 and winners["noise_floor"] == 0.02
+    assert len(winners["winners"]) == 2 and len(winners["candidates"]) == 4
+    for chosen in winners["winners"]:
+        mine = [c for c in winners["candidates"] if c["arm"] == chosen["arm"]]
+        assert len(mine) == 2 and all(c["rollouts"] == 2 for c in mine)
+        best = max(mine, key=lambda c: (c["invalid_rollouts"] == 0, -c["fallen_rollouts"], c["distance_with_cerebellum_m"]))
+        assert chosen["candidate"] == best["candidate"], (chosen, mine)
+    curse = {c["arm"]: c for c in winners["curse"]}
+    assert curse["adapt_after_evo"]["controller"] == "pid" and curse["adapt_in_evo"]["controller"] == "pid+cerebellum"
+    for arm, c in curse.items():
+        logged = json.loads((out / "evolution" / arm / "best_genome.json").read_text())["runs"][0]["distance_m"]
+        assert c["fitness_m"] == pytest.approx(logged) and c["curse_m"] == pytest.approx(logged - c["reevaluated_mean_m"])
     report = (out / "report.md").read_text()
     for text in ("1.72 ± 0.20", "F(1.412, 19.767) = 4.288", "0.056", "6.18 ± 2.25", "Wall time per stage",
+                 "study.selection = repeats", "### The winner's curse",
                  "[videos/base_adapt_after_evo.mp4](videos/base_adapt_after_evo.mp4)"):
         assert text in report, text
     # Every simulating stage names the physics it stepped: auto is native MuJoCo on this CPU.
