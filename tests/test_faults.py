@@ -519,3 +519,34 @@ def test_a_selection_candidate_that_falls_ranks_below_one_that_stays_upright(mon
     assert experiments.select_after_evo(cands, config.StudyConfig())[1] == {0: 2}
     monkeypatch.setattr(experiments, "run_test", fake([3.0, 2.0, 2.5, 2.5, 0.5, 0.4], [False, True, True, True, True, False]))
     assert experiments.select_after_evo(cands, config.StudyConfig())[1] == {0: 0}
+
+
+def test_the_repeats_selection_ranks_either_arm_fall_aware_over_its_draws(monkeypatch):
+    # study.selection = repeats re-evaluates an adapt-in-evo arm's candidates the same way: over
+    # select_repeats draws each (with at least select_noise of noise), and a candidate whose robot flipped
+    # in any draw ranks below every one that never did, whatever its distance; among equal falls the farther.
+    cfg = config.load_sweep(Path(__file__).resolve().parents[1] / "configs" / "paper_both.yaml").arm("adapt_in_evo")
+    x = np.zeros(14, np.float32)
+    st = config.StudyConfig(select_repeats=3)
+    seen = {}
+
+    def fake(distance, fallen):
+        def run(labelled, damping, noise, schedules, grounds, repeats, *args, **kwargs):
+            seen.update(noise=list(noise), repeats=repeats, controller=kwargs.get("controller"))
+            return {"controller": np.asarray([c.label for c in labelled for _ in range(repeats)]),
+                    "distance": np.asarray(distance), "invalid": np.zeros(len(distance), bool),
+                    "fallen": np.asarray(fallen)}, None
+        return run
+
+    cands = [experiments.Controller("in", "adapt_in_evo", 0, cfg, x) for _ in range(3)]
+    monkeypatch.setattr(experiments, "run_test", fake([3.0, 3.0, 3.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.4],
+                                                      [False, False, True, False, True, True, False, False, False]))
+    table = experiments.reevaluate(cands, st, st.select_repeats, st.select_noise)
+    assert seen == {"noise": [0.02], "repeats": 3, "controller": "pid+cerebellum"}  # the noise-free robot gets 2 %
+    scores = experiments.candidate_scores(table, 3, cfg.evolve.fitness_fall)
+    assert [s["fallen"] for s in scores] == [1, 2, 0]
+    assert experiments.choose_winners(cands, scores) == {0: 2}  # the one that never falls
+    monkeypatch.setattr(experiments, "run_test", fake([3.0, 3.0, 3.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.4],
+                                                      [False, False, True, False, False, True, False, True, False]))
+    table = experiments.reevaluate(cands, st, st.select_repeats, st.select_noise)
+    assert experiments.choose_winners(cands, experiments.candidate_scores(table, 3)) == {0: 0}  # equal falls: farthest
