@@ -131,15 +131,17 @@ def effect_section(tests: list[RunPairs], n_runs: int) -> list[str]:
              f"{100 * stats.POWER:.0f} % power at alpha = {stats.ALPHA:g} (two-sided) if the true effect were the "
              "observed d_z (statsmodels' TTestPower). An observed effect of this few runs is itself uncertain: the "
              "number plans a study, it does not promise one.", "",
-             "| test | mean d (m) | 95 % CI | d_z | paired t p | runs per arm for 80 % power |",
-             "|---|---:|---|---:|---:|---:|"]
-    for test in tests:
-        e = stats.paired_effect(test.means[FARTHER], test.means[NEARER])
+             f"Holm: the p's adjusted for the {len(tests)} tests of this table (the claim is tested {len(tests)} times).", "",
+             "| test | mean d (m) | 95 % CI | d_z | paired t p | p (Holm) | runs per arm for 80 % power |",
+             "|---|---:|---|---:|---:|---:|---:|"]
+    effects = [stats.paired_effect(test.means[FARTHER], test.means[NEARER]) for test in tests]
+    holm = stats.holm([e["p"] for e in effects])
+    for test, e, ph in zip(tests, effects, holm):
         ci = "–" if e["ci"] is None else f"[{e['ci'][0]:+.3f}, {e['ci'][1]:+.3f}]"
         dz = "–" if e["dz"] is None else f"{e['dz']:+.2f}"
         need = (f"> {stats.MAX_PLANNED_RUNS:,}" if e["dz"] not in (None, 0.0) and e["runs_for_power"] is None
                 else ("–" if e["runs_for_power"] is None else str(e["runs_for_power"])))
-        lines.append(f"| {test.name} | {e['mean']:+.3f} | {ci} | {dz} | {_fmt_p(e['p'])} | {need} |")
+        lines.append(f"| {test.name} | {e['mean']:+.3f} | {ci} | {dz} | {_fmt_p(e['p'])} | {_fmt_p(ph)} | {need} |")
     return lines
 
 

@@ -469,6 +469,18 @@ def paired_effect(a, b, confidence: float = 0.95, power: float = POWER, alpha: f
     return out
 
 
+def holm(pvalues) -> list[float | None]:
+    """Holm's step-down adjustment of a family of p-values (`pingouin.multicomp`, as the simple effects
+    use); a None (an undefined test) stays None and is not counted in the family."""
+    idx = [i for i, p in enumerate(pvalues) if p is not None]
+    out: list[float | None] = [None] * len(pvalues)
+    if idx:
+        adjusted = pg.multicomp([pvalues[i] for i in idx], method="holm")[1]
+        for i, a in zip(idx, adjusted):
+            out[i] = float(a)
+    return out
+
+
 def runs_for_power(dz: float, power: float = POWER, alpha: float = ALPHA) -> int | None:
     """The smallest whole number of runs (pairs) at which a two-sided paired t-test at `alpha` reaches
     `power` for a true standardised effect dz (statsmodels' TTestPower, rounded up; at least 2), or None

@@ -4,6 +4,7 @@ and with statsmodels' AnovaRM, its Greenhouse-Geisser correction, Mauchly test a
 equal independent computations, and bad tables fail with a message naming the column or subject."""
 
 import json
+import math
 
 import numpy as np
 import pandas as pd
@@ -379,3 +380,30 @@ def test_interaction_row_and_its_p():
     assert stats.effect_p(row(res, "controller")) == row(res, "controller")["p_unc"]  # 1 df: no correction
     assert stats.effect_p({"p_gg": 0.0, "p_unc": 0.2}) == 0.0  # a p of 0 is a p, not a missing one
     assert stats.interaction({"anova": [{"source": "ground"}]}) is None
+
+
+def test_paired_effect_by_hand_and_runs_for_power_against_gpower():
+    # Differences [1, 2, 3]: mean 2, sd 1, d_z 2, 95 % CI 2 -+ t(0.975, 2) / sqrt(3) with t = 4.302653 (the
+    # Student's t quantile), paired t = 2 / (1 / sqrt 3) = 3.4641 on 2 df: two-sided p = 0.07418.
+    e = stats.paired_effect([1.0, 2.0, 3.0], [0.0, 0.0, 0.0])
+    assert e["n"] == 3 and e["mean"] == pytest.approx(2.0) and e["sd"] == pytest.approx(1.0) and e["dz"] == pytest.approx(2.0)
+    half = 4.302653 / math.sqrt(3)
+    assert e["ci"] == pytest.approx([2.0 - half, 2.0 + half], abs=1e-5)
+    assert e["p"] == pytest.approx(0.07418, abs=1e-4)
+    # Runs for 80 % power of a two-sided paired t-test at alpha 0.05 (G*Power 3.1's "means: difference
+    # from constant (matched pairs)": d_z 0.5 -> 34, 0.8 -> 15, 0.2 -> 199), whatever the effect's sign.
+    assert [stats.runs_for_power(dz) for dz in (0.5, 0.8, 0.2, -0.5)] == [34, 15, 199, 34]
+    assert stats.runs_for_power(1e-4) is None  # beyond MAX_PLANNED_RUNS
+    assert e["runs_for_power"] == stats.runs_for_power(2.0) >= 2
+    one = stats.paired_effect([1.0], [0.5])  # one run: a mean, nothing else
+    assert one["mean"] == pytest.approx(0.5) and one["ci"] is one["dz"] is one["p"] is one["runs_for_power"] is None
+    flat = stats.paired_effect([1.0, 2.0], [0.0, 1.0])  # a constant difference: sd 0, a zero-width CI, no d_z
+    assert flat["sd"] == 0.0 and flat["ci"] == pytest.approx([1.0, 1.0]) and flat["dz"] is None
+    with pytest.raises(ValueError, match="a and b"):
+        stats.paired_effect([1.0, 2.0], [1.0])
+
+
+def test_holm_adjusts_the_defined_p_values_by_hand():
+    # Holm by hand: sorted 0.01, 0.03, 0.04 of m = 3 -> 0.03, max(0.06, 0.03), max(0.04, 0.06); None stays out.
+    assert stats.holm([0.04, None, 0.01, 0.03]) == pytest.approx([0.06, None, 0.03, 0.06])
+    assert stats.holm([None]) == [None]
