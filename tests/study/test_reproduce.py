@@ -352,3 +352,17 @@ def test_an_evolution_killed_and_resumed_counts_the_generations_before_the_resum
     # A study that ran its evolution in one go records no resume, and its wall is the stage's own.
     fresh = {"wall_s": 3.0, "summary": {"adapt_after_evo": {}}}
     assert reproduce.stage_wall(fresh) == 3.0
+
+
+def test_a_study_yaml_written_before_a_key_existed_reads_as_it_ran():
+    # The committed ten-run study predates cerebellum.lwpr_inputs and study.selection: it ran with the
+    # measured inputs and the paper's selection, and must read so (config.AS_IT_RAN), not as today's
+    # defaults; a new study gets today's, and its dump names them, so it reads back equal.
+    old = config.load_study(Path(__file__).resolve().parents[2] / "benchmarks" / "reproduce_paper_cpu_native_s10"
+                            / "study.yaml", scale="paper")
+    assert old.study.selection == "paper" and old.study.select_repeats == 1
+    assert {cfg.cerebellum.lwpr_inputs for _, cfg in old.sweep.arms} == {"measured"}
+    new = config.load_study()
+    assert new.study.selection == "repeats" and new.sweep.arm("adapt_in_evo").cerebellum.lwpr_inputs == "desired"
+    dumped = yaml.safe_load(config.dump_study(new))
+    assert dumped["study"]["selection"] == "repeats" and dumped["arms"]["adapt_in_evo"]["cerebellum"]["lwpr_inputs"] == "desired"
