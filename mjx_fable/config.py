@@ -636,13 +636,17 @@ PAPER_BOTH = {
 # `--scale quick`: the same code path in a few minutes on a 2-core CPU (every number is smaller, times
 # keep the paper's proportions: windows and friction switches at the same fractions of the horizon).
 QUICK = {
-    "evolve": {"generations": 3, "population": 6},
-    "rollout": {"duration": 6.0},
+    # Sized so that the quick study's winners stand and walk on the default robot (issue 26): with the
+    # authors' actuator half of the first generation's gaits flip within 1-3 s, so 3 generations of 6
+    # at 6 s gave a winner that fell in every base rollout; 6 of 8 at 10 s, 3 candidates each, gave two
+    # upright winners (about the same wall time on a 2-core CPU: compiling dominates).
+    "evolve": {"generations": 6, "population": 8},
+    "rollout": {"duration": 10.0},
     "study": {
-        "select_top": 2, "select_repeats": 3, "base_repeats": 2, "base_duration": 6.0, "base_window": [3.0, 5.0],
-        "grid_robots": 4, "grid_repeats": 2, "grid_duration": 6.0, "grid_window": [3.0, 5.0],
-        "dynamic_repeats": 2, "dynamic_duration": 6.0, "dynamic_window": [2.5, 6.0],
-        "dynamic_schedule": [[0.0, 1.0], [2.5, 0.0], [5.0, 0.5]], "trace_every": 10,
+        "select_top": 3, "select_repeats": 3, "base_repeats": 2, "base_duration": 10.0, "base_window": [5.0, 8.0],
+        "grid_robots": 4, "grid_repeats": 2, "grid_duration": 10.0, "grid_window": [5.0, 8.0],
+        "dynamic_repeats": 2, "dynamic_duration": 10.0, "dynamic_window": [4.0, 10.0],
+        "dynamic_schedule": [[0.0, 1.0], [4.0, 0.0], [8.0, 0.5]], "trace_every": 10,
     },
 }
 SCALES = ("paper", "quick")
