@@ -139,6 +139,18 @@ def load_genomes(n_random: int, seed: int) -> list[tuple[str, bool, dict]]:
     return out
 
 
+def evolved_genomes(study: Path) -> list[tuple[str, bool, dict]]:
+    """Each run's best genome of both arms of a reproduce folder's evolution (gaits evolved on the robot
+    the study ran; an evolution in progress gives its best so far)."""
+    out = []
+    for arm, evolve_pid in (("adapt_after_evo", True), ("adapt_in_evo", False)):
+        rec = json.loads((study / "evolution" / arm / "best_genome.json").read_text())
+        for r in rec["runs"]:
+            params = dict(r["params"]) if evolve_pid else {**r["params"], **rec["pid"]}
+            out.append((f"evolved:{arm}/run{r['run']}", evolve_pid, params))
+    return out
+
+
 PITCH_EVERY = 5  # control steps between the trace records the torso's pitch is read from (10 Hz at 20 ms)
 
 
@@ -202,7 +214,8 @@ def run_setting(name, genomes, args) -> dict:
                            "std": float(np.nanstd(v[sl])) if np.isfinite(v[sl]).any() else None,
                            "values": [float(a) if np.isfinite(a) else None for a in v[sl]]} for k, v in per.items()}
         rows[gname]["fields_per_leg_max"] = np.max(met.n_rfs_max[sl], axis=0).tolist()
-    groups = {"winners": [g for g, *_ in genomes if g.startswith("reproduce")],
+    groups = {"evolved": [g for g, *_ in genomes if g.startswith("evolved:")],
+              "winners": [g for g, *_ in genomes if g.startswith("reproduce")],
               "paper_table1": [g for g, *_ in genomes if g.startswith("paper")],
               "random_gen0": [g for g, *_ in genomes if g.startswith("random")]}
     summary = {}
@@ -249,13 +262,17 @@ def main():
     ap.add_argument("--random", type=int, default=8, help="random generation-0 adapt-in-evo genomes")
     ap.add_argument("--max-rfs", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--evolved", type=Path, help="a reproduce folder: add each run's best genome of both arms")
+    ap.add_argument("--evolved-only", action="store_true", help="run only the --evolved genomes")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     names = [s for s in args.settings.split(",") if s]
     unknown = [s for s in names if s not in SETTINGS]
     if unknown:
         ap.error(f"--settings: unknown {unknown}; known: {list(SETTINGS)}")
-    genomes = load_genomes(args.random, args.seed)
+    genomes = [] if args.evolved_only else load_genomes(args.random, args.seed)
+    if args.evolved:
+        genomes += evolved_genomes(args.evolved)
     doc = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "jax_backend": jax.default_backend(),
                        "devices": [str(d) for d in jax.devices()]},
            "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},

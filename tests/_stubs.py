@@ -18,7 +18,7 @@ def stub_problem(problem, distance_fn):
         p, v = params.cpg.mu.shape[0], variants.hip_damping.shape[0]
         distance, invalid = distance_fn(params, p, v, key)
         zeros = jnp.zeros((p, v))
-        fields = dict(distance=distance, forward=distance, rmse=jnp.full((p, v), jnp.nan),
+        fields = dict(distance=distance, forward=distance, distance_until_fall=distance, rmse=jnp.full((p, v), jnp.nan),
                       rmse_legs=jnp.zeros((p, v, 4)), rmse_window=jnp.full((p, v), jnp.nan),
                       share=jnp.zeros((p, v, 3)), share_window=jnp.zeros((p, v, 3)),
                       n_rfs_max=jnp.zeros((p, v, 4), jnp.int32), n_overflow=jnp.zeros((p, v, 4), jnp.int32),

@@ -82,8 +82,9 @@ def test_bad_actuator_settings_are_named():
 def test_mujoco_lets_the_summed_efforts_through():
     m = robot.load_model(robot.RobotConfig(actuator="gazebo_effort", control_period=0.02))
     np.testing.assert_allclose(m.actuator_ctrlrange, [[-4 * robot.MOTOR_LIMIT, 4 * robot.MOTOR_LIMIT]] * 4)
-    np.testing.assert_allclose(robot.load_model(robot.RobotConfig()).actuator_ctrlrange,
+    np.testing.assert_allclose(robot.load_model(robot.RobotConfig(actuator="direct")).actuator_ctrlrange,
                                [[-robot.MOTOR_LIMIT, robot.MOTOR_LIMIT]] * 4)
+    assert robot.RobotConfig().actuator == "gazebo_effort"  # the authors' actuator, the default since issue 25
 
 
 def _traced(backend, actuator_name, duration=0.4):

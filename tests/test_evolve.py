@@ -552,7 +552,7 @@ def test_robust_fitness_options():
     assert cfg.variants.n_robots == 5
     distance = jnp.asarray([[0.0, 1.0, 2.0, 3.0, 4.0], [2.0, 2.0, 2.0, 2.0, 2.0]])
     metrics = rollout.Metrics(*([None] * len(rollout.Metrics._fields)))._replace(
-        distance=distance, invalid=jnp.zeros_like(distance, bool))
+        distance=distance, distance_until_fall=distance, invalid=jnp.zeros_like(distance, bool))
     mean_fit, mean_d, _ = evolve._fitness(metrics, config.EvolveConfig())
     q_fit, q_d, _ = evolve._fitness(metrics, config.EvolveConfig(fitness="quantile", fitness_quantile=0.25))
     np.testing.assert_allclose(mean_d, [2.0, 2.0])

@@ -260,8 +260,8 @@ def test_reproduce_prints_the_sizes_that_will_run(run_folder, tmp_path, capsys):
     assert cli.main(["reproduce", "--scale", "quick", "--config", str(CONFIGS / "paper_both.yaml"), "--out", str(run)]) == 2
     err = capsys.readouterr().err
     for arm in config.STUDY_ARMS:
-        assert f"{arm}: 3 generations x 6 individuals x 1 variants x 6 s" in err, err
-    assert "grid 4 robots x 3 frictions x 2 x 6 s" in err, err
+        assert f"{arm}: 6 generations x 8 individuals x 1 variants x 10 s" in err, err
+    assert "grid 4 robots x 3 frictions x 2 x 10 s" in err, err
 
 
 # ---------------------------------------------------------------------------------------------
@@ -281,7 +281,7 @@ def test_a_friction_switch_past_the_horizon_and_an_empty_list_item_are_errors(ru
         assert cli.main([*argv, "--out", str(tmp_path / "v.gif")] if argv[0] == "render" else argv) == 2, argv
         assert message in one_error(capsys), argv
     with pytest.raises(config.ConfigError, match="stay below dynamic_duration"):
-        config.load_study(scale="quick", overrides=["study.dynamic_schedule=[[0,1],[2,0],[6,0.5]]"])
+        config.load_study(scale="quick", overrides=["study.dynamic_schedule=[[0,1],[2,0],[10,0.5]]"])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -35,7 +35,9 @@ def test_masses_and_geometry_match_design(model):
 
 def test_hips_are_torque_motors_with_paper_limits(model):
     assert model.nu == 4
-    np.testing.assert_allclose(model.actuator_ctrlrange, [[-1.56, 1.56]] * 4)
+    # The default actuator sums up to four 1.56 N m effort jobs (robot.actuator = gazebo_effort), and
+    # MuJoCo's ctrlrange lets the sum through; one command is still clipped to 1.56 (tests/test_actuator.py).
+    np.testing.assert_allclose(model.actuator_ctrlrange, [[-4 * 1.56, 4 * 1.56]] * 4)
     idx = robot.robot_index(model)
     np.testing.assert_allclose(model.dof_damping[idx.hip_dof], 0.15)
     np.testing.assert_allclose(model.dof_frictionloss[idx.hip_dof], 0.1)

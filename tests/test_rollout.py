@@ -275,7 +275,9 @@ def test_forward_is_the_signed_x_displacement_of_the_traced_torso(setup):
 def _started_turned(quat):
     """Table 1's initial gait on the nominal robot, native physics, started from the keyframe with the
     torso's orientation replaced by the unit quaternion `quat` (w, x, y, z): (metrics, trace of every step)."""
-    rc = robot.RobotConfig(backend="native")  # native: compiles in ~1 s (the model is a host callback)
+    # native: compiles in ~1 s (the model is a host callback). The robot before issue 25 (feet, Table 1's
+    # sides, the command held), on which this gait walks forward from the keyframe.
+    rc = robot.RobotConfig(backend="native", collision="feet", leg_order="table1", actuator="direct")
     m = robot.load_model(rc)
     m.key_qpos[0, 3:7] = quat
     spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=TRACE_EVERY), m)
@@ -305,7 +307,9 @@ def test_fallen_is_read_from_the_torso_orientation_in_the_trace(setup):
     up = _torso_up_z(tr.qpos)  # (P, V, N)
     np.testing.assert_allclose(met.min_up, np.minimum(1.0, up.min(axis=2)), atol=1e-5)
     np.testing.assert_array_equal(met.fallen, up.min(axis=2) < 0.0)
-    assert not np.any(met.fallen)  # 0.4 s of walking from the standing keyframe: nobody flips
+    # Both cases occur: on the default robot (the summed-effort actuator) one of these gaits flips within
+    # 0.4 s of the standing keyframe, the others stay upright.
+    assert np.any(met.fallen) and not np.all(met.fallen)
 
 
 def test_a_robot_started_upside_down_has_fallen():
@@ -337,12 +341,13 @@ def test_distance_until_fall_is_read_from_the_trace_at_the_first_flip():
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "reproduce_paper_cpu_native" / "select" / "winners.json"
     params17 = json.loads(path.read_text())["winners"][0]["params"]
-    rc = robot.RobotConfig(control_period=DT)
+    # The robot this gait was evolved on (before issue 25: feet, Table 1's sides, the command held).
+    rc = robot.RobotConfig(control_period=DT, collision="feet", leg_order="table1", actuator="direct")
     rcfg = rollout.RolloutConfig(duration=3.0, controller="pid+cerebellum", trace_every=1, window_start=1.0)
     m = robot.load_model(rc)
     # The loop main had before issue 17 (docs/fidelity.md "old"), under which this gait flips at 2.1 s.
     old = cerebellum.CerebellumConfig(max_rfs=32, update_D=True, lwpr_target="clipped", purkinje_order="before",
-                                      purkinje_fields="all", purkinje_leak=0.0)
+                                      purkinje_fields="all", purkinje_leak=0.0, lwpr_inputs="measured")
     spec = rollout.make_spec(rc, rcfg, m, old)
     g17 = genome.genome_spec(evolve_pid=True)
     c, p = genome.decode(g17, jnp.asarray(genome.from_dict(g17, params17), jnp.float32), fixed_pid=genome.FIXED_PID,
@@ -368,8 +373,9 @@ def test_fitness_fall_scores_a_fallen_rollout_by_its_distance_until_the_fall():
         distance=jnp.asarray([[1.0, 2.0, 3.0], [2.0, 2.0, 2.0]]),
         distance_until_fall=jnp.asarray([[1.0, 0.5, 3.0], [2.0, 2.0, 2.0]]),
         invalid=zeros.astype(bool))
-    _, plain, _ = evolve._fitness(metrics, config.EvolveConfig())
+    _, plain, _ = evolve._fitness(metrics, config.EvolveConfig(fitness_fall="ignore"))
     _, until, _ = evolve._fitness(metrics, config.EvolveConfig(fitness_fall="until_fall"))
+    assert config.EvolveConfig().fitness_fall == "until_fall"  # the default since issue 25
     np.testing.assert_allclose(plain, [2.0, 2.0])
     np.testing.assert_allclose(until, [1.5, 2.0])
     with pytest.raises(config.ConfigError, match="evolve.fitness_fall"):

@@ -233,9 +233,11 @@ def run_crossing(out: Path, steps: int, batches: list[int], repeats: int, overri
                  console) -> dict:
     """The table of the module docstring, per batch; the JSON is rewritten after every batch's warm-up
     and after its timings."""
-    overrides = ["robot.backend=native", "rollout.controller=pid", *overrides]
+    # The physics columns replay the command held over the substeps: the direct actuator (the crossing is
+    # what is measured; the actuator's sum of jobs is a few multiply-adds in the controller's program).
+    overrides = ["robot.backend=native", "rollout.controller=pid", "robot.actuator=direct", *overrides]
     s = common.make_setup(steps, overrides)
-    if s.cfg.robot.actuator != "direct":  # the physics columns replay the command held over the substeps
+    if s.cfg.robot.actuator != "direct":
         raise ConfigError(f"--part crossing: needs robot.actuator=direct, got {s.cfg.robot.actuator!r}")
     setups = crossing_setups(s)
     stepper = s.problem.spec.engine.stepper

@@ -26,7 +26,8 @@ DURATION = 0.4
 
 @pytest.fixture(scope="module")
 def model():
-    rc = robot.RobotConfig(backend="native")
+    rc = robot.RobotConfig(backend="native", actuator="direct")  # the replay holds each command (the summed
+    # efforts' replay is tests/test_actuator.py's)
     return rc, robot.load_model(rc)
 
 

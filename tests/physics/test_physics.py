@@ -25,7 +25,14 @@ _spec = importlib.util.spec_from_file_location("validate_physics", _SCRIPT)
 vp = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(vp)
 
-CFG = robot.RobotConfig()
+# The physics checks below were measured on one command held over the substeps (docs/physics.md); the
+# default summed-effort actuator widens the ctrlrange to 4 commands, which the open-loop torques would use.
+# Their open-loop torque pattern was chosen for Table 1's leg sides: under the SDF's numbering (the
+# default) the same pattern rocks the robot onto its edges and the engines part by 0.10 rad of torso
+# orientation with the SDF's hulls, 0.078 with the feet alone (chaos, not a modelling mismatch: with
+# Table 1's sides the hulls give 0.011 rad, the feet 0.035; measured 2026-12-18). The collision is the
+# default's (the SDF's hulls).
+CFG = robot.RobotConfig(actuator="direct", leg_order="table1")
 N_PARITY = 200  # physics steps of the open-loop parity check (0.4 s at 2 ms)
 
 # MJX (float32) vs native MuJoCo (float64) over 200 steps of open-loop torques, elliptic cone, Newton.
@@ -185,11 +192,14 @@ def test_batch_model_changes_only_hip_damping_and_contact_friction(model):
     np.testing.assert_allclose(damping[:, idx.hip_dof], [[0.08] * 4, [0.25] * 4], rtol=1e-6)
     np.testing.assert_array_equal(damping[:, other], np.broadcast_to(np.asarray(mx.dof_damping)[other], (2, other.size)))
 
-    names = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in idx.friction_geoms}
-    assert names == {"floor", "torso", *robot.FEET}
+    # The floor and every colliding robot geom: the feet, the body's hull and the 12 part hulls of the SDF's
+    # contact (robot.collision = sdf_hulls); the torso box no longer collides.
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in idx.friction_geoms]
+    assert {n for n in names if n} == {"floor", "torso_hull", *robot.FEET} and len(names) == 1 + 1 + 12 + 4
+    n_geoms = len(names)
     fr = np.asarray(batched.geom_friction)  # shape=(2, ngeom, 3)
     fr0 = np.asarray(mx.geom_friction)
-    np.testing.assert_allclose(fr[:, idx.friction_geoms, 0], [[0.3] * len(names), [0.95] * len(names)], rtol=1e-6)
+    np.testing.assert_allclose(fr[:, idx.friction_geoms, 0], [[0.3] * n_geoms, [0.95] * n_geoms], rtol=1e-6)
     rest = np.ones(model.ngeom, bool)
     rest[idx.friction_geoms] = False
     np.testing.assert_array_equal(fr[:, rest], np.broadcast_to(fr0[rest], (2, rest.sum(), 3)))
