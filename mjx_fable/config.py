@@ -30,7 +30,7 @@ from mjx_fable.control.cerebellum import CerebellumConfig
 from mjx_fable.errors import ConfigError
 from mjx_fable.genome import BOUNDS, TABLE2_INITIAL
 from mjx_fable.robot import RobotConfig, check_cone_friction
-from mjx_fable.rollout import RolloutConfig
+from mjx_fable.rollout import MAX_DURATION, RolloutConfig
 
 
 MU_MAX = max(BOUNDS["mu_front"][1], BOUNDS["mu_hind"][1])  # rad, the largest CPG amplitude (Table 1)
@@ -98,7 +98,7 @@ class VariantsConfig:
         if not self.friction:
             raise ConfigError("variants.friction: needs at least one value")
         for key, values, lo, hi in (
-            ("hip_damping", self.hip_damping, 0.0, 10.0),
+            ("hip_damping", self.hip_damping, 0.0, robot_lib.MAX_DAMPING),
             ("noise_level", self.noise_level, 0.0, 1.0),
             ("friction", self.friction, 0.0, 5.0),
         ):
@@ -278,6 +278,95 @@ def _set_path(data: dict, dotted: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
+# Bounds on a YAML document (a config file, an override's value): the tool's own files are a few kB, a
+# handful of levels deep and a few hundred values. Beyond these a document is refused before it is
+# built: an alias bomb (a few lines whose aliases expand to billions of values) or deep nesting (which
+# would exhaust Python's recursion) is one line naming the bound, not a hang or a traceback.
+MAX_YAML_BYTES = 1_000_000
+MAX_YAML_DEPTH = 32  # levels of nested sections and lists
+MAX_YAML_VALUES = 100_000  # values after expanding aliases
+
+
+class _BoundedLoader(yaml.SafeLoader):
+    """PyYAML's safe loader that refuses a duplicate key in a mapping (YAML forbids them; PyYAML would keep
+    the last one silently) and nesting deeper than MAX_YAML_DEPTH (while composing, before recursion runs
+    out)."""
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent, index):
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise yaml.composer.ComposerError(None, None, f"nested more than {MAX_YAML_DEPTH} levels deep",
+                                                  self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen = {}
+            for key_node, _ in node.value:
+                if not isinstance(key_node, yaml.ScalarNode) or key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = (key_node.tag, key_node.value)
+                if key in seen:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicate key {key_node.value!r} (first at line {seen[key] + 1}); each key "
+                        "may appear once", key_node.start_mark)
+                seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep)
+
+
+def _expanded_values(node, memo: dict, open_: set) -> int:
+    """Values in a composed YAML node with every alias expanded (memoised per node, so an alias bomb is
+    counted in time linear in its text)."""
+    if id(node) in memo:
+        return memo[id(node)]
+    if id(node) in open_:
+        raise yaml.composer.ComposerError(None, None, "an alias refers to the node that holds it (a recursive "
+                                          "document)", node.start_mark)
+    open_.add(id(node))
+    n = 1
+    if isinstance(node, yaml.SequenceNode):
+        n += sum(_expanded_values(v, memo, open_) for v in node.value)
+    elif isinstance(node, yaml.MappingNode):
+        n += sum(_expanded_values(k, memo, open_) + _expanded_values(v, memo, open_) for k, v in node.value)
+    open_.discard(id(node))
+    memo[id(node)] = n
+    return n
+
+
+def safe_yaml(text: str):
+    """yaml.safe_load with duplicate keys refused and the document's size bounded (MAX_YAML_BYTES,
+    MAX_YAML_DEPTH, MAX_YAML_VALUES); a violation raises yaml.YAMLError (with its mark where it has one)."""
+    if len(text) > MAX_YAML_BYTES:
+        raise yaml.YAMLError(f"{len(text):,} characters, more than the {MAX_YAML_BYTES:,} a config may hold")
+    loader = _BoundedLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        n = _expanded_values(node, {}, set())
+        if n > MAX_YAML_VALUES:
+            raise yaml.composer.ComposerError(None, None, f"expands to {n:,} values (through its aliases), more "
+                                              f"than the {MAX_YAML_VALUES:,} a config may hold", node.start_mark)
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
+
+
+def _yaml_problem(e: yaml.YAMLError) -> str:
+    """A YAML error as ' at line L column C: problem'."""
+    where = getattr(e, "problem_mark", None)
+    at = f" at line {where.line + 1} column {where.column + 1}" if where is not None else ""
+    problem = getattr(e, "problem", None) or (str(e).splitlines() or [type(e).__name__])[0]
+    return f"{at}: {problem}"
+
+
 def parse_overrides(overrides: list[str]) -> dict:
     out: dict = {}
     for item in overrides:
@@ -285,9 +374,10 @@ def parse_overrides(overrides: list[str]) -> dict:
             raise ConfigError(f"override {item!r}: expected section.key=value")
         key, raw = item.split("=", 1)
         try:
-            value = yaml.safe_load(raw)
+            value = safe_yaml(raw)
         except yaml.YAMLError as e:
-            raise ConfigError(f"override {key}: cannot parse value {raw!r}: {e}") from None
+            shown = raw if len(raw) <= 60 else raw[:57] + "..."
+            raise ConfigError(f"override {key}: cannot parse value {shown!r}{_yaml_problem(e)}") from None
         _set_path(out, key.strip(), value)
     return out
 
@@ -306,7 +396,9 @@ def load(path: str | Path | None = None, overrides: list[str] = ()) -> Experimen
         path = Path(path)
         data = _read_yaml(path)
         if ARMS_KEY in data:
-            raise ConfigError(f"config file {path}: is a sweep (has {ARMS_KEY}); load it with load_sweep")
+            raise ConfigError(f"config file {path}: is a sweep (it has an `{ARMS_KEY}` section), and this command "
+                              "takes one run's config: give an arm's own config.yaml (OUT/ARM/config.yaml of the "
+                              f"sweep) or a file without `{ARMS_KEY}`")
     data = _merge(data, parse_overrides(list(overrides)))
     return _build(ExperimentConfig, data, "")
 
@@ -349,12 +441,9 @@ def _read_yaml(path: Path) -> dict:
     except files.FileError as e:
         raise ConfigError(str(e)) from None
     try:
-        data = yaml.safe_load(text)
+        data = safe_yaml(text)
     except yaml.YAMLError as e:
-        where = getattr(e, "problem_mark", None)
-        at = f" at line {where.line + 1} column {where.column + 1}" if where is not None else ""
-        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
-        raise ConfigError(f"config file {path}: not valid YAML{at}: {problem}") from None
+        raise ConfigError(f"config file {path}: not valid YAML{_yaml_problem(e)}") from None
     if data is None:
         raise ConfigError(f"config file {path}: holds no settings (only comments or blank lines)")
     if not isinstance(data, dict):
@@ -522,8 +611,8 @@ class StudyConfig:
                 bad(key, f"must be >= 0, got {getattr(self, key)}")
         for prefix in ("base", "grid", "dynamic"):
             duration, window = getattr(self, f"{prefix}_duration"), getattr(self, f"{prefix}_window")
-            if not duration > 0:
-                bad(f"{prefix}_duration", f"must be > 0, got {duration}")
+            if not 0 < duration <= MAX_DURATION:
+                bad(f"{prefix}_duration", f"must lie in (0, {MAX_DURATION:g}] s (rollout.MAX_DURATION), got {duration}")
             if len(window) != 2 or not 0.0 <= window[0] < window[1] <= duration:
                 bad(f"{prefix}_window", f"must be (start, end) with 0 <= start < end <= {prefix}_duration={duration}, got {list(window)}")
         for key, lo, hi in (("grid_damping", 0.0, 10.0), ("grid_noise", 0.0, 1.0)):
@@ -622,6 +711,10 @@ def load_study(path: str | Path | None = None, overrides: list[str] = (), scale:
     else:
         path = Path(path)
         data, source, stem = _read_yaml(path), f"config file {path}", path.stem
+        if ARMS_KEY not in data:
+            raise ConfigError(f"{source}: is not a study: a study file is a sweep with the arms "
+                              f"{' and '.join(STUDY_ARMS)} (an `{ARMS_KEY}` section) and optionally a `study` "
+                              "section, e.g. configs/paper_both.yaml or configs/reproduce_robust.yaml")
     data = dict(data)
     resolved = data.pop("scale", None)  # written by dump_study
     if resolved is not None and resolved != scale:

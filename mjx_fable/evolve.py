@@ -22,6 +22,8 @@ and, once the run ends, `fitness.png` + `fitness.csv` (each run's best and mean 
 
 
 import dataclasses
+import hashlib
+import json
 import sys
 import time
 import warnings
@@ -401,8 +403,31 @@ def has_checkpoint(out: Path) -> bool:
     return npz.exists() or files.previous_path(npz).exists()
 
 
-def save_checkpoint(out: Path, state: EvoState | dict[str, EvoState], generation: int) -> None:
-    """One checksummed file: the state's arrays by tree path and the number of generations done.
+_IDENTITY = "run_identity"
+_SEEDS = "run_seeds"
+
+
+def run_identity(arms: list[tuple[str, config_lib.ExperimentConfig]]) -> str:
+    """The identity a checkpoint carries: the SHA-256 of a run's resolved configs, (arm name, config) per
+    arm ("" for a single run), with evolve.generations left out (a run extended by raising it stays the
+    same run). A resume compares it with the folder's config.yaml / sweep.yaml, so another run's
+    checkpoint (another seed or config), or a config edited after the run began, is refused instead of
+    continued."""
+    doc = [[name, config_lib.to_dict(cfg)] for name, cfg in arms]
+    for _, d in doc:
+        d["evolve"].pop("generations")
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def run_seeds(arms: list[tuple[str, config_lib.ExperimentConfig]]) -> list[int]:
+    """evolve.seed of every arm, named beside the identity in a refusal."""
+    return [cfg.evolve.seed for _, cfg in arms]
+
+
+def save_checkpoint(out: Path, state: EvoState | dict[str, EvoState], generation: int,
+                    identity: str | None = None, seeds: list[int] = ()) -> None:
+    """One checksummed file: the state's arrays by tree path, the number of generations done and the
+    run's identity (run_identity, run_seeds).
 
     `state` is one run's EvoState, or {arm name: EvoState} for a sweep (arrays prefixed "<arm>/"). The
     file is verified after writing; the one it replaces stays as checkpoint.prev.npz (files.save_npz).
@@ -412,6 +437,9 @@ def save_checkpoint(out: Path, state: EvoState | dict[str, EvoState], generation
     for name, st in states.items():
         arrays.update(_state_arrays(st, f"{name}/" if name else ""))
     arrays[_GENERATION] = np.asarray(generation)
+    if identity is not None:
+        arrays[_IDENTITY] = np.asarray(identity)
+        arrays[_SEEDS] = np.asarray(list(seeds), np.int64)
     files.save_npz(Path(out) / CHECKPOINT_FILE, arrays, keep_previous=True)
 
 
@@ -423,16 +451,30 @@ def _note(message: str) -> None:
     print(f"mjx-fable: note: {message}", file=sys.stderr)
 
 
-def load_checkpoint(out: Path, template: EvoState | dict[str, EvoState],
-                    warn: Callable[[str], None] = _warn) -> tuple[EvoState | dict[str, EvoState], int]:
-    """Read `save_checkpoint`'s file into the structure of `template` (one EvoState or {arm: EvoState}).
-    An unreadable newest checkpoint falls back to the previous one (`warn` says so)."""
+def load_checkpoint(out: Path, template: EvoState | dict[str, EvoState], warn: Callable[[str], None] = _warn,
+                    identity: str | None = None, seeds: list[int] = (), saved: Path | None = None,
+                    ) -> tuple[EvoState | dict[str, EvoState], int, bool]:
+    """Read `save_checkpoint`'s file into the structure of `template` (one EvoState or {arm: EvoState}):
+    (state, generations done, whether it carried its run's identity). An unreadable newest checkpoint
+    falls back to the previous one (`warn` says so); one of a newer format is refused (files.load_npz).
+    With `identity`, a checkpoint of another run (run_identity of the config `saved` holds) is refused;
+    one written before checkpoints carried an identity is read, with a warning."""
     npz = Path(out) / CHECKPOINT_FILE
     if not has_checkpoint(out):
         raise FileNotFoundError(f"--resume: no checkpoint in {out} (expected {CHECKPOINT_FILE})")
     arrays, used = files.load_npz(npz, "checkpoint", fallback=True, warn=warn)
     if _GENERATION not in arrays:
         raise config_lib.ConfigError(f"checkpoint {used}: no {_GENERATION} entry; not written by mjx-fable evolve")
+    stored, stored_seeds = arrays.pop(_IDENTITY, None), arrays.pop(_SEEDS, None)
+    if identity is not None and stored is None:
+        warn(f"checkpoint {used} carries no run identity (written by an older mjx_fable): it cannot be checked "
+             f"against {saved or 'the config'}")
+    elif identity is not None and str(stored) != identity:
+        theirs = "" if stored_seeds is None else f", evolve.seed {', '.join(map(str, stored_seeds.tolist()))}"
+        raise files.FileError(
+            f"checkpoint {used}: belongs to another run (config {str(stored)[:12]}{theirs}) than {saved or 'this one'} "
+            f"(config {identity[:12]}, evolve.seed {', '.join(map(str, seeds))}): copied from another run, or the "
+            "config edited after the run began; put the run's own files back, or start a fresh run elsewhere")
     templates = template if isinstance(template, dict) else {"": template}
     states = {}
     for name, tpl in templates.items():
@@ -442,7 +484,7 @@ def load_checkpoint(out: Path, template: EvoState | dict[str, EvoState],
         state = _unflatten(tmpl, mine, used)
         states[name] = state._replace(key=jax.random.wrap_key_data(state.key))
     done = int(arrays[_GENERATION])
-    return (states if isinstance(template, dict) else states[""]), done
+    return (states if isinstance(template, dict) else states[""]), done, stored is not None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -466,13 +508,16 @@ def _num(x) -> float | None:
     return x if np.isfinite(x) else None
 
 
-def _best_genome_doc(problem: Problem, state: EvoState, generation: int) -> dict:
+def _best_genome_doc(problem: Problem, state: EvoState, done: int, scored: np.ndarray) -> dict:
+    """best_genome.json after `done` generations: per run its best genome, its results and `generation`,
+    the generation that scored it (`scored`, -1: none yet, null)."""
     runs = []
     for r in range(problem.cfg.evolve.n_runs):
         x = np.asarray(state.best_x[r], np.float64)  # the scored float32 values, exactly representable
         runs.append(
             {
                 "run": r,
+                "generation": int(scored[r]) if scored[r] >= 0 else None,
                 "distance_m": _num(state.best_distance[r]),
                 "rmse_rad": _num(state.best_rmse[r]),
                 "rmse_window_rad": _num(state.best_rmse_window[r]),
@@ -481,7 +526,7 @@ def _best_genome_doc(problem: Problem, state: EvoState, generation: int) -> dict
         )
     return {
         "experiment": problem.cfg.name,
-        "generation": generation,
+        "generations_done": done,
         "evolve_pid": problem.cfg.evolve.evolve_pid,
         "pid": config_lib.to_dict(problem.cfg.pid) if not problem.cfg.evolve.evolve_pid else "evolved",
         "runs": runs,
@@ -508,8 +553,8 @@ def _with_generations(cfg, n: int):
 
 
 # Files that make a folder another kind of output than the one being started (a run, a sweep, a study).
-_FOREIGN = {"config.yaml": ("sweep.yaml", "study.yaml", "stages.json"),
-            "sweep.yaml": ("config.yaml", "study.yaml", "stages.json")}
+_FOREIGN = {"config.yaml": ("sweep.yaml", "study.yaml", "stages.json", "compare.json"),
+            "sweep.yaml": ("config.yaml", "study.yaml", "stages.json", "compare.json")}
 
 
 def _check_resume(out: Path, saved_file: Path, resume: bool, load_saved: Callable[[], object], wanted) -> bool:
@@ -541,8 +586,24 @@ def _check_resume(out: Path, saved_file: Path, resume: bool, load_saved: Callabl
     )
 
 
-def _check_saved(out: Path, saved_file: Path, resume: bool) -> None:
-    """Before the lock creates the folder: a resume needs a saved config."""
+STUDY_FILE = "study.yaml"  # (study.records.STUDY_FILE: a study folder's marker)
+
+
+def _check_saved(out: Path, saved_file: Path, resume: bool, in_study: bool = False) -> None:
+    """Before the lock creates the folder: a resume needs a saved config; a folder inside a study (its
+    evolution, written only by `reproduce` itself: `in_study`) or an arm of a sweep (written with its
+    sweep) is refused, fresh or resumed: an evolve there would change results the study or the sweep
+    has already used."""
+    out_abs = Path(out).absolute()
+    for above in out_abs.parents:
+        if (above / STUDY_FILE).is_file() and not in_study:
+            raise config_lib.ConfigError(
+                f"{out} lies inside the study {above} (its {STUDY_FILE}): a study's evolution is written only by "
+                f"`mjx-fable reproduce --out {above}`, whose later stages use it; choose a folder outside it")
+    if (out_abs.parent / SWEEP_FILE).is_file():
+        raise config_lib.ConfigError(
+            f"{out} is the arm {out_abs.name} of the sweep {out_abs.parent}: its files are written with the sweep's; "
+            f"continue the sweep with `mjx-fable evolve --out {out_abs.parent} --resume`, or choose another folder")
     if resume and not saved_file.is_file():
         raise FileNotFoundError(f"--resume: {saved_file} not found; nothing to resume in {out}")
 
@@ -634,6 +695,24 @@ def top_individuals(folder: str | Path, run: int, k: int) -> tuple[np.ndarray, n
     return x[picked], d[picked], gen[picked]
 
 
+def _scored_generations(folder: Path, state: EvoState, start: int) -> np.ndarray:
+    """On resume: per run, the generation (< start) that scored the checkpoint's best, found in the
+    individuals log (the same genome, as scored, and the same score); -1 where the log lacks it (a run
+    begun before the log existed)."""
+    n_runs = np.shape(state.best_fitness)[0]
+    out = np.full(n_runs, -1)
+    if not start or not (folder / INDIVIDUALS_FILE).is_file():
+        return out
+    ind = load_individuals(folder)
+    best_x, best_d = np.asarray(state.best_x, np.float32), np.asarray(state.best_distance, np.float64)
+    for r in range(min(n_runs, ind["x"].shape[1])):
+        hit = np.all(ind["x"][:, r] == best_x[r], axis=-1) & (ind["distance"][:, r] == best_d[r])  # (G, P)
+        rows = np.nonzero(np.any(hit, axis=1))[0]
+        if rows.size:
+            out[r] = int(ind["generation"][rows[0]])
+    return out
+
+
 def _trim_log(path: Path, start: int, complete: bool = True) -> None:
     """On resume: keep the log's lines of the generations the checkpoint covers (0 .. start-1), drop any
     later ones and a line cut off by a kill in mid-write, atomically. A log that lacks a covered
@@ -660,6 +739,7 @@ def _run_arms(
     progress: Callable[[int, int, dict], None] | None,
     extend: bool = False,
     one_scan: bool = True,
+    started: Callable[[int, int], None] | None = None,
 ) -> dict[str, Result]:
     """Evolve every arm in lockstep: one jitted call per generation advances all of them.
 
@@ -669,11 +749,12 @@ def _run_arms(
     on stderr says why. Files: each arm's generations.jsonl / best_genome.json / config.yaml in its
     folder, one checkpoint for all of them in `out` (so a sweep resumes as one run). `extend`: a
     resume that raised evolve.generations rewrites the saved configs once the checkpoint has loaded.
+    started(g, total) is called as each generation begins (its evaluation may take minutes).
     """
     t0 = time.perf_counter()
     backend = arms_backend(arms)
     with physics.device(backend):  # native on a GPU machine: the whole evolution on the host
-        return _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend, one_scan)
+        return _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend, one_scan, started)
 
 
 def generation_batch(cfg: config_lib.ExperimentConfig) -> int:
@@ -711,11 +792,12 @@ def _check_memory(arms: list[_Arm], problems: dict[str, Problem], backend: str) 
     others = sum(generation_batch(a.cfg) * per[a.name] for a in arms if a is not big)
     memory.check(key, "one generation" + (f" of arm {big.name} (with the other arms beside it)" if others else ""),
                  generation_batch(big.cfg), per[big.name], physics.on_host(backend),
-                 f"{key} (or evolve.n_runs, the variants)", extra_bytes=others)
+                 f"{key} (or evolve.n_runs, the variants)", extra_bytes=others,
+                 parts=memory.rollout_parts(problems[big.name].spec))
 
 
-def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=False, one_scan=True
-                 ) -> dict[str, Result]:
+def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=False, one_scan=True,
+                 started=None) -> dict[str, Result]:
     # Every config problem surfaces here, before anything is written.
     problems = {a.name: build_problem(_with_backend(a.cfg, backend)) for a in arms}
     # The engine each arm steps ("mixed": each arm's own), returned in its Result for the caller's record.
@@ -726,7 +808,10 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
         files.check_writable(folder)  # before compiling: a folder that cannot be written fails now
     states = {a.name: init_state(problems[a.name], strategies[a.name], jax.random.key(a.cfg.evolve.seed)) for a in arms}
     generations = arms[0].cfg.evolve.generations
+    identity, seeds = run_identity([(a.name, a.cfg) for a in arms]), run_seeds([(a.name, a.cfg) for a in arms])
     start = 0
+    # The generation that scored each run's best so far (-1: none), for best_genome.json.
+    scored = {a.name: np.full(a.cfg.evolve.n_runs, -1) for a in arms}
     if not resume:
         for a in arms:
             files.atomic_write(a.folder / "config.yaml", config_lib.dump(a.cfg))
@@ -734,11 +819,21 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
                 files.atomic_write(a.folder / log, "", kind=f"{files.kind_of(log)}-new")
         write_config()
     else:
-        states, start = load_checkpoint(out, states)
+        # Everything is checked before anything is written: the checkpoint is this run's, the logs cover it.
+        saved = out / (SWEEP_FILE if arms[0].name else "config.yaml")
+        states, start, identified = load_checkpoint(out, states, identity=identity, seeds=seeds, saved=saved)
+        for a in arms:
+            if identified and start and not (a.folder / INDIVIDUALS_FILE).exists():
+                raise files.FileError(f"log {a.folder / INDIVIDUALS_FILE}: missing, but the checkpoint covers {start} "
+                                      "generation(s); restore it (it is never recreated partial), or start a fresh run")
         for a in arms:  # drop log lines written after the checkpoint (a kill between log and checkpoint)
             _trim_log(a.folder / "generations.jsonl", start)
             if (a.folder / INDIVIDUALS_FILE).exists():  # (runs begun before it existed log from their resume on)
-                _trim_log(a.folder / INDIVIDUALS_FILE, start, complete=False)
+                _trim_log(a.folder / INDIVIDUALS_FILE, start, complete=identified)
+            scored[a.name] = _scored_generations(a.folder, states[a.name], start)
+            if start and not (a.folder / "best_genome.json").is_file():  # deleted: restored from the checkpoint
+                files.write_json(a.folder / "best_genome.json",
+                                 _best_genome_doc(problems[a.name], states[a.name], start, scored[a.name]))
         if extend:  # evolve.generations raised on resume: the run's configs record the new count
             for a in arms:
                 files.atomic_write(a.folder / "config.yaml", config_lib.dump(a.cfg))
@@ -753,8 +848,12 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
     generation = jax.jit(sweep_generation_fn(problems, strategies, one_scan))
 
     for g in range(start, generations):
+        if started is not None:
+            started(g, generations)
         tg = time.perf_counter()
         outs = generation(states)
+        for name, (st, _) in outs.items():
+            scored[name] = np.where(np.asarray(st.best_fitness) < np.asarray(states[name].best_fitness), g, scored[name])
         states = {name: st for name, (st, _) in outs.items()}
         logs = jax.device_get({name: lg for name, (_, lg) in outs.items()})
         wall = time.perf_counter() - tg
@@ -765,8 +864,9 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
                 rows[a.name] = row = _log_row(g, a.cfg, state, log, wall)
                 files.append_line(a.folder / "generations.jsonl", row)
                 files.append_line(a.folder / INDIVIDUALS_FILE, _individuals_row(g, log))
-                files.write_json(a.folder / "best_genome.json", _best_genome_doc(problems[a.name], state, g))
-            save_checkpoint(out, states if arms[0].name else states[""], g + 1)
+                files.write_json(a.folder / "best_genome.json", _best_genome_doc(problems[a.name], state, g + 1,
+                                                                                 scored[a.name]))
+            save_checkpoint(out, states if arms[0].name else states[""], g + 1, identity, seeds)
         except files.FileError as e:
             raise files.FileError(
                 f"{e}. Generation {g} is lost, the {g} before it are safe in {out / CHECKPOINT_FILE} (or its .prev); "
@@ -774,16 +874,18 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
         if progress is not None:
             progress(g + 1, generations, rows)
 
-    histories = {a.name: write_fitness_figure(a.folder, a.name or a.cfg.name) for a in arms}
+    # The figure is drawn when the run ends; a resume with nothing left to run only reads the history.
+    histories = {a.name: (fitness_history(a.folder) if start == generations and (a.folder / f"{FITNESS_FIGURE}.png").is_file()
+                          else write_fitness_figure(a.folder, a.name or a.cfg.name)) for a in arms}
     wall = time.perf_counter() - t0
     return {
         a.name: Result(
             out=a.folder,
             generations=generations,
             best_distance=np.asarray(states[a.name].best_distance),
-            best_genome=_best_genome_doc(problems[a.name], states[a.name], generations - 1)["runs"],
+            best_genome=_best_genome_doc(problems[a.name], states[a.name], generations, scored[a.name])["runs"],
             wall_s=wall,
-            best_generation=best_generations(histories[a.name]),
+            best_generation=[int(g) if g >= 0 else None for g in scored[a.name]],
             physics=[engines[a.name]],
             resumed_at=start,
         )
@@ -821,15 +923,6 @@ def fitness_history(folder: str | Path) -> dict[str, np.ndarray]:
             "mean": np.asarray([[num(r["mean_distance"]) for r in rows]])}
 
 
-def best_generations(history: dict[str, np.ndarray]) -> list[int | None]:
-    """Per run: the first generation whose best score is the run's best (None: no generation walked)."""
-    out = []
-    for b in history["best"]:
-        ok = np.isfinite(b) & (b > 0)
-        out.append(int(history["generation"][np.argmax(np.where(ok, b, -np.inf))]) if ok.any() else None)
-    return out
-
-
 def write_fitness_figure(folder: str | Path, title: str) -> dict[str, np.ndarray]:
     """fitness.png + fitness.csv in `folder` (plots.evolution_fitness of fitness_history); returns the history."""
     history = fitness_history(folder)
@@ -844,8 +937,10 @@ def run(
     out: str | Path,
     resume: bool = False,
     progress: Callable[[int, int, dict], None] | None = None,
+    started: Callable[[int, int], None] | None = None,
 ) -> Result:
-    """Run (or resume) an evolution into folder `out`. progress(done, total, row) after each generation.
+    """Run (or resume) an evolution into folder `out`. progress(done, total, row) after each generation,
+    started(g, total) as each begins.
 
     The folder is locked for the whole run (files.folder_lock: a second writer is refused). A resume
     needs the saved config, except that evolve.generations may be raised (the run is extended and its
@@ -856,7 +951,7 @@ def run(
     with files.folder_lock(out):  # one writer per folder, for the whole run
         extend = _check_resume(out, config_path, resume, lambda: config_lib.load(config_path), cfg)
         report = None if progress is None else (lambda done, total, rows: progress(done, total, rows[""]))
-        return _run_arms([_Arm("", cfg, out)], out, resume, lambda: None, report, extend)[""]
+        return _run_arms([_Arm("", cfg, out)], out, resume, lambda: None, report, extend, started=started)[""]
 
 
 SWEEP_FILE = "sweep.yaml"
@@ -868,18 +963,21 @@ def run_sweep(
     resume: bool = False,
     progress: Callable[[int, int, dict], None] | None = None,
     one_scan: bool = True,
+    started: Callable[[int, int], None] | None = None,
+    in_study: bool = False,
 ) -> dict[str, Result]:
     """Run (or resume) a sweep of named arms into `out`: `out/sweep.yaml`, `out/checkpoint.npz` and one
     folder per arm (`out/<arm>/`: config.yaml, generations.jsonl, best_genome.json, readable on its own,
     e.g. by `mjx-fable evaluate out/<arm>`). progress(done, total, {arm: row}) after each generation.
     Locked and resumed (evolve.generations raised in every arm included) as `run`. The arms' rollouts
     step in one scan where they can (`one_scan_problem`); `one_scan=False` keeps one scan per arm (the
-    same results: `mjx-fable bench --part sweep` times both)."""
+    same results: `mjx-fable bench --part sweep` times both). `in_study`: the sweep is a study's evolution,
+    run by `reproduce` (a folder inside a study is refused otherwise)."""
     out = Path(out)
     sweep_path = out / SWEEP_FILE
-    _check_saved(out, sweep_path, resume)
+    _check_saved(out, sweep_path, resume, in_study)
     with files.folder_lock(out):  # one writer per folder (the arms' folders are inside it), for the whole run
         extend = _check_resume(out, sweep_path, resume, lambda: config_lib.load_sweep(sweep_path), sweep)
         arms = [_Arm(name, cfg, out / name) for name, cfg in sweep.arms]
         return _run_arms(arms, out, resume, lambda: files.atomic_write(sweep_path, config_lib.dump_sweep(sweep)),
-                         progress, extend, one_scan)
+                         progress, extend, one_scan, started)

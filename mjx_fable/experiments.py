@@ -90,7 +90,8 @@ def evaluate_genome(
         call = rollout.for_call(spec, repeats * n_grid)  # one call: every rollout at once
         memory.check("--repeats", f"{repeats:,} repeats x {n_grid} robots x frictions in one call", repeats * n_grid,
                      memory.rollout_bytes(call), physics.on_host(call.backend),
-                     "--repeats (or the robots and frictions: --damping, --noise, --friction)")
+                     "--repeats (or the robots and frictions: --damping, --noise, --friction)",
+                     parts=memory.rollout_parts(call))
         base = robot.grid(vcfg.hip_damping, vcfg.noise_level, vcfg.friction)
         n_base = base.hip_damping.shape[0]
         variants = jax.tree.map(lambda a: jnp.concatenate([a] * repeats), base)  # repeat-major
@@ -332,7 +333,7 @@ def _check_chunk(spec: rollout.RolloutSpec, per_device: int, max_batch: int) -> 
     lower = ("study.max_batch (0: the largest chunk that fits)" if max_batch else
              "the test's duration or study.trace_every (one rollout does not fit)")
     memory.check("study.max_batch", f"a chunk of {per_device:,} rollouts per call", per_device,
-                 memory.rollout_bytes(spec), on_host, lower)
+                 memory.rollout_bytes(spec), on_host, lower, parts=memory.rollout_parts(spec))
 
 
 def robot_population(n: int, seed: int, damping_range=robot.PERTURBED_DAMPING,

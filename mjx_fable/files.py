@@ -66,6 +66,11 @@ class FileError(ValueError):
     """A file the tool reads or writes is unusable; the message names the file and the problem."""
 
 
+class NewerFormatError(FileError):
+    """A file written in a newer format than this mjx_fable reads: refused, never replaced or worked around
+    (a checkpoint's fallback to its previous one does not apply: the newer file would be overwritten)."""
+
+
 # ---------------------------------------------------------------------------------------------
 # Fault hooks
 
@@ -77,16 +82,24 @@ def _kill() -> None:  # replaced by in-process tests
     os.kill(os.getpid(), signal.SIGKILL)
 
 
-def _armed(point: str) -> bool:
+def fault_spec() -> list[tuple[str, int]]:
+    """MJX_FABLE_FAULT parsed: [(point, n)]; FileError naming the variable when it is malformed (the CLI
+    checks it before a command runs, so a typo never surfaces in the middle of a write)."""
     spec = os.environ.get(FAULT_ENV, "")
-    if not spec:
+    out = []
+    for item in spec.split(",") if spec.strip() else ():
+        name, at, nth = item.strip().partition("@")
+        if not name or (at and not nth.strip().isdigit()) or (nth.strip() and int(nth) < 1):
+            raise FileError(f"{FAULT_ENV}: expected point[@n][,point[@n]...] with n >= 1 (a test hook), got {spec!r}")
+        out.append((name, int(nth) if nth.strip() else 1))
+    return out
+
+
+def _armed(point: str) -> bool:
+    if not os.environ.get(FAULT_ENV, ""):
         return False
     _fault_counts[point] += 1
-    for item in spec.split(","):
-        name, _, nth = item.strip().partition("@")
-        if name == point and _fault_counts[point] == int(nth or 1):
-            return True
-    return False
+    return any(name == point and _fault_counts[point] == nth for name, nth in fault_spec())
 
 
 def fault(point: str) -> None:
@@ -219,6 +232,8 @@ def check_writable(folder: str | Path) -> Path:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise FileError(f"output folder {folder} cannot be created: {_why(e)}") from None
+    if not folder.is_dir():
+        raise FileError(f"output folder {folder} is not a folder")
     probe = folder / f".mjx_fable_write_probe_{os.getpid()}"
     try:
         with _open(probe, "wb") as f:
@@ -228,8 +243,24 @@ def check_writable(folder: str | Path) -> Path:
     except OSError as e:
         raise FileError(f"output folder {folder} is not writable: {_why(e)}") from None
     finally:
-        probe.unlink(missing_ok=True)
+        try:  # (on a read-only file system removing the probe fails too: the error above is the one to tell)
+            probe.unlink(missing_ok=True)
+        except OSError:
+            pass
     return folder
+
+
+def check_output_file(path: str | Path, flag: str, force: bool = False) -> Path:
+    """An output file named on the command line (`flag`), checked before any work: not empty, not a folder,
+    not a file of a run or study without `force` (check_replaceable), its folder writable."""
+    if not str(path).strip():
+        raise FileError(f"{flag}: an empty path")
+    path = Path(path)
+    if path.is_dir():
+        raise FileError(f"{flag} {path}: is a folder; name a file")
+    check_replaceable(path, force)
+    check_writable(path.parent)
+    return path
 
 
 LOCK_FILE = ".mjx_fable.lock"
@@ -244,15 +275,56 @@ def _holder(fd: int) -> str:
         return "a process that is just starting"
 
 
+def _held_by_another(lock: Path) -> str | None:
+    """The holder of the lock file `lock` when another process holds it (None: free, gone, or this process's)."""
+    try:
+        fd = os.open(lock, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return None  # free (released at once by the close below)
+    except OSError as e:
+        if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
+            return None
+        try:
+            if json.loads(os.pread(fd, 4096, 0).decode("utf-8")).get("pid") == os.getpid():
+                return None  # this process holds it (a study writing its own evolution)
+        except (OSError, ValueError, AttributeError):
+            pass
+        return _holder(fd)
+    finally:
+        os.close(fd)
+
+
+def _check_nested(folder: Path) -> None:
+    """FileError when another process writes a folder that contains `folder` or lies inside it (two levels
+    down: a study's evolution, a sweep's arms): one writer per tree, not only per folder."""
+    folder = folder.absolute()
+    for above in folder.parents:
+        who = _held_by_another(above / LOCK_FILE)
+        if who is not None:
+            raise FileError(f"output folder {folder} lies inside {above}, which another mjx-fable process is writing "
+                            f"({who}); wait for it to finish or choose a folder outside it")
+    for lock in (*folder.glob(f"*/{LOCK_FILE}"), *folder.glob(f"*/*/{LOCK_FILE}")):
+        who = _held_by_another(lock)
+        if who is not None:
+            raise FileError(f"output folder {folder} holds {lock.parent}, which another mjx-fable process is writing "
+                            f"({who}); wait for it to finish or choose another folder")
+
+
 @contextlib.contextmanager
 def folder_lock(folder: str | Path, command: str | None = None):
     """Hold an exclusive lock on the output folder `folder` (created if needed) while the block runs.
 
     The lock is `fcntl.flock` on `folder/.mjx_fable.lock`, which holds the holder's pid, `command`
     (default: this process's command line) and start time; the file is removed on release. A folder
-    another process holds raises FileError naming the folder and the holder. The kernel drops a
+    another process holds raises FileError naming the folder and the holder, and so does a folder inside one
+    another process holds, or one holding such a folder (`_check_nested`). The kernel drops a
     flock when its process dies, so a killed process never leaves a stale lock (its lock file stays
     until the next holder's release). Locks are per open file: do not nest two on one folder."""
+    _check_nested(Path(folder))  # before the folder is created
+    created = not Path(folder).exists()
     folder = check_writable(folder)
     path = folder / LOCK_FILE
     while True:
@@ -291,15 +363,20 @@ def folder_lock(folder: str | Path, command: str | None = None):
         except OSError:
             pass
         os.close(fd)
+        if created:  # a command refused before it wrote anything leaves no empty folder behind
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # (only if empty)
 
 
-# Files whose presence makes a folder a run (`evolve`), a sweep or a study (`reproduce`).
-RUN_MARKERS = ("config.yaml", "sweep.yaml", "generations.jsonl", "checkpoint.npz", "study.yaml", "stages.json")
+# Files whose presence makes a folder a run (`evolve`), a sweep, a study (`reproduce`) or a comparison
+# (`compare`).
+RUN_MARKERS = ("config.yaml", "sweep.yaml", "generations.jsonl", "checkpoint.npz", "study.yaml", "stages.json",
+               "compare.json")
 
 
 def run_folder_of(path: str | Path) -> Path | None:
-    """The run or study folder that the file `path` lies in (its folder or the one above, e.g. a study's
-    grid/), or None."""
+    """The run, study or comparison folder that the file `path` lies in (its folder or the one above, e.g. a
+    study's grid/ or a comparison's figures/), or None."""
     for folder in list(Path(path).absolute().parents)[:2]:
         if any((folder / m).is_file() for m in RUN_MARKERS):
             return folder
@@ -354,9 +431,18 @@ def check_version(doc: Any, path: Path, what: str) -> int:
     if not isinstance(v, int) or isinstance(v, bool) or v < 0:
         raise FileError(f"{what} {path}: {VERSION_KEY} {v!r} is not a version number")
     if v > FORMAT_VERSION:
-        raise FileError(f"{what} {path}: written in format {v} by a newer mjx_fable; this one reads formats up to "
-                        f"{FORMAT_VERSION} (upgrade mjx_fable)")
+        raise NewerFormatError(f"{what} {path}: written in format {v} by a newer mjx_fable; this one reads formats up "
+                               f"to {FORMAT_VERSION} (upgrade mjx_fable)")
     return v
+
+
+def _json(text: str, path: Path, what: str, line: int | None = None):
+    """json.loads, with a document nested too deeply for Python's recursion one FileError (never a traceback)."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        where = f" line {line}" if line is not None else ""
+        raise FileError(f"{what} {path}:{where} nested too deeply (not written by mjx_fable)") from None
 
 
 def read_json(path: str | Path, what: str, keys: Iterable[str] = ()) -> dict:
@@ -364,7 +450,7 @@ def read_json(path: str | Path, what: str, keys: Iterable[str] = ()) -> dict:
     path = Path(path)
     text = read_text(path, what)
     try:
-        doc = json.loads(text)
+        doc = _json(text, path, what)
     except json.JSONDecodeError as e:
         cut = " (cut off?)" if e.pos >= len(text.rstrip()) - 1 else ""
         raise FileError(f"{what} {path}: not JSON at line {e.lineno} column {e.colno}{cut}") from None
@@ -399,9 +485,11 @@ def read_jsonl(path: str | Path, what: str, keys: Iterable[str] = (), cut_last_o
             continue
         last = i == len(lines) - 1 or (i == len(lines) - 2 and not lines[-1])
         try:
-            row = json.loads(line)
+            row = _json(line, path, what, i + 1)
             if not isinstance(row, dict):
                 raise ValueError
+        except FileError:
+            raise
         except ValueError:
             if cut_last_ok and last:
                 break
@@ -485,8 +573,8 @@ def _read_npz(path: Path, what: str) -> dict[str, np.ndarray]:
         raise FileError(f"{what} {path}: truncated or damaged ({type(e).__name__}: {e})") from None
     version = int(arrays.pop(_NPZ_VERSION)) if _NPZ_VERSION in arrays else 0
     if version > FORMAT_VERSION:
-        raise FileError(f"{what} {path}: written in format {version} by a newer mjx_fable; this one reads formats up "
-                        f"to {FORMAT_VERSION} (upgrade mjx_fable)")
+        raise NewerFormatError(f"{what} {path}: written in format {version} by a newer mjx_fable; this one reads "
+                               f"formats up to {FORMAT_VERSION} (upgrade mjx_fable; it is never overwritten)")
     if _CHECKSUM in arrays:
         stored = str(arrays.pop(_CHECKSUM))
         if _digest({**arrays, _NPZ_VERSION: np.asarray(version)}) != stored:
@@ -499,10 +587,13 @@ def _read_npz(path: Path, what: str) -> dict[str, np.ndarray]:
 def load_npz(path: str | Path, what: str, fallback: bool = False,
              warn: Callable[[str], None] | None = None) -> tuple[dict[str, np.ndarray], Path]:
     """(arrays, the file they came from). With `fallback`, an unreadable or missing file falls back to
-    `previous_path(path)`, and `warn` is told why."""
+    `previous_path(path)`, and `warn` is told why; a file of a newer format never does (NewerFormatError:
+    going on from the previous one would overwrite it)."""
     path = Path(path)
     try:
         return _read_npz(path, what), path
+    except NewerFormatError:
+        raise
     except FileError as e:
         prev = previous_path(path)
         if not fallback or not prev.is_file():

@@ -275,10 +275,11 @@ def from_dict(spec: GenomeSpec, d: Mapping[str, float]) -> np.ndarray:
         raise ValueError(f"genome: unknown key(s) {unknown}; expected {list(spec.names)}")
     values = []
     for name in spec.names:
-        try:
-            values.append(float(d[name]))
-        except (TypeError, ValueError):
-            raise ValueError(f"genome: {name} = {d[name]!r} is not a number") from None
+        v = d[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            # (float(true) is 1.0 and float("4") is 4.0: a genome file holds numbers, nothing read as one)
+            raise ValueError(f"genome: {name} = {v!r} is not a number")
+        values.append(float(v))
     x = np.array(values)
     validate_physical(spec, x)
     return x

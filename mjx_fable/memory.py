@@ -45,6 +45,23 @@ def trace_bytes(records: int, itemsize: int) -> int:
     return int(records) * TRACE_NUMBERS * int(itemsize)
 
 
+# What makes a rollout's memory large (rollout_parts' keys), in words, and what to change about it.
+PARTS = {
+    "physics": ("the physics state", None),
+    "cerebellum.max_rfs": ("the cerebellum's receptive-field slots", "cerebellum.max_rfs"),
+    "trace": ("its trace", "the rollout's duration (or raise its trace_every)"),
+}
+
+
+def rollout_parts(spec) -> dict[str, int]:
+    """rollout_bytes split by what sizes it (PARTS' keys)."""
+    dtype = spec.data0.qpos.dtype
+    records = spec.n_steps // spec.block if spec.cfg.trace_every else 0
+    ctrl = tree_bytes(jax.eval_shape(lambda: spec.controller.init(dtype)))
+    return {"physics": MEMORY_PER_CARRY * tree_bytes(spec.data0), "cerebellum.max_rfs": MEMORY_PER_CARRY * ctrl,
+            "trace": 2 * trace_bytes(records, np.dtype(dtype).itemsize)}
+
+
 def rollout_bytes(spec) -> int:
     """Estimated bytes one rollout needs in a batched program of `spec` (on the device it runs on)."""
     records = spec.n_steps // spec.block if spec.cfg.trace_every else 0
@@ -93,12 +110,25 @@ def size(n_bytes: float) -> str:
     return f"{int(n_bytes)} B"
 
 
-def check(key: str, what: str, n: int, per_rollout: float, on_host: bool, lower: str, extra_bytes: float = 0.0) -> None:
+def check(key: str, what: str, n: int, per_rollout: float, on_host: bool, lower: str, extra_bytes: float = 0.0,
+          parts: dict[str, float] | None = None) -> None:
     """ConfigError unless `n` rollouts of `per_rollout` bytes (plus `extra_bytes`) fit in the free memory
-    `available_bytes(on_host)`. The message names `key` and what to lower."""
+    `available_bytes(on_host)`. The message names `key` and what to lower; with `parts` (rollout_parts),
+    the part that dominates a rollout is named too, and where one rollout alone cannot fit it is the
+    key to lower (a huge cerebellum.max_rfs is not fixed by a smaller population)."""
     need = float(n) * float(per_rollout) + float(extra_bytes)
     free = available_bytes(on_host)
-    if need > free:
-        raise ConfigError(
-            f"{key}: {what} ({n:,} rollouts x {size(per_rollout)}) needs about {size(need)} of memory (estimated), "
-            f"more than the {size(free)} free {where(on_host)}; lower {lower}")
+    if need <= free:
+        return
+    big, big_bytes = max((parts or {"physics": 0.0}).items(), key=lambda kv: kv[1])
+    words, fix = PARTS[big]
+    dominates = parts is not None and fix is not None and big_bytes >= 0.5 * per_rollout
+    if dominates and per_rollout > free:  # no count of rollouts fits: name what makes one rollout large
+        lead = big if fix == big else key  # a config key leads the line when it is what to lower
+        raise ConfigError(f"{lead}: one rollout alone needs about "
+                          f"{size(per_rollout)} of memory (estimated; mostly {words}), more than the {size(free)} free "
+                          f"{where(on_host)}; lower {fix}")
+    mostly = f"; each rollout's {size(per_rollout)} is mostly {words} ({fix})" if dominates else ""
+    raise ConfigError(
+        f"{key}: {what} ({n:,} rollouts x {size(per_rollout)}) needs about {size(need)} of memory (estimated), "
+        f"more than the {size(free)} free {where(on_host)}; lower {lower}{mostly}")

@@ -313,6 +313,7 @@ NOMINAL_DAMPING = 0.15  # N m s/rad, the SDF's hip damping (the nominal robot)
 # N m s/rad and encoder noise ~ U(PERTURBED_NOISE) (a fraction of the signal).
 PERTURBED_DAMPING = (0.08, 0.25)
 PERTURBED_NOISE = (0.0, 0.10)
+MAX_DAMPING = 10.0  # N m s/rad, the largest hip damping any command accepts (66 x the nominal robot's)
 
 
 class Variant(NamedTuple):
@@ -351,14 +352,14 @@ def make_variant(
         schedule = tuple((float(t), float(mu)) for t, mu in friction)
     times = np.array([t for t, _ in schedule])
     values = np.array([mu for _, mu in schedule])
-    if times.size == 0 or times[0] != 0.0 or np.any(np.diff(times) <= 0):
+    if times.size == 0 or times[0] != 0.0 or not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
         raise ValueError(f"friction schedule: times must start at 0 and increase strictly, got {times.tolist()}")
-    if np.any(values < 0) or np.any(values > 5):
+    if not np.all((values >= 0) & (values <= 5)):  # (NaN fails too)
         raise ValueError(f"friction schedule: coefficients must lie in [0, 5], got {values.tolist()}")
     if not 0.0 <= noise_level <= 1.0:
         raise ValueError(f"noise_level must lie in [0, 1] (fraction of the signal), got {noise_level}")
-    if hip_damping < 0:
-        raise ValueError(f"hip_damping must be >= 0, got {hip_damping}")
+    if not 0.0 <= hip_damping <= MAX_DAMPING:  # (NaN fails too)
+        raise ValueError(f"hip_damping must lie in [0, {MAX_DAMPING:g}] N m s/rad, got {hip_damping}")
     return Variant(
         hip_damping=jnp.asarray(hip_damping, _real()),
         noise_level=jnp.asarray(noise_level, _real()),

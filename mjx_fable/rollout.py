@@ -40,6 +40,11 @@ from mjx_fable.control import cerebellum, cpg, pid
 # Any velocity component (m/s or rad/s, free joint included) above this, or a non-finite state,
 # marks a rollout as exploded.
 EXPLODED_QVEL = 1e3
+# The longest rollout any command accepts (rollout.duration, the study's durations, render --seconds,
+# bench's horizons): one hour of simulated walking, 30 times the paper's longest test. Control steps are
+# counted in int32 (the scan's k); a bound far below its overflow keeps every count exact and a typo
+# (1e8 s) from running for days.
+MAX_DURATION = 3600.0  # s
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,8 +74,8 @@ class RolloutConfig:
         def bad(key, msg):
             raise ValueError(f"rollout.{key}: {msg}")
 
-        if not self.duration > 0:
-            bad("duration", f"must be > 0 s, got {self.duration}")
+        if not 0 < self.duration <= MAX_DURATION:
+            bad("duration", f"must lie in (0, {MAX_DURATION:g}] s (rollout.MAX_DURATION), got {self.duration}")
         end = self.duration if self.window_end is None else self.window_end
         if not 0.0 <= self.window_start < end:
             bad("window_start", f"must lie in [0, window_end={end}), got {self.window_start}")

@@ -114,8 +114,8 @@ def test_a_kill_at_any_write_resumes_to_the_uninterrupted_result(point, referenc
     # What the kill left is whole: the best genome the last completed write put there, never part of one
     # (generation 0's when killed in generation 1's write of it or before it; `checkpoint:previous` is
     # reached only from generation 2 on, the first checkpoint having no predecessor).
-    doc = files.read_json(out / "best_genome.json", "genome file", keys=("generation", "runs"))
-    assert doc["generation"] == {"best_genome:replaced": 1, "checkpoint:previous": 2}.get(
+    doc = files.read_json(out / "best_genome.json", "genome file", keys=("generations_done", "runs"))
+    assert doc["generations_done"] - 1 == {"best_genome:replaced": 1, "checkpoint:previous": 2}.get(
         point, 1 if point.startswith("checkpoint:") else 0)
     monkeypatch.delenv(files.FAULT_ENV)
     evolve.run(cfg, out, resume=True)
@@ -292,7 +292,7 @@ def _flip_array(ck: Path) -> bytes:
 @pytest.mark.parametrize("kind, message", [
     ("empty", "is empty"), ("truncated", "not an npz archive|truncated or damaged"), ("garbage", "not an npz archive"),
     ("pickle", "not an npz archive"), ("object array", "pickled (object) data"), ("newer format", "newer mjx_fable"),
-    ("flipped array", "checksum mismatch"), ("another kind", "not written by mjx-fable evolve"), ("another config", "has shape"),
+    ("flipped array", "checksum mismatch"), ("another kind", "not written by mjx-fable evolve"), ("another config", "belongs to another run (config"),
 ])
 def test_a_bad_checkpoint_is_named_and_nothing_is_overwritten(kind, message, reference, tmp_path, tmp_path_factory,
                                                                monkeypatch, capsys):

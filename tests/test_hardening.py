@@ -133,7 +133,7 @@ def test_a_lock_is_exclusive_within_one_process_too_and_released_on_error(tmp_pa
             raise RuntimeError
     with files.folder_lock(tmp_path / "f"):  # free again
         assert json.loads((tmp_path / "f" / files.LOCK_FILE).read_text())["pid"] == os.getpid()
-    assert not list((tmp_path / "f").iterdir())
+    assert not (tmp_path / "f").exists()  # the lock created the folder, and removed it empty
 
 
 # ---------------------------------------------------------------------------------------------

@@ -33,7 +33,6 @@ damping and friction go to.
 """
 
 import contextlib
-import os
 from typing import Any, Callable, NamedTuple, Protocol
 
 import jax
@@ -121,15 +120,21 @@ def resolve(backend: str, batch: int = 1, sharded: bool = False) -> str:
 NATIVE_BATCH_PER_THREAD = 16
 
 
+MAX_BATCH_ENV = "MJX_FABLE_NATIVE_MAX_BATCH"
+
+
 def native_max_batch() -> int:
     """The largest batch auto steps natively on an accelerator machine (see NATIVE_BATCH_PER_THREAD)."""
-    env = os.environ.get("MJX_FABLE_NATIVE_MAX_BATCH")
-    if env is not None:
-        try:
-            return max(0, int(env))
-        except ValueError:
-            raise ConfigError(f"MJX_FABLE_NATIVE_MAX_BATCH: expected an integer, got {env!r}") from None
-    return NATIVE_BATCH_PER_THREAD * native.default_threads()
+    env = native.env_int(MAX_BATCH_ENV, 0)
+    return env if env is not None else NATIVE_BATCH_PER_THREAD * native.default_threads()
+
+
+def check_environment() -> None:
+    """ConfigError naming the variable when MJX_FABLE_NATIVE_THREADS or MJX_FABLE_NATIVE_MAX_BATCH is set but
+    not a valid integer. Commands check them at their start: a machine whose physics would never read one
+    (MAX_BATCH on a CPU machine) still tells the user it is wrong, not ignore it."""
+    native.default_threads()
+    native_max_batch()
 
 
 def choose(backend: str, batch: int, sharded: bool = False) -> str:

@@ -41,6 +41,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+from mjx_fable.errors import ConfigError
 from mjx_fable.physics import native_ffi
 
 NAME = "native"
@@ -56,11 +57,29 @@ class NativeState(NamedTuple):
     qvel: jax.Array  # (nv,)
 
 
+THREADS_ENV = "MJX_FABLE_NATIVE_THREADS"
+
+
+def env_int(name: str, low: int) -> int | None:
+    """The integer environment variable `name` (None when unset or empty); ConfigError naming it when it is
+    not an integer >= `low`."""
+    env = os.environ.get(name, "").strip()
+    if not env:
+        return None
+    try:
+        value = int(env)
+    except ValueError:
+        raise ConfigError(f"{name}: expected an integer >= {low}, got {env!r}") from None
+    if value < low:
+        raise ConfigError(f"{name}: expected an integer >= {low}, got {value}")
+    return value
+
+
 def default_threads() -> int:
     """Threads of the native pool: `MJX_FABLE_NATIVE_THREADS`, else every core this process may use."""
-    env = os.environ.get("MJX_FABLE_NATIVE_THREADS")
-    if env:
-        return max(1, int(env))
+    env = env_int(THREADS_ENV, 1)
+    if env is not None:
+        return env
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux

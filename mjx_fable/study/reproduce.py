@@ -117,7 +117,7 @@ def stage_evolve(ctx: Context) -> StageResult:
         ctx.log(f"  evolution: generation {done}/{total}: " + ", ".join(
             f"{arm} best-so-far {row['best_so_far']:.3f} m" for arm, row in rows.items()))
 
-    results = evolve.run_sweep(ctx.study.sweep, ctx.evolution, resume=resume, progress=progress)
+    results = evolve.run_sweep(ctx.study.sweep, ctx.evolution, resume=resume, progress=progress, in_study=True)
     summary = {arm: {"best_distance_m": r.best_distance.tolist()} for arm, r in results.items()}
     start = max(r.resumed_at for r in results.values())
     if start:
