@@ -9,6 +9,8 @@ Library API (see README):
 """
 
 import contextlib
+import importlib.abc
+import importlib.machinery
 import importlib.metadata
 import io
 import os
@@ -47,16 +49,50 @@ _GL_OK = ("", "glfw", "egl", "osmesa", "glx", "enable", "enabled", "on", "true",
 _gl = os.environ.get("MUJOCO_GL")
 INVALID_MUJOCO_GL = _gl if (sys.platform.startswith("linux") and _gl is not None
                             and _gl.lower().strip() not in _GL_OK) else None
-if INVALID_MUJOCO_GL is not None:
-    os.environ["MUJOCO_GL"] = "disable"
 
-# mujoco-mjx prints "Failed to import warp" on import when its optional Warp backend is absent;
-# the JAX backend used here does not need it, so keep that line out of users' output.
-try:
-    with contextlib.redirect_stdout(io.StringIO()):
-        from mujoco import mjx as _mjx  # noqa: F401
-finally:
-    if INVALID_MUJOCO_GL is not None:
-        os.environ["MUJOCO_GL"] = INVALID_MUJOCO_GL
+
+# MuJoCo and JAX take seconds to import; the command line answers --help and argument errors without
+# them (mjx_fable.cli imports the rest only for the command that runs). So MuJoCo is not imported here:
+# a finder on sys.meta_path wraps its first import, wherever it happens, in the two guards above and
+# below, (1) MUJOCO_GL set to "disable" while `mujoco` itself loads when its value is one MuJoCo refuses,
+# (2) stdout silenced while `mujoco.mjx` loads (it prints "Failed to import warp" when its optional Warp
+# backend is absent; the JAX backend used here does not need it). Both then behave as if imported here.
+class _MujocoImportGuard(importlib.abc.MetaPathFinder):
+    """Finds `mujoco` and `mujoco.mjx` as the path finder does, and loads them under the guards above."""
+
+    GUARDED = ("mujoco", "mujoco.mjx")
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname not in self.GUARDED:
+            return None
+        spec = importlib.machinery.PathFinder.find_spec(fullname, path)
+        if spec is not None and spec.loader is not None:
+            spec.loader = _GuardedLoader(spec.loader, fullname)
+        return spec
+
+
+class _GuardedLoader(importlib.abc.Loader):
+    def __init__(self, loader, name: str):
+        self._loader, self._name = loader, name
+
+    def create_module(self, spec):
+        return self._loader.create_module(spec)
+
+    def exec_module(self, module):
+        if self._name == "mujoco.mjx":
+            with contextlib.redirect_stdout(io.StringIO()):
+                self._loader.exec_module(module)
+            return
+        if INVALID_MUJOCO_GL is not None:
+            os.environ["MUJOCO_GL"] = "disable"
+        try:
+            self._loader.exec_module(module)
+        finally:
+            if INVALID_MUJOCO_GL is not None:
+                os.environ["MUJOCO_GL"] = INVALID_MUJOCO_GL
+
+
+if "mujoco" not in sys.modules:
+    sys.meta_path.insert(0, _MujocoImportGuard())
 
 __version__ = "0.1.0"

@@ -720,14 +720,14 @@ def load_study(path: str | Path | None = None, overrides: list[str] = (), scale:
     if resolved is not None and resolved != scale:
         raise ConfigError(f"{source}: is a resolved {resolved}-scale study, not {scale}; use --scale {resolved}, "
                           "or the sweep file it came from")
-    study_data = data.pop("study", {}) or {}
+    layers = [data.pop("study", {}) or {}]
     preset = []
     if scale == "quick" and resolved is None:
         quick = dict(QUICK)
-        study_data = _merge(study_data, quick.pop("study"))
+        layers.append(quick.pop("study"))
         preset = _as_overrides(quick)
     extra = parse_overrides(list(overrides))
-    study_data = _merge(study_data, extra.pop("study", {}) or {})
+    layers.append(extra.pop("study", {}) or {})
     flat = [o for o in overrides if not o.split("=", 1)[0].strip().startswith("study.")]
     sweep = sweep_from_data(data, [*preset, *flat], source, stem)
     names = tuple(n for n, _ in sweep.arms)
@@ -740,8 +740,62 @@ def load_study(path: str | Path | None = None, overrides: list[str] = (), scale:
     runs = {cfg.evolve.n_runs for _, cfg in sweep.arms}
     if len(runs) != 1:
         raise ConfigError(f"{source}: both arms need the same evolve.n_runs (winners are paired by run), got {sorted(runs)}")
-    study = _build(StudyConfig, study_data, "study")
-    dt = sweep.arms[0][1].robot.control_period
+    study = _study_config(layers, sweep.arms[0][1].robot)
+    return Study(sweep=sweep, study=study, scale=scale)
+
+
+def _scaled(value, ratio: float, dt: float):
+    """A time (or a list of them, a window) times `ratio`, on whole control periods; as given if not numbers."""
+    if isinstance(value, (list, tuple)):
+        return [_scaled(v, ratio, dt) for v in value]
+    try:
+        return round(round(float(value) * ratio / dt) * dt, 9)
+    except (TypeError, ValueError):
+        return value
+
+
+def _study_times(layers: list[dict], dt: float) -> dict:
+    """The `study` sections `layers` (lowest first: a file's, a preset's, the overrides') merged, with a
+    test's window (and the dynamic test's friction schedule) scaled to its duration where the duration
+    was set above them: `study.dynamic_duration=6` alone shrinks the window (50, 120) to (2.5, 6.0) and
+    the switches at 50 and 100 s to 2.5 and 5 s, the proportions of the paper's test (times rounded to
+    whole control periods). A window or schedule set with or after its duration is kept as given."""
+    merged: dict = {}
+    for layer in layers:
+        merged = _merge(merged, layer)
+    defaults = to_dict(StudyConfig())
+
+    def last(key):  # the highest layer that sets `key` (-1: none)
+        return max((i for i, layer in enumerate(layers) if key in layer), default=-1)
+
+    for prefix in ("base", "grid", "dynamic"):
+        dk = f"{prefix}_duration"
+        at = last(dk)
+        for key in (f"{prefix}_window", *(("dynamic_schedule",) if prefix == "dynamic" else ())):
+            k_at = last(key)
+            if at < 0 or k_at >= at:
+                continue
+            # The duration in force where the window was set (the default's when it never was).
+            below = next((layer[dk] for layer in reversed(layers[:k_at + 1]) if dk in layer), defaults[dk])
+            try:
+                ratio = float(merged[dk]) / float(below)
+            except (TypeError, ValueError, ZeroDivisionError):
+                continue  # (the duration's own check names it)
+            value = merged.get(key, defaults[key])
+            if key == "dynamic_schedule" and isinstance(value, (list, tuple)):  # (time, friction) pairs: the times
+                value = [[_scaled(seg[0], ratio, dt), *seg[1:]] if isinstance(seg, (list, tuple)) and seg else seg
+                         for seg in value]
+            else:
+                value = _scaled(value, ratio, dt)
+            merged[key] = value
+    return merged
+
+
+def _study_config(layers: list[dict], robot_cfg: RobotConfig) -> StudyConfig:
+    """StudyConfig from `study` sections (`_study_times`), checked against the robot's control period and
+    contact cone."""
+    dt = robot_cfg.control_period
+    study = _build(StudyConfig, _study_times(layers, dt), "study")
     for key, value in study.times_to_check().items():
         if abs(value / dt - round(value / dt)) > 1e-6:
             raise ConfigError(f"study.{key}: must be a whole number of control periods ({dt} s), got {value}")
@@ -749,13 +803,31 @@ def load_study(path: str | Path | None = None, overrides: list[str] = (), scale:
         n = round(getattr(study, f"{prefix}_duration") / dt)
         if study.trace_every and n % study.trace_every:
             raise ConfigError(f"study.trace_every: must divide {prefix}_duration's {n} control steps, got {study.trace_every}")
-    cone = sweep.arms[0][1].robot.cone
     try:
-        check_cone_friction(cone, study.grid_frictions, "study.grid_frictions")
-        check_cone_friction(cone, [mu for _, mu in study.dynamic_schedule], "study.dynamic_schedule")
+        check_cone_friction(robot_cfg.cone, study.grid_frictions, "study.grid_frictions")
+        check_cone_friction(robot_cfg.cone, [mu for _, mu in study.dynamic_schedule], "study.dynamic_schedule")
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    return Study(sweep=sweep, study=study, scale=scale)
+    return study
+
+
+def load_tests(overrides: list[str] = (), scale: str = "paper", robot_cfg: RobotConfig = RobotConfig()) -> StudyConfig:
+    """The study's test settings alone (`mjx-fable evaluate --experiment`): the defaults (the paper's
+    tests), or `--scale quick`'s, <- `study.key=value` overrides; durations scale their windows as in
+    load_study."""
+    if scale not in SCALES:
+        raise ConfigError(f"--scale: must be one of {list(SCALES)}, got {scale!r}")
+    bad = [o for o in overrides if not o.split("=", 1)[0].strip().startswith("study.")]
+    if bad:
+        raise ConfigError(f"override {bad[0]}: expected study.key=value here")
+    extra = parse_overrides(list(overrides))
+    layers = [dict(QUICK["study"])] if scale == "quick" else []
+    return _study_config([*layers, extra.get("study", {}) or {}], robot_cfg)
+
+
+def study_scale(path: str | Path) -> str:
+    """The scale a resolved study file (study.yaml, dump_study) records ("paper" for one without)."""
+    return str(_read_yaml(Path(path)).get("scale", "paper"))
 
 
 def dump_study(s: Study) -> str:

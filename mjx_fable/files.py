@@ -55,6 +55,8 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from mjx_fable.errors import FileError, NewerFormatError  # noqa: F401 (re-exported: files.FileError)
+
 FORMAT_VERSION = 1
 VERSION_KEY = "format_version"
 _CHECKSUM = "__sha256__"
@@ -62,13 +64,6 @@ _NPZ_VERSION = "__format_version__"
 FAULT_ENV = "MJX_FABLE_FAULT"
 
 
-class FileError(ValueError):
-    """A file the tool reads or writes is unusable; the message names the file and the problem."""
-
-
-class NewerFormatError(FileError):
-    """A file written in a newer format than this mjx_fable reads: refused, never replaced or worked around
-    (a checkpoint's fallback to its previous one does not apply: the newer file would be overwritten)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -120,7 +115,8 @@ def kind_of(path: Path) -> str:
 _open = open  # replaced by tests that fill the disk
 
 
-def _why(e: OSError) -> str:
+def why(e: OSError) -> str:
+    """An OSError's reason as one phrase (its strerror, e.g. "No space left on device")."""
     return e.strerror or type(e).__name__
 
 
@@ -154,7 +150,7 @@ def _make_parent(path: Path) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise FileError(f"cannot create folder {path.parent}: {_why(e)}") from None
+        raise FileError(f"cannot create folder {path.parent}: {why(e)}") from None
 
 
 def _write_tmp(path: Path, data: bytes, kind: str) -> Path:
@@ -165,7 +161,7 @@ def _write_tmp(path: Path, data: bytes, kind: str) -> Path:
     except OSError as e:
         tmp.unlink(missing_ok=True)
         hint = "; the disk is full" if e.errno == errno.ENOSPC else ""
-        raise FileError(f"cannot write {path}: {_why(e)}{hint} (the previous version, if any, is unchanged)") from None
+        raise FileError(f"cannot write {path}: {why(e)}{hint} (the previous version, if any, is unchanged)") from None
     return tmp
 
 
@@ -181,7 +177,7 @@ def atomic_write(path: str | Path, data: bytes | str, kind: str | None = None) -
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)
-        raise FileError(f"cannot write {path}: {_why(e)}") from None
+        raise FileError(f"cannot write {path}: {why(e)}") from None
     _fsync_dir(path.parent)
     fault(f"{kind}:replaced")
 
@@ -216,7 +212,7 @@ def append_line(path: str | Path, row: dict) -> None:
             _write_durably(f, line, kind)
     except OSError as e:
         hint = "; the disk is full" if e.errno == errno.ENOSPC else ""
-        raise FileError(f"cannot append to {path}: {_why(e)}{hint}") from None
+        raise FileError(f"cannot append to {path}: {why(e)}{hint}") from None
     fault(f"{kind}:appended")
 
 
@@ -231,7 +227,7 @@ def check_writable(folder: str | Path) -> Path:
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise FileError(f"output folder {folder} cannot be created: {_why(e)}") from None
+        raise FileError(f"output folder {folder} cannot be created: {why(e)}") from None
     if not folder.is_dir():
         raise FileError(f"output folder {folder} is not a folder")
     probe = folder / f".mjx_fable_write_probe_{os.getpid()}"
@@ -241,7 +237,7 @@ def check_writable(folder: str | Path) -> Path:
             f.flush()
             os.fsync(f.fileno())
     except OSError as e:
-        raise FileError(f"output folder {folder} is not writable: {_why(e)}") from None
+        raise FileError(f"output folder {folder} is not writable: {why(e)}") from None
     finally:
         try:  # (on a read-only file system removing the probe fails too: the error above is the one to tell)
             probe.unlink(missing_ok=True)
@@ -331,7 +327,7 @@ def folder_lock(folder: str | Path, command: str | None = None):
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as e:
-            raise FileError(f"output folder {folder}: cannot create its lock file {path.name}: {_why(e)}") from None
+            raise FileError(f"output folder {folder}: cannot create its lock file {path.name}: {why(e)}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
@@ -341,7 +337,7 @@ def folder_lock(folder: str | Path, command: str | None = None):
             if held:
                 raise FileError(f"output folder {folder} is in use by another mjx-fable process ({who}); wait for it "
                                 "to finish or choose another folder") from None
-            raise FileError(f"output folder {folder} cannot be locked: {_why(e)}") from None
+            raise FileError(f"output folder {folder} cannot be locked: {why(e)}") from None
         # The previous holder removes the file on release: if that happened between our open and our
         # lock, we hold a lock on a file no longer in the folder; take the one that is.
         try:
@@ -407,7 +403,7 @@ def read_bytes(path: str | Path, what: str) -> bytes:
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise FileError(f"{what} {path}: cannot be read ({_why(e)})") from None
+        raise FileError(f"{what} {path}: cannot be read ({why(e)})") from None
     if not data.strip():
         raise FileError(f"{what} {path}: is empty")
     return data
@@ -472,7 +468,7 @@ def read_jsonl(path: str | Path, what: str, keys: Iterable[str] = (), cut_last_o
     try:
         raw = path.read_bytes()
     except OSError as e:
-        raise FileError(f"{what} {path}: cannot be read ({_why(e)})") from None
+        raise FileError(f"{what} {path}: cannot be read ({why(e)})") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -552,7 +548,7 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray], keep_previous: boo
             fault(f"{kind}:previous")
         os.replace(tmp, path)
     except OSError as e:
-        raise FileError(f"cannot write {path}: {_why(e)}") from None
+        raise FileError(f"cannot write {path}: {why(e)}") from None
     _fsync_dir(path.parent)
     fault(f"{kind}:replaced")
 

@@ -20,6 +20,7 @@ shown as "adapt-in-evo" (the paper's spelling) and written to the CSV unchanged.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import warnings
@@ -36,6 +37,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 
+from mjx_fable import files
 from mjx_fable.robot import LEGS, N_LEGS
 
 DPI = 150
@@ -670,7 +672,8 @@ def _p_text(p: float) -> str:
 def _save(fig: Figure, frames: list[pd.DataFrame], stem) -> list[Path]:
     png = Path(f"{os.fspath(stem)}.png")
     csv = Path(f"{os.fspath(stem)}.csv")
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=DPI, bbox_inches="tight")
-    pd.concat(frames, ignore_index=True).to_csv(csv, index=False)
+    buf = io.BytesIO()  # rendered in memory, then written all or nothing (a full disk keeps the old figure)
+    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
+    files.atomic_write(png, buf.getvalue())
+    files.atomic_write(csv, pd.concat(frames, ignore_index=True).to_csv(index=False))
     return [png, csv]

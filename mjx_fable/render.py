@@ -19,12 +19,14 @@ frames, without dithering (a 2 s clip at 640x480: 2.79 MB with every frame in pe
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import warnings
 from pathlib import Path
 
 import imageio.v2 as imageio
+import imageio_ffmpeg
 import jax
 import mujoco
 import numpy as np
@@ -33,10 +35,11 @@ from PIL import Image, ImageDraw, ImageFont
 
 import mjx_fable
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, files, genome, physics, robot, rollout
+from mjx_fable import evolve, files, genome, memory, physics, robot, rollout
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 DEFAULT_SIZE = (640, 480)  # width, height: multiples of 16, as H.264 encoders want
+MAX_SIZE = 4096  # px, the widest and tallest frame (4K video; GL's offscreen buffers go no further everywhere)
 GIF_MAX_FPS = 12.5  # a GIF keeps every k-th frame, the smallest k that gets at most this rate
 GIF_COLORS = 64  # one palette for the whole GIF (32 shifts the torso's orange visibly)
 GL_BACKENDS = ("egl", "osmesa", "glfw")  # the MUJOCO_GL values for Linux: headless EGL, headless OSMesa, a display
@@ -91,9 +94,13 @@ def check_gl() -> None:
                           "(a display), or unset it")
 
 
+def _check_size(w: int, h: int) -> None:
+    if w % 2 or h % 2 or not (16 <= w <= MAX_SIZE and 16 <= h <= MAX_SIZE):
+        raise RenderError(f"--size: width and height must be even and lie in [16, {MAX_SIZE}], got {w}x{h}")
+
+
 def _renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
-    if width % 2 or height % 2 or width < 16 or height < 16:
-        raise RenderError(f"--size: width and height must be even and >= 16, got {width}x{height}")
+    _check_size(width, height)
     check_gl()
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, height)
@@ -189,26 +196,66 @@ def _gif(path: Path, video: np.ndarray, fps: float) -> None:
                    duration=1000.0 * gif_step(fps) / fps)  # ms per frame
 
 
+def _disk_full(folder: Path) -> bool:
+    try:
+        st = os.statvfs(folder)
+    except OSError:
+        return False
+    return st.f_bavail * st.f_frsize < 1_000_000  # (less than 1 MB left: what a failed encoder ran into)
+
+
+def _encode(tmp: Path, video: np.ndarray, fps: float) -> None:
+    """Frames into `tmp`: a GIF with Pillow, an MP4 with imageio-ffmpeg (its ffmpeg quiet: a failure is
+    found by the read-back in write_video and told in one line)."""
+    with warnings.catch_warnings():
+        # imageio-ffmpeg starts ffmpeg with subprocess, which execs at once in the child: JAX's
+        # warning about forking a multithreaded process does not apply to it.
+        warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+        if tmp.suffix.lower() == ".gif":
+            _gif(tmp, video, fps)
+        else:
+            with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", pixelformat="yuv420p",
+                                    macro_block_size=16, quality=7, ffmpeg_log_level="quiet") as w:
+                for f in video:
+                    w.append_data(f)
+    with open(tmp, "rb+") as f:  # on the disk before it takes the name (a delayed full disk surfaces here)
+        os.fsync(f.fileno())
+
+
+def _frames_in(path: Path) -> int:
+    """How many frames a written video holds, read back (ffmpeg decodes the MP4; Pillow counts a GIF's)."""
+    if path.suffix.lower() == ".gif":
+        with Image.open(path) as im:
+            return int(getattr(im, "n_frames", 1))
+    return int(imageio_ffmpeg.count_frames_and_secs(str(path))[0])
+
+
 def write_video(path: str | Path, video: np.ndarray, fps: float) -> Path:
     """Write frames as .mp4 (H.264, yuv420p, every frame) or .gif (small: see the module docstring),
-    atomically (a temporary file renamed)."""
+    atomically: into a temporary file beside `path`, fsynced and read back (every frame there), and only
+    then renamed onto it. An encoder that fails (ffmpeg does not say so: it exits and leaves a cut file,
+    e.g. on a full disk) leaves the previous file untouched and raises files.FileError naming the file
+    (not RenderError: a stage that writes videos fails, it is not skipped)."""
     path = Path(path)
     if path.suffix.lower() not in VIDEO_SUFFIXES:
         raise RenderError(f"--out: {path} must end in {' or '.join(VIDEO_SUFFIXES)}")
     files.check_writable(path.parent)
     tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    want = len(video[:: gif_step(fps)]) if path.suffix.lower() == ".gif" else len(video)
     try:
-        with warnings.catch_warnings():
-            # imageio-ffmpeg starts ffmpeg with subprocess, which execs at once in the child: JAX's
-            # warning about forking a multithreaded process does not apply to it.
-            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-            if path.suffix.lower() == ".gif":
-                _gif(tmp, video, fps)
-            else:
-                with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
-                                        pixelformat="yuv420p", macro_block_size=16, quality=7) as w:
-                    for f in video:
-                        w.append_data(f)
+        try:
+            _encode(tmp, video, fps)
+            got = _frames_in(tmp)
+        except OSError as e:  # Pillow's or fsync's full disk, a folder that went away
+            why = files.why(e) + ("; the disk is full" if e.errno == errno.ENOSPC else "")
+            raise files.FileError(f"cannot write {path}: {why} (the previous version, if any, is unchanged)") from None
+        except RuntimeError:  # imageio-ffmpeg cannot read back a cut MP4
+            got = -1
+        if got != want:
+            why = "No space left on device; the disk is full" if _disk_full(path.parent) else \
+                f"{max(got, 0)} of its {want} frames read back"
+            raise files.FileError(f"cannot write {path}: the video encoder failed ({why}); the previous version, if "
+                                  "any, is unchanged")
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -228,11 +275,62 @@ def render_trace(model: mujoco.MjModel, trace: dict, out: str | Path, fps: float
 
 
 def parse_size(text: str) -> tuple[int, int]:
+    """`WIDTHxHEIGHT` -> (width, height): even (H.264's chroma) and in [16, MAX_SIZE], checked before any
+    rollout or renderer is built."""
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise RenderError(f"--size: expected WIDTHxHEIGHT, e.g. 640x480, got {text!r}") from None
+    _check_size(w, h)
     return w, h
+
+
+def check_out(path: Path, force: bool = False) -> Path:
+    """The video file of `--out`, checked before any work: .mp4 or .gif, not a folder, not a file of a run
+    or study without `force`, its folder writable."""
+    path = Path(path)
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise RenderError(f"--out: {path} must end in {' or '.join(VIDEO_SUFFIXES)}")
+    return files.check_output_file(path, "--out", force)
+
+
+def rollout_steps(seconds: float, control_period: float) -> int:
+    """Control steps of an evaluated rollout of `seconds` (`--seconds`): finite, at most
+    rollout.MAX_DURATION, a whole number (>= 2) of control periods."""
+    if not (math.isfinite(seconds) and 0 < seconds <= rollout.MAX_DURATION):
+        raise RenderError(f"--seconds: must lie in (0, {rollout.MAX_DURATION:g}] (rollout.MAX_DURATION), got {seconds:g}")
+    steps = int(round(seconds / control_period))
+    if steps < 2 or abs(steps * control_period - seconds) > 1e-9 * max(1.0, seconds):
+        raise RenderError(f"--seconds: must be a whole number (>= 2) of control periods ({control_period:g} s), "
+                          f"got {seconds:g}")
+    return steps
+
+
+def check_robot(damping: float, noise: float) -> None:
+    """`--damping` and `--noise` within the bounds evaluate and the study accept (NaN is refused too)."""
+    if not 0.0 <= damping <= robot.MAX_DAMPING:
+        raise RenderError(f"--damping: must lie in [0, {robot.MAX_DAMPING:g}] N m s/rad, got {damping:g}")
+    if not 0.0 <= noise <= 1.0:
+        raise RenderError(f"--noise: must lie in [0, 1] (a fraction of the signal), got {noise:g}")
+
+
+def check_schedule(schedule, seconds: float) -> None:
+    """Every switch of a friction schedule must happen inside the rollout: a switch at or after its end
+    (t >= seconds) would never act."""
+    late = [t for t, _ in schedule if t >= seconds]
+    if late:
+        raise RenderError(f"--friction: the switch at {late[0]:g} s lies at or past the rollout's end (--seconds "
+                          f"{seconds:g}); it would never happen")
+
+
+def check_frames_memory(n_frames: int, size: tuple[int, int]) -> None:
+    """RenderError unless the video's frames (held in memory before encoding: n x height x width x 3 bytes)
+    fit in the host's free memory; checked before the rollout."""
+    need = int(n_frames) * size[0] * size[1] * 3
+    free = memory.available_bytes(on_host=True)
+    if need > free:
+        raise RenderError(f"--size: {n_frames:,} frames at {size[0]}x{size[1]} need about {memory.size(need)} of memory, "
+                          f"more than the {memory.size(free)} free on the host; lower --size, --seconds or --fps")
 
 
 def parse_friction(text: str) -> tuple[tuple[float, float], ...]:

@@ -9,7 +9,7 @@ Four rules, each a test that names every offence:
    they import their new home, and nothing in the package imports them.
 3. **No import inside a function** (a `def`, `async def` or `lambda` body), where it would hide a circle
    or an upward import from a reader: imports are at the top of the module. Exceptions: `IMPORT_EXCEPTIONS`
-   (empty).
+   (one: the CLI's import of its commands, for start-up time), each with its reason.
 4. **No module-level mutable state**: no `global` statement; a module-level name bound to a mutable
    container (a list, dict or set display or comprehension, or a call of list, dict, set, bytearray or a
    collections container) must be an UPPER_CASE constant by convention, and nothing in the package
@@ -57,10 +57,16 @@ LAYERS: tuple[tuple[str, ...], ...] = (
      "mjx_fable.bench", "mjx_fable.bench.common", "mjx_fable.bench.throughput", "mjx_fable.bench.settings",
      "mjx_fable.bench.warm_start", "mjx_fable.bench.backends", "mjx_fable.bench.sweep", "mjx_fable.bench.crossing",
      "mjx_fable.bench.controller"),
-    ("mjx_fable.cli",),
+    # The command line (light: the parser) above what each command does (the whole stack).
+    ("mjx_fable.cli", "mjx_fable.commands"),
 )
 
-IMPORT_EXCEPTIONS: dict[str, str] = {}  # "module:function" -> why its import cannot be at the top
+# "module:function" -> why its import cannot be at the top.
+IMPORT_EXCEPTIONS: dict[str, str] = {
+    "mjx_fable.cli:main": "the command line answers --help and argument errors in a fraction of a second: "
+                          "mjx_fable.commands (jax, MuJoCo, pandas, matplotlib: 5-10 s) is imported only once the "
+                          "arguments parse, for the command that runs (issue 26)",
+}
 
 STATE_EXCEPTIONS = {
     "mjx_fable.files._fault_counts": "the fault-injection hook counts how often a point was reached in this "
@@ -368,6 +374,13 @@ def test_the_rules_catch_what_they_are_for(tmp_path):
     assert "mjx_fable.stray: in no layer of tests/test_architecture.py's LAYERS" in up
     assert any(u.startswith("mjx_fable.robot:1 imports mjx_fable.config, a higher layer") for u in up)
     assert imports_in_functions(pkg) == ["mjx_fable.config:5 imports mjx_fable.study inside f()"]
+    # The one exception covers exactly its function: cli.main may import its commands late, any other
+    # function of cli may not.
+    (pkg / "cli.py").write_text("def main():\n    from mjx_fable import config\n\n"
+                                "def other():\n    from mjx_fable import config\n")
+    assert "mjx_fable.cli:main" in IMPORT_EXCEPTIONS
+    assert [f for f in imports_in_functions(pkg) if f.startswith("mjx_fable.cli")] == [
+        "mjx_fable.cli:5 imports mjx_fable.config inside other()"]
     state = mutable_state(pkg)
     assert "mjx_fable.config:2 binds _seen to a mutable container at module level (a constant is UPPER_CASE " \
            "and never changed)" in state

@@ -21,10 +21,11 @@ from pathlib import Path
 
 from rich.console import Console
 
-from mjx_fable import _deprecated, files, physics
+from mjx_fable import _deprecated, files, physics, robot
 from mjx_fable.bench import backends, common, crossing, settings, sweep, throughput, warm_start
 from mjx_fable.bench import controller as controller_part  # (`controller` is also --controller's value below)
 from mjx_fable.errors import ConfigError
+from mjx_fable.rollout import MAX_DURATION
 
 
 def main(args) -> int:
@@ -37,6 +38,7 @@ def main(args) -> int:
     args.force."""
     if getattr(args, "show", None) is not None:
         return _main(args)
+    check_args(args)  # every option before any measurement (a bad one found after a minute of work is lost work)
     out = Path(args.out)
     part = getattr(args, "part", "throughput") or "throughput"
     names = [f"{out.stem}_{name}{out.suffix or '.json'}" for name in ALL_PARTS] if part == "all" else [out.name]
@@ -44,6 +46,31 @@ def main(args) -> int:
         files.check_replaceable(out.with_name(name), getattr(args, "force", False))
     with files.folder_lock(out.parent):
         return _main(args)
+
+
+def check_args(args) -> None:
+    """ConfigError naming the first option out of its bounds: --native-threads >= 1, --steps a rollout of at
+    most rollout.MAX_DURATION, --horizon in (0, MAX_DURATION], --generations >= 2, --gen-population >= 0,
+    --repeats >= 1, --batches positive integers."""
+    common.parse_batches(args.batches)
+    threads = getattr(args, "native_threads", None)
+    if threads is not None and threads < 1:
+        raise ConfigError(f"--native-threads: must be >= 1, got {threads}")
+    dt = robot.RobotConfig().control_period
+    steps = getattr(args, "steps", 1)
+    if not 1 <= steps <= MAX_DURATION / dt:
+        raise ConfigError(f"--steps: must lie in [1, {int(MAX_DURATION / dt)}] (rollout.MAX_DURATION = {MAX_DURATION:g} s "
+                          f"at {dt:g} s per step), got {steps}")
+    horizon = getattr(args, "horizon", None)
+    if horizon is not None and not 0 < horizon <= MAX_DURATION:  # (NaN fails too)
+        raise ConfigError(f"--horizon: must lie in (0, {MAX_DURATION:g}] s (rollout.MAX_DURATION), got {horizon}")
+    gens = getattr(args, "generations", None)
+    if gens is not None and gens < 2:
+        raise ConfigError(f"--generations: must be >= 2 (the first one compiles), got {gens}")
+    if getattr(args, "gen_population", 0) < 0:
+        raise ConfigError(f"--gen-population: must be >= 0, got {args.gen_population}")
+    if getattr(args, "repeats", 1) < 1:
+        raise ConfigError(f"--repeats: must be >= 1, got {args.repeats}")
 
 
 # --part all: every part, in this order (warm-start first: its probes are fresh processes, best started

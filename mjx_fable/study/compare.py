@@ -36,10 +36,11 @@ import pandas as pd
 import scipy.stats
 
 from mjx_fable import config as config_lib
-from mjx_fable import files, plots
+from mjx_fable import experiments, files, plots
 from mjx_fable.study import records
 
 ALPHA = 0.05  # the cell-by-cell test's significance level
+OUTPUTS = ("compare.md", "compare.json", "runs.csv", "figures/compare_distance.png", "figures/compare_distance.csv")
 TESTS = ("base", "grid", "dynamic")  # the stage tables read, in report order
 GRID_ALL = "grid, all μ"  # the pooled grid's test name
 # Columns read beyond the stage table's own: falls, and the grid robots' damping and noise (matched grids).
@@ -58,6 +59,8 @@ def parse_studies(specs: list[str]) -> list[tuple[str, Path]]:
         folder, _, label = spec.partition("=")
         path = Path(folder)
         label = label.strip() or path.resolve().name
+        if any(not ch.isprintable() for ch in label):
+            raise config_lib.ConfigError(f"compare: the label {label!r} holds a control character (a newline?)")
         if not (path / records.STUDY_FILE).is_file():
             raise config_lib.ConfigError(f"{path}: no {records.STUDY_FILE}: not a `mjx-fable reproduce` folder")
         studies.append((label, path))
@@ -77,8 +80,11 @@ def load_tables(studies: list[tuple[str, Path]]) -> pd.DataFrame:
     or FileNotFoundError of records.read_table, naming the file."""
     frames = []
     for label, path in studies:
+        saved = path / records.STUDY_FILE
+        study = config_lib.load_study(saved, scale=config_lib.study_scale(saved))
+        sizes = experiments.study_test_sizes(study.study, 2 * study.sweep.arm("adapt_in_evo").evolve.n_runs)
         for test in TESTS:
-            df = records.read_table(path / test / "table.csv", COLUMNS)
+            df = records.read_table(path / test / "table.csv", COLUMNS, rows=sizes[test][0])
             df = df.assign(study=label, group=[f"{label}: {a}" for a in df["arm"]], test=test)
             frames.append(df)
     return pd.concat(frames, ignore_index=True)
@@ -199,15 +205,38 @@ def _cell(v: pd.Series, digits: int = 2) -> str:
     return f"{np.median(v):.{digits}f} ({np.min(v):.{digits}f}-{np.max(v):.{digits}f})"
 
 
+def distance_rows(values: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
+    """The distance per test and group (compare.md's first table, and what `mjx-fable compare` prints):
+    the header and a row per group (runs, each test's median over the runs with min-max, grid q25)."""
+    groups = list(pd.unique(values["group"]))
+    tests = list(pd.unique(values["test"]))
+    runs = values.groupby("group")["run"].nunique()
+    rows = []
+    for g in groups:
+        v = values[values["group"] == g]
+        rows.append([g, str(runs[g]), *[_cell(v[v["test"] == t]["distance"]) for t in tests],
+                     _cell(v[v["test"] == GRID_ALL]["grid_q25"])])
+    return ["group", "runs", *tests, "grid q25"], rows
+
+
+def summary(doc: dict) -> tuple[list[str], list[list[str]]]:
+    """distance_rows of a compare.json document (what `mjx-fable compare` prints)."""
+    return distance_rows(pd.DataFrame(doc["runs"]))
+
+
+def _md(text) -> str:
+    """A value in a Markdown table cell: its `|` escaped (a label may hold one) and on one line."""
+    return " ".join(str(text).splitlines()).replace("|", "\\|")
+
+
 def render(studies, values: pd.DataFrame, pairs: list[dict], differences: list[str], cell_note: str) -> str:
     """compare.md."""
     groups = list(pd.unique(values["group"]))
     tests = list(pd.unique(values["test"]))
-    runs = values.groupby("group")["run"].nunique()
     lines = ["# Studies compared", "",
-             "| label | folder |", "|---|---|", *[f"| {lab} | `{path}` |" for lab, path in studies], ""]
+             "| label | folder |", "|---|---|", *[f"| {_md(lab)} | `{_md(path)}` |" for lab, path in studies], ""]
     if differences:
-        lines += ["**The studies' tests differ** (from the first study):", "", *[f"- {d}" for d in differences], ""]
+        lines += ["**The studies' tests differ** (from the first study):", "", *[f"- {_md(d)}" for d in differences], ""]
     else:
         lines += ["The studies ran the same tests (the `study` settings and the arms' robots agree).", ""]
     lines += ["## Distance per test", "",
@@ -217,11 +246,7 @@ def render(studies, values: pd.DataFrame, pairs: list[dict], differences: list[s
               "aims at.", "",
               "| group | runs | " + " | ".join(tests) + " | grid q25 |",
               "|---|---:|" + "---:|" * (len(tests) + 1)]
-    for g in groups:
-        v = values[values["group"] == g]
-        cells = [_cell(v[v["test"] == t]["distance"]) for t in tests]
-        q25 = _cell(v[v["test"] == GRID_ALL]["grid_q25"])
-        lines.append(f"| {g} | {runs[g]} | " + " | ".join(cells) + f" | {q25} |")
+    lines += ["| " + " | ".join(_md(c) for c in row) + " |" for row in distance_rows(values)[1]]
     lines += ["", "## Falls", "", "Rollouts that ended fallen (over all of a group's runs) / rollouts.", "",
               "| group | " + " | ".join(t for t in tests if t != GRID_ALL) + " |",
               "|---|" + "---:|" * (len(tests) - 1)]
@@ -229,7 +254,7 @@ def render(studies, values: pd.DataFrame, pairs: list[dict], differences: list[s
         v = values[values["group"] == g]
         cells = [f"{int(v[v['test'] == t]['fallen'].sum())} / {int(v[v['test'] == t]['rollouts'].sum())}"
                  for t in tests if t != GRID_ALL]
-        lines.append(f"| {g} | " + " | ".join(cells) + " |")
+        lines.append(f"| {_md(g)} | " + " | ".join(cells) + " |")
     lines += ["", "## Head to head", "",
               "Per pair of groups A, B and test: of all pairs of their runs (S_A x S_B, not paired by run index), "
               "those where A's winner walks farther (ties count for neither), and in brackets the two-sided "
@@ -250,7 +275,7 @@ def render(studies, values: pd.DataFrame, pairs: list[dict], differences: list[s
             cells.append(f"{r['wins']} / {r['pairs']}{p}")
         g = mine[GRID_ALL]
         grid = "–" if g["cells_a"] is None else f"{g['cells_a']} / {g['cells_b']} / {g['cells_neither']}"
-        lines.append(f"| {a} | {b} | " + " | ".join(cells) + f" | {grid} |")
+        lines.append(f"| {_md(a)} | {_md(b)} | " + " | ".join(cells) + f" | {grid} |")
     lines += ["", "Figure: `figures/compare_distance.png` (per test and group: box over the runs' means, a dot "
               "per run; its CSV beside it). Numbers: `compare.json`, `runs.csv`."]
     return "\n".join(lines) + "\n"
@@ -262,7 +287,12 @@ def compare(specs: list[str], out: Path, force: bool = False) -> dict:
     document. `out` may not hold a previous comparison unless `force`."""
     studies = parse_studies(specs)
     out = Path(out)
-    files.check_replaceable(out / "compare.md", force)
+    previous = [n for n in OUTPUTS if (out / n).exists()]
+    if previous and not force:
+        raise files.FileError(f"{out} holds a comparison ({previous[0]}); it is never replaced unless you pass --force "
+                              "(or choose another --out)")
+    if (out / records.STUDY_FILE).is_file() or any((out / m).is_file() for m in files.RUN_MARKERS if m != "compare.json"):
+        raise files.FileError(f"{out} is a run or study folder; write the comparison to another --out")
     table = load_tables(studies)
     differences = setting_differences(studies)
     same, why = same_grid_robots(table)

@@ -40,11 +40,16 @@ def write_table(path: Path, table: dict[str, np.ndarray]) -> None:
     files.atomic_write(path, pd.DataFrame(table).to_csv(index=False))
 
 
-def read_table(path: Path, columns=TABLE_COLUMNS):
-    """A stage's table.csv as a DataFrame; a damaged or foreign file is a FileError naming it."""
+def read_table(path: Path, columns=TABLE_COLUMNS, rows: int | None = None):
+    """A stage's table.csv as a DataFrame; a damaged or foreign file is a FileError naming it: one cut off
+    (not ending in a newline, as every table written ends), a row with an empty or non-finite value in
+    TABLE_COLUMNS (a distance is a number even for an invalid rollout: 0), or, with `rows`, another
+    number of rows than the test that wrote it has (a file cut at a line's end)."""
     if not path.is_file():
         raise _missing(path)
-    files.read_text(path, "table")  # empty / binary / not UTF-8
+    text = files.read_text(path, "table")  # empty / binary / not UTF-8
+    if not text.endswith("\n"):
+        raise files.FileError(f"table {path}: cut off (its last line is incomplete); rerun its stage (--redo)")
     try:
         df = pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError) as e:
@@ -52,6 +57,17 @@ def read_table(path: Path, columns=TABLE_COLUMNS):
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise files.FileError(f"table {path}: lacks the column(s) {', '.join(missing)} (not a stage table, or cut off)")
+    for col in (c for c in TABLE_COLUMNS if c in df.columns):
+        bad = df[col].isna()
+        if df[col].dtype.kind in "fi":
+            bad |= ~np.isfinite(df[col].to_numpy(np.float64))
+        if bad.any():
+            i = int(np.argmax(bad.to_numpy()))
+            raise files.FileError(f"table {path}: row {i + 1} has {col} = {df[col].iloc[i]!r} (empty or not finite: "
+                                  "the file was edited or damaged; rerun its stage with --redo)")
+    if rows is not None and len(df) != rows:
+        raise files.FileError(f"table {path}: holds {len(df)} rows, but its test has {rows} rollouts (cut off or "
+                              "edited; rerun its stage with --redo)")
     return df
 
 

@@ -16,7 +16,8 @@ when it is done, so a rerun skips it (`--redo STAGE` runs that stage and every l
     report    report.md: the paper's numbers beside the ones measured here, wall time per stage, machine
 
 A killed run resumes: the evolution from its checkpoint, every later stage from its start (each is
-minutes on a GPU). `--until STAGE` stops after that stage, so the simulations can run on one machine
+minutes on a GPU). `--redo evolve` evolves again from generation 0; the previous evolution is moved
+aside to `evolution.before-redo-<time>/` (never deleted). `--until STAGE` stops after that stage, so the simulations can run on one machine
 and the analysis on another (stages.json records the machine of every stage). With `evolve.n_runs` = S > 1 every run's pair of winners goes through every test in
 the same batches (paired by run index), each run gets its own ANOVA, and the report gives per test the
 runs where adapt-in-evo walks farther with a sign test over the runs, and each arm's distribution over
@@ -273,8 +274,13 @@ def stage_dynamic(ctx: Context) -> StageResult:
     return _run_test_stage(ctx, "dynamic", experiments.dynamic_friction)
 
 
+def test_rows(ctx: Context, test: str) -> int:
+    """Rows of a test's table.csv: one per rollout of both arms' winners of every run."""
+    return experiments.study_test_sizes(ctx.study.study, 2 * ctx.n_runs)[test][0]
+
+
 def stage_stats(ctx: Context) -> StageResult:
-    grid = read_table(ctx.out / "grid" / "table.csv")
+    grid = read_table(ctx.out / "grid" / "table.csv", rows=test_rows(ctx, "grid"))
     out = {}
     for run in range(ctx.n_runs):
         sub = grid[grid["run"] == run]
@@ -419,10 +425,10 @@ def _run(study: config_lib.Study, out: Path, redo: str | None, x64: bool, log: C
                 [f"{d}/" for d in ("evolution", "select", "base", "dynamic", "grid", "stats") if (out / d).exists()]
         if other:
             raise config_lib.ConfigError(
-                f"{out} holds {other[0]} but no {STUDY_FILE}: it is not a reproduce folder (an evolve run or sweep?); "
-                "choose another --out")
+                f"{out} holds {other[0]} but no {STUDY_FILE}: it is not a reproduce folder (an evolve run, a sweep or a "
+                "comparison?); choose another --out")
     if saved.is_file():
-        old = config_lib.load_study(saved, scale=_saved_scale(saved))
+        old = config_lib.load_study(saved, scale=config_lib.study_scale(saved))
         if old != study:
             raise config_lib.ConfigError(
                 f"{out} holds a different study ({saved}); rerun it with the same settings (or only --out, "
@@ -433,13 +439,10 @@ def _run(study: config_lib.Study, out: Path, redo: str | None, x64: bool, log: C
         files.atomic_write(saved, config_lib.dump_study(study))
     stages = load_stages(out)
     if redo is not None:
-        if redo == "evolve" and (out / "evolution").exists():
-            raise config_lib.ConfigError(
-                f"--redo evolve: {out / 'evolution'} holds the evolution; delete that folder to evolve again "
-                "(it is never deleted for you)"
-            )
         for s in STAGES[STAGES.index(redo):]:
             stages.pop(s, None)
+        if redo == "evolve":  # the evolution starts over; the old one is moved aside (below), never deleted
+            stages["evolve"] = {"done": False, "redo": True}
         # Recorded now: a run killed in the middle of the redo goes on redoing it when restarted.
         files.write_json(out / STAGES_FILE, stages)
     ctx = Context(study=study, out=out, x64=x64, log=log)
@@ -450,6 +453,10 @@ def _run(study: config_lib.Study, out: Path, redo: str | None, x64: bool, log: C
             log(f"{name}: done ({stages[name]['wall_s']:.1f} s), skipped")
             continue
         log(f"{name}: running")
+        if name == "evolve" and stages.get(name, {}).get("redo") and ctx.evolution.exists():
+            kept = out / f"evolution.before-redo-{time.strftime('%Y%m%d-%H%M%S')}"
+            os.replace(ctx.evolution, kept)
+            log(f"  --redo evolve: the previous evolution is kept as {kept}; evolving again from generation 0")
         t0 = time.perf_counter()
         result = STAGE_FNS[name](ctx)
         wall = time.perf_counter() - t0
@@ -461,7 +468,3 @@ def _run(study: config_lib.Study, out: Path, redo: str | None, x64: bool, log: C
             log(f"stopped after {name} (--until); rerun without it to go on")
             break
     return stages
-
-
-def _saved_scale(path: Path) -> str:
-    return str(config_lib._read_yaml(Path(path)).get("scale", "paper"))
