@@ -177,7 +177,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 # What a Ctrl-C leaves, per command (the line printed instead of a traceback; exit status 130).
 INTERRUPTED = {
-    "evolve": "the generations done are checkpointed; `mjx-fable evolve --out OUT --resume` continues from the last one",
+    "evolve": "--resume continues from the last checkpoint (`mjx-fable evolve --out OUT --resume`)",
     "reproduce": "the stages done are kept and the evolution is checkpointed; the same `mjx-fable reproduce --out OUT` "
                  "continues",
     "bench": "the measurements finished so far are in --out's JSON",

@@ -125,3 +125,30 @@ def test_direct_applies_the_command_and_both_backends_agree_under_gazebo():
     _, (_, t_mjx) = _traced("mjx", "gazebo_effort")
     _, (_, t_nat) = _traced("native", "gazebo_effort")
     assert np.max(np.abs(t_mjx.q - t_nat.q)) < 0.05
+
+
+def test_native_mujoco_replaying_the_summed_efforts_reproduces_the_gazebo_rollout():
+    """What the engine steps under gazebo_effort is the summed efforts, not the held command: native
+    MuJoCo's mj_step, fed substep by substep with A @ (the last J commands the trace recorded), replays the
+    rollout's qpos to float32 rounding (the trace's dtype), while replaying the held commands (direct)
+    leaves it by centimetres. (A rollout stepping the held command while the trace's `applied` column still
+    showed the sum passed every test before: both engines agreed, because both were wrong.)"""
+    rc, (_, trace) = _traced("native", "gazebo_effort", duration=0.4)
+    m = robot.load_model(rc)
+    a = rc.actuator_weights
+
+    def replay(weights):
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        hist = np.zeros((weights.shape[1], 4))
+        qpos = []
+        for u in np.asarray(trace.torque, np.float64):  # the commands as the controller sent them (float32)
+            hist = np.concatenate([u[None], hist[:-1]])
+            for row in weights:
+                d.ctrl[:] = row @ hist
+                mujoco.mj_step(m, d)
+            qpos.append(d.qpos.copy())
+        return np.max(np.abs(np.asarray(qpos) - trace.qpos))
+
+    assert replay(a) < 1e-5  # the summed efforts: the rollout itself
+    assert replay(np.ones((a.shape[0], 1))) > 1e-2  # the held command: another walk

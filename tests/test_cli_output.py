@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 
 from _stubs import bowl, stub_problem
-from mjx_fable import cli, evolve
+from mjx_fable import bench, cli, config, evolve, robot
 from mjx_fable.study import reproduce
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -127,4 +127,8 @@ def test_help_names_what_each_option_does():
         assert "evolve." not in acts[name]["overrides"].help and "robot." in acts[name]["overrides"].help
     assert "study.grid_robots" in acts["evaluate"]["overrides"].help and "rollout." in acts["evaluate"]["overrides"].help
     assert all(stage in acts["reproduce"]["redo"].help for stage in reproduce.STAGES)
+    # The light parser's copies of its owners' facts (cli.py imports none of the stack) agree with them.
+    assert cli.STAGES == reproduce.STAGES and cli.SCALES == config.SCALES and cli.BENCH_PARTS == bench.PARTS
+    assert cli.NOMINAL_DAMPING == robot.NOMINAL_DAMPING and acts["render"]["damping"].default == robot.NOMINAL_DAMPING
+    assert acts["bench"]["part"].choices == [*bench.PARTS, "all"]
     assert ".gif" in acts["render"]["out"].help and "12.5" in acts["render"]["out"].help

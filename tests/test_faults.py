@@ -132,16 +132,20 @@ def _write_doc(fmt: str, path: Path, version: int) -> None:
         files.atomic_write(path, config.dump(config.load(None, [f"evolve.seed={version}", "name=kill"])))
     elif fmt == "csv":
         reproduce.write_table(path, {c: np.full(3, version) for c in reproduce.TABLE_COLUMNS})
+    elif fmt == "npz":  # a checkpoint, its predecessor kept as .prev
+        files.save_npz(path, {"generations_done": np.asarray(version), "x": np.full(1000, float(version))},
+                       keep_previous=True)
     else:  # a JSON-lines log rewritten whole (a log trimmed on resume)
         files.write_lines(path, [{"generation": g, "version": version} for g in range(version + 1)])
 
 
 @pytest.mark.parametrize("stage", ["partial", "written"])
 @pytest.mark.parametrize("fmt, name", [("json", "best_genome.json"), ("yaml", "config.yaml"), ("csv", "table.csv"),
-                                       ("jsonl", "generations.jsonl")])
+                                       ("jsonl", "generations.jsonl"), ("npz", "checkpoint.npz")])
 def test_a_kill_in_mid_write_leaves_the_previous_complete_file(fmt, name, stage, tmp_path, monkeypatch, kill_at):
     # A kill with half the new bytes written (partial), or with the new file complete but not yet in place
     # (written), must leave the old file exactly as it was: a file written in place would be cut short.
+    # (For a checkpoint a resume would fall back to .prev and hide a cut newest one: this sees the file.)
     path = tmp_path / name
     _write_doc(fmt, path, 1)
     before = path.read_bytes()
@@ -151,7 +155,8 @@ def test_a_kill_in_mid_write_leaves_the_previous_complete_file(fmt, name, stage,
     assert path.read_bytes() == before
     monkeypatch.delenv(files.FAULT_ENV)
     _write_doc(fmt, path, 3)  # the next write replaces it whole, and leaves no temporary file behind
-    assert path.read_bytes() != before and [p.name for p in tmp_path.iterdir()] == [name]
+    kept = [name, files.previous_path(path).name] if fmt == "npz" else [name]
+    assert path.read_bytes() != before and sorted(p.name for p in tmp_path.iterdir()) == sorted(kept)
 
 
 def test_a_real_sigkill_in_mid_checkpoint_resumes_exactly(reference, tmp_path):

@@ -271,12 +271,13 @@ def test_reproduce_prints_the_sizes_that_will_run(run_folder, tmp_path, capsys):
 def test_a_friction_switch_past_the_horizon_and_an_empty_list_item_are_errors(run_folder, tmp_path, capsys):
     for argv, message in (
         (["render", str(run_folder), "--seconds", "1", "--friction", "0:1,0.5:0,50:0.5"],
-         "--friction: the switch at 50 s lies past the rollout's end (--seconds 1)"),
+         "--friction: the switch at 50 s lies at or past the rollout's end (--seconds 1)"),
         (["render", str(run_folder), "--friction", "0:1,,5:0.5"], "--friction: item 2 of '0:1,,5:0.5' is empty"),
         (["evaluate", str(run_folder), "--friction", "0.3,,0.5"], "--friction: item 2 of '0.3,,0.5' is empty"),
         (["evaluate", str(run_folder), "--damping", "0.1,"], "--damping: item 2 of '0.1,' is empty"),
         (["evaluate", str(run_folder), "--experiment", "dynamic", "study.dynamic_duration=60",
-          "study.dynamic_window=[10,60]"], "stay below dynamic_duration"),
+          "study.dynamic_window=[10,60]", "study.dynamic_schedule=[[0,1],[50,0],[100,0.5]]"],
+         "stay below dynamic_duration"),
     ):
         assert cli.main([*argv, "--out", str(tmp_path / "v.gif")] if argv[0] == "render" else argv) == 2, argv
         assert message in one_error(capsys), argv

@@ -89,6 +89,23 @@ def test_the_refusal_follows_the_estimate_and_the_free_memory(monkeypatch):
         evolve._check_memory(arms, problems, "native")
 
 
+def test_a_sweep_counts_every_arm_of_the_generation_not_only_the_largest(monkeypatch):
+    """The arms of a sweep step in one call: a generation fits only if all of them do. Here the largest
+    arm alone fits, the three together do not."""
+    cfgs = {name: config.load(None, ["rollout.duration=0.2", f"evolve.population={p}", f"name={name}"])
+            for name, p in (("a", 8), ("b", 4), ("c", 4))}
+    arms = [evolve._Arm(name, cfg, Path("unused")) for name, cfg in cfgs.items()]
+    problems = {name: evolve.build_problem(cfg) for name, cfg in cfgs.items()}
+    per = memory.rollout_bytes(problems["a"].spec)
+    total = sum(evolve.generation_batch(cfg) for cfg in cfgs.values()) * per
+    monkeypatch.setattr(memory, "_host_available", lambda: total)  # exactly enough for all three
+    evolve._check_memory(arms, problems, "native")
+    monkeypatch.setattr(memory, "_host_available", lambda: total - per)  # the largest alone still fits
+    with pytest.raises(config.ConfigError, match="arms.a.evolve.population: one generation of arm a \\(with the other "
+                                                 "arms beside it\\)"):
+        evolve._check_memory(arms, problems, "native")
+
+
 def test_tests_that_cannot_fit_are_refused_before_they_are_built(tmp_path, capsys, monkeypatch):
     # The grid's robots are drawn only after the check: 1e9 of them would take minutes and gigabytes.
     assert cli.main(["evaluate", str(GENOME), "study.grid_robots=1000000000", "--experiment", "grid"]) == 2

@@ -1,6 +1,8 @@
 """Rollout and batched evaluation: vmap equals a loop, no recompilation, variants change what they
 should, metrics and traces are what they claim."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -374,3 +376,59 @@ def test_fitness_fall_scores_a_fallen_rollout_by_its_distance_until_the_fall():
     np.testing.assert_allclose(until, [1.5, 2.0])
     with pytest.raises(config.ConfigError, match="evolve.fitness_fall"):
         config.load(overrides=["evolve.fitness_fall=penalty"])
+
+
+def _one_rollout(rcfg, controller=None):
+    """One rollout of the initial genome on the nominal robot (native, 20 ms), optionally with another
+    controller in the spec."""
+    rc = robot.RobotConfig()
+    m = robot.load_model(rc)
+    spec = rollout.make_spec(rc, rcfg, m)
+    if controller is not None:
+        spec = dataclasses.replace(spec, controller=controller)
+    gspec = genome.genome_spec(evolve_pid=True)
+    x = jnp.asarray(genome.to_physical(gspec, genome.initial_search(gspec)))
+    c, p = genome.decode(gspec, x, fixed_pid=genome.FIXED_PID, coupling=rcfg.coupling, gamma=rcfg.gamma)
+    v = robot.make_variant()
+    met, tr = jax.jit(lambda: rollout.rollout(spec, robot.apply_variant(mjx.put_model(m), spec.index, v), v,
+                                              rollout.Params(c, p), jax.random.key(0)))()
+    return jax.tree.map(np.asarray, (met, tr))
+
+
+def test_distance_until_fall_of_a_robot_that_never_falls_is_its_window_distance():
+    """A rollout that never flips scores its whole window: distance_until_fall == distance, both measured
+    from the window's start (not the rollout's), here 0.2 s in."""
+    met, tr = _one_rollout(rollout.RolloutConfig(duration=0.6, window_start=0.2, trace_every=1))
+    assert not met.fallen and float(met.min_up) > 0.5  # the premise: upright throughout
+    xy = np.asarray(tr.xy, np.float64)
+    k_start = int(round(0.2 / robot.RobotConfig().control_period))
+    window = np.linalg.norm(xy[-1] - xy[k_start - 1])
+    assert float(met.distance_until_fall) == float(met.distance)
+    np.testing.assert_allclose(float(met.distance_until_fall), window, atol=1e-6)
+    assert abs(np.linalg.norm(xy[-1] - tr.qpos[0, :2]) - window) > 1e-4  # from the rollout's start it would differ
+
+
+def test_quantile_fitness_reads_the_distance_until_the_fall_too():
+    metrics = rollout.Metrics(*([None] * len(rollout.Metrics._fields)))._replace(
+        distance=jnp.asarray([[1.0, 2.0, 3.0, 4.0]]), distance_until_fall=jnp.asarray([[0.1, 2.0, 0.3, 4.0]]),
+        invalid=jnp.zeros((1, 4), bool))
+    q = config.EvolveConfig(fitness="quantile", fitness_quantile=0.25)
+    _, plain, _ = evolve._fitness(metrics, q)
+    _, until, _ = evolve._fitness(metrics, dataclasses.replace(q, fitness_fall="until_fall"))
+    np.testing.assert_allclose(plain, [np.quantile([1.0, 2.0, 3.0, 4.0], 0.25)])
+    np.testing.assert_allclose(until, [np.quantile([0.1, 2.0, 0.3, 4.0], 0.25)])
+
+
+def test_max_abs_u_pl_is_the_largest_magnitude_of_either_sign():
+    """A controller whose Purkinje term is -0.7 N m on one hip and +0.1 on the others: the metric is 0.7."""
+    pid_only = control.make("pid")
+    u_pl = jnp.asarray([-0.7, 0.1, 0.1, 0.1])
+
+    def step(pid_params, state, theta_ref, q_meas, dt, hyper=None):
+        state, out = pid_only.step(pid_params, state, theta_ref, q_meas, dt, hyper)
+        return state, out._replace(u_pl=u_pl.astype(out.u_fb.dtype))
+
+    met, tr = _one_rollout(rollout.RolloutConfig(duration=0.1, trace_every=1),
+                           control.Controller("negative_pl", pid_only.init, step))
+    np.testing.assert_allclose(tr.u_pl[-1], u_pl)
+    assert float(met.max_abs_u_pl) == pytest.approx(0.7)

@@ -63,7 +63,7 @@ def read_table(path: Path, columns=TABLE_COLUMNS, rows: int | None = None):
             bad |= ~np.isfinite(df[col].to_numpy(np.float64))
         if bad.any():
             i = int(np.argmax(bad.to_numpy()))
-            raise files.FileError(f"table {path}: row {i + 1} has {col} = {df[col].iloc[i]!r} (empty or not finite: "
+            raise files.FileError(f"table {path}: row {i + 1} has {col} = {df[col].iloc[i]} (empty or not finite: "
                                   "the file was edited or damaged; rerun its stage with --redo)")
     if rows is not None and len(df) != rows:
         raise files.FileError(f"table {path}: holds {len(df)} rows, but its test has {rows} rollouts (cut off or "

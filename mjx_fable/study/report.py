@@ -177,19 +177,11 @@ def budget_section(ctx, base, paper: dict) -> list[str]:
     return lines
 
 
-def render(ctx, paper: dict) -> str:
-    out = ctx.out
-    stages = records.load_stages(out)
-    m = stages.get("machine", {})
-    n_runs = ctx.n_runs
+def wall_time(ctx, stages: dict) -> list[str]:
+    """report.md's wall time per stage (stages.json's records) and their total; an evolution resumed from
+    a checkpoint counts its generations before the resume (records.stage_wall)."""
     st = ctx.study.study
     lines = [
-        f"# mjx-fable reproduce: {ctx.study.sweep.name} ({ctx.study.scale} scale)",
-        "",
-        "Massi et al. (2019) against this run. Distances in m, RMSE in rad; mean ± std (sample std).",
-        f"Machine: {m.get('device', '?')} ({m.get('backend', '?')}, {m.get('cpus', '?')} CPUs, jax {m.get('jax', '?')}); "
-        f"{n_runs} run(s) per arm{'' if n_runs == 1 else ' (the paper had one)'}.",
-        "",
         "## Wall time per stage",
         "",
         "| stage | wall s | finished | device | physics |",
@@ -218,6 +210,24 @@ def render(ctx, paper: dict) -> str:
             lines.append("| report | (this file) | | | |")
     total = sum(records.stage_wall(s) for k, s in stages.items() if k != "machine" and s.get("done"))
     lines += [f"| **total** | **{total:.1f}** | | | |", ""]
+    return lines
+
+
+def render(ctx, paper: dict) -> str:
+    out = ctx.out
+    stages = records.load_stages(out)
+    m = stages.get("machine", {})
+    n_runs = ctx.n_runs
+    st = ctx.study.study
+    lines = [
+        f"# mjx-fable reproduce: {ctx.study.sweep.name} ({ctx.study.scale} scale)",
+        "",
+        "Massi et al. (2019) against this run. Distances in m, RMSE in rad; mean ± std (sample std).",
+        f"Machine: {m.get('device', '?')} ({m.get('backend', '?')}, {m.get('cpus', '?')} CPUs, jax {m.get('jax', '?')}); "
+        f"{n_runs} run(s) per arm{'' if n_runs == 1 else ' (the paper had one)'}.",
+        "",
+    ]
+    lines += wall_time(ctx, stages)
 
     # Evolution
     lines += ["## Evolution", "", "| arm | run | best distance (fitness, whole run) | RMSE | RMSE after learning |",

@@ -339,3 +339,47 @@ def test_an_evolution_killed_and_resumed_counts_the_generations_before_the_resum
     # A study that ran its evolution in one go records no resume, and its wall is the stage's own.
     fresh = {"wall_s": 3.0, "summary": {"adapt_after_evo": {}}}
     assert reproduce.stage_wall(fresh) == 3.0
+
+
+def test_report_total_counts_the_generations_before_an_evolution_s_resume(tmp_path):
+    """report.md's wall-time table: a resumed evolution's row and the total include the generations run
+    before the resume (from the log), not only the resuming process's time."""
+    ctx = reproduce.Context(study=config.load_study(scale="quick"), out=tmp_path, x64=False, log=lambda line: None)
+    machine = {"device": "cpu", "backend": "cpu"}
+    stages = {"machine": machine,
+              "evolve": {"done": True, "wall_s": 10.0, "finished": "t", "machine": machine, "physics": ["native"],
+                         "summary": {"resume": {"resumed_at_generation": 2, "wall_s_before": 100.0}}},
+              "select": {"done": True, "wall_s": 5.0, "finished": "t", "machine": machine, "physics": ["native"],
+                         "summary": {}}}
+    lines = reportlib.wall_time(ctx, stages)
+    assert "| evolve | 110.0 (100.0 before the resume at generation 2, from the log; 10.0 after) |" in "\n".join(lines)
+    assert "| **total** | **115.0** | | | |" in lines
+
+
+def test_the_stats_stage_tests_the_arm_within_each_ground(tmp_path):
+    """A behavioural check of the stats stage's factors (arm, ground), which only a crash caught when
+    swapped: on a grid where adapt-in-evo walks 0.5 m farther on every ground and the grounds do not differ,
+    the arm's effect is huge, the ground's nil, and the simple effects are the arms compared per ground."""
+    study = config.load_study(scale="quick")
+    st = study.study
+    rng = np.random.default_rng(0)
+    rows = []
+    for arm, extra in (("adapt_after_evo", 0.0), ("adapt_in_evo", 0.5)):
+        for robot in range(st.grid_robots):
+            for ground in st.grid_frictions:
+                for rep in range(st.grid_repeats):
+                    rows.append({"controller": arm, "arm": arm, "run": 0, "robot": robot, "ground": ground,
+                                 "repetition": rep, "distance": 1.0 + 0.1 * robot + extra + rng.normal(0, 0.05),
+                                 "rmse": 0.05})
+    (tmp_path / "grid").mkdir()
+    pd.DataFrame(rows).to_csv(tmp_path / "grid" / "table.csv", index=False)
+    ctx = reproduce.Context(study=study, out=tmp_path, x64=False, log=lambda line: None)
+    reproduce.stage_stats(ctx)
+    res = json.loads((tmp_path / "stats" / "anova_run0.json").read_text())
+    assert list(res["levels"]) == ["arm", "ground"]
+    by = {r["source"]: r for r in res["anova"]}
+    assert set(by) == {"arm", "ground", "arm * ground"}
+    assert by["arm"]["p_unc"] < 1e-3 and by["ground"]["p_unc"] > 0.01 and by["arm"]["F"] > 100 * by["ground"]["F"]
+    effects = res["simple_effects"]
+    assert [e["ground"] for e in effects] == list(st.grid_frictions)
+    assert all(e["mean_diff"] == pytest.approx(-0.5, abs=0.1) and e["p_holm"] < 0.01 for e in effects)
