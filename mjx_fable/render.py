@@ -246,9 +246,12 @@ def write_video(path: str | Path, video: np.ndarray, fps: float) -> Path:
         try:
             _encode(tmp, video, fps)
             got = _frames_in(tmp)
-        except OSError as e:  # Pillow's or fsync's full disk, a folder that went away
-            why = files.why(e) + ("; the disk is full" if e.errno == errno.ENOSPC else "")
-            raise files.FileError(f"cannot write {path}: {why} (the previous version, if any, is unchanged)") from None
+        except OSError as e:
+            if e.errno is None:  # imageio-ffmpeg's own IOError: ffmpeg stopped reading its frames (it failed)
+                got = -1
+            else:  # Pillow's or fsync's full disk, a folder that went away
+                why = files.why(e) + ("; the disk is full" if e.errno == errno.ENOSPC else "")
+                raise files.FileError(f"cannot write {path}: {why} (the previous version, if any, is unchanged)") from None
         except RuntimeError:  # imageio-ffmpeg cannot read back a cut MP4
             got = -1
         if got != want:

@@ -646,3 +646,18 @@ def test_run_folder_of_sees_a_study_two_levels_up(tmp_path, capsys):
     assert files.run_folder_of(study / "grid" / "table.csv") == study
     assert cli.main(["evaluate", str(GENOME), "--experiment", "grid", "--csv", str(study / "grid" / "table.csv")]) == 2
     assert "exists in the run or study folder" in one_error(capsys)
+
+
+def test_the_attack_script_lists_every_attack_once_with_its_runner():
+    """scripts/attacks.py reruns the issue's attacks (it is a script, not part of the suite): its list is
+    well formed and covers every section of the issue."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("attacks", ROOT / "scripts" / "attacks.py")
+    attacks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(attacks)
+    names = [a.name for a in attacks.ATTACKS]
+    assert len(names) == len(set(names)) >= 60
+    assert {a.section.split(":")[0] for a in attacks.ATTACKS} == {"Data lost", "Tracebacks", "Silent wrong", "New user"}
+    assert all(callable(a.run) for a in attacks.ATTACKS)
+    assert set(attacks.CLASSES) == {"clear-error", "correct", "traceback", "silent-wrong", "lost"}
