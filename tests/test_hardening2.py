@@ -7,6 +7,7 @@ The evolutions are the bowl stub's (tests/_stubs.py): every refusal here comes b
 and the runs that do compile take seconds. The studies compared are the committed paper-scale ones."""
 
 import errno
+import importlib.util
 import json
 import os
 import shutil
@@ -648,13 +649,12 @@ def test_run_folder_of_sees_a_study_two_levels_up(tmp_path, capsys):
     assert "exists in the run or study folder" in one_error(capsys)
 
 
-def test_the_attack_script_lists_every_attack_once_with_its_runner():
+def test_the_attack_script_lists_every_attack_once_with_its_runner(monkeypatch):
     """scripts/attacks.py reruns the issue's attacks (it is a script, not part of the suite): its list is
     well formed and covers every section of the issue."""
-    import importlib.util
-
     spec = importlib.util.spec_from_file_location("attacks", ROOT / "scripts" / "attacks.py")
     attacks = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "attacks", attacks)  # (its dataclasses look their module up)
     spec.loader.exec_module(attacks)
     names = [a.name for a in attacks.ATTACKS]
     assert len(names) == len(set(names)) >= 60
