@@ -874,9 +874,10 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
         if progress is not None:
             progress(g + 1, generations, rows)
 
-    # The figure is drawn when the run ends; a resume with nothing left to run only reads the history.
-    histories = {a.name: (fitness_history(a.folder) if start == generations and (a.folder / f"{FITNESS_FIGURE}.png").is_file()
-                          else write_fitness_figure(a.folder, a.name or a.cfg.name)) for a in arms}
+    # The figure is drawn when the run ends (a resume with nothing left to run keeps the one it has).
+    for a in arms:
+        if start < generations or not (a.folder / f"{FITNESS_FIGURE}.png").is_file():
+            write_fitness_figure(a.folder, a.name or a.cfg.name)
     wall = time.perf_counter() - t0
     return {
         a.name: Result(

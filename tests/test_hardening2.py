@@ -9,7 +9,6 @@ and the runs that do compile take seconds. The studies compared are the committe
 import errno
 import importlib.util
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -21,7 +20,7 @@ import yaml
 
 from _stubs import use_bowl
 from mjx_fable import cli, commands, config, evolve, files, memory, render
-from mjx_fable.study import compare, reproduce
+from mjx_fable.study import reproduce
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
