@@ -20,7 +20,7 @@ def test_bench_writes_json(tmp_path):
         ["bench", "--batches", "1,2", "--steps", "2", "--repeats", "3",
          "--skip", "rollout,mjx_step,generation", "--out", str(out)]
     )
-    assert args.fn(args) == 0
+    assert bench.main(args) == 0
     doc = json.loads(out.read_text())
     assert {"schema", "meta", "config", "results", "generation", "latency_b1"} <= doc.keys()
     assert {"jax_backend", "device_kind", "cpu_count", "versions", "native_threads"} <= doc["meta"].keys()
@@ -46,7 +46,7 @@ def test_bench_backends_part_times_both_backends(tmp_path):
     out = tmp_path / "backends.json"
     args = cli.build_parser().parse_args(["bench", "--part", "backends", "--batches", "2", "--steps", "3",
                                           "--repeats", "1", "--gen-population", "0", "--out", str(out)])
-    assert args.fn(args) == 0
+    assert bench.main(args) == 0
     doc = json.loads(out.read_text())
     assert doc["part"] == "backends" and doc["paper_generation"] is None
     (r,) = doc["results"]
@@ -62,7 +62,7 @@ def test_bench_warm_start_part_reports_cold_and_warm(tmp_path):
     out = tmp_path / "warm.json"
     args = cli.build_parser().parse_args(["bench", "--part", "warm-start", "--steps", "2", "--gen-population", "2",
                                           "--out", str(out), "robot.backend=native"])
-    assert args.fn(args) == 0
+    assert bench.main(args) == 0
     runs = json.loads(out.read_text())["runs"]
     assert [r["label"] for r in runs] == ["cold", "warm"]
     assert all(r["compile_s"] > 0 and r["trace_lower_s"] > 0 and r["process_wall_s"] > 0 for r in runs)
@@ -89,7 +89,7 @@ def test_bench_part_all_runs_every_part_into_its_own_file(tmp_path, monkeypatch)
     out = tmp_path / "b.json"
     args = cli.build_parser().parse_args(["bench", "--part", "all", "--batches", "2", "--steps", "2", "--repeats", "1",
                                           "--skip", "rollout,mjx_step,generation", "--out", str(out)])
-    assert args.fn(args) == 0
+    assert bench.main(args) == 0
     assert (tmp_path / "b_throughput.json").is_file()  # the throughput part itself ran (native only)
     assert [(p, o) for p, o, _ in calls] == [(p, str(tmp_path / f"b_{p}.json")) for p in ("warm-start", "settings", "backends", "sweep")]
     assert dict((p, b) for p, _, b in calls)["settings"] == [2, 1, 10]  # throughput batch, then latency
@@ -99,7 +99,7 @@ def test_bench_bad_settings_index_and_bad_foot_are_named(tmp_path):
     args = cli.build_parser().parse_args(["bench", "--part", "settings", "--settings", "0,99", "--out",
                                           str(tmp_path / "s.json")])
     with pytest.raises(config_lib.ConfigError, match=r"--settings: indices must lie in \[0, 8\), got \[99\]"):
-        args.fn(args)
+        bench.main(args)
     with pytest.raises(config_lib.ConfigError, match="robot.foot"):
         config_lib.load(None, ["robot.foot=cube"])
 
@@ -109,7 +109,7 @@ def test_bench_sweep_part_times_real_generations_and_projects_them(tmp_path):
     args = cli.build_parser().parse_args(["bench", "--part", "sweep", "--seeds", "1", "--backends", "native",
                                           "--horizon", "0.1", "--generations", "2", "--out", str(out),
                                           "evolve.population=4", "cerebellum.max_rfs=8"])
-    assert args.fn(args) == 0
+    assert bench.main(args) == 0
     doc = json.loads(out.read_text())
     assert doc["part"] == "sweep" and doc["config"]["paper_generations"] == 16
     (r,) = doc["results"]
@@ -130,7 +130,7 @@ def test_bench_sweep_part_times_real_generations_and_projects_them(tmp_path):
 def test_bench_sweep_bad_arguments_are_named(tmp_path, flags, message):
     args = cli.build_parser().parse_args(["bench", "--part", "sweep", *flags, "--out", str(tmp_path / "s.json")])
     with pytest.raises(config_lib.ConfigError, match=message):
-        args.fn(args)
+        bench.main(args)
 
 
 def test_bench_crossing_part_splits_a_native_step(tmp_path):
@@ -141,7 +141,7 @@ def test_bench_crossing_part_splits_a_native_step(tmp_path):
     out = tmp_path / "crossing.json"
     args = cli.build_parser().parse_args(["bench", "--part", "crossing", "--batches", "1", "--steps", "20",
                                           "--repeats", "3", "--out", str(out)])
-    assert args.fn(args) == 0
+    assert bench.main(args) == 0
     doc = json.loads(out.read_text())
     c = doc["config"]
     assert doc["part"] == "crossing" and c["steps"] == 20 and c["batches"] == [1]
@@ -173,7 +173,7 @@ def test_bench_controller_part_times_both_controllers_alternately(tmp_path, caps
     out = tmp_path / "controller.json"
     args = cli.build_parser().parse_args(["bench", "--part", "controller", "--batches", "2", "--steps", "10",
                                           "--repeats", "2", "--out", str(out), "robot.backend=native"])
-    assert args.fn(args) == 0
+    assert bench.main(args) == 0
     doc = json.loads(out.read_text())
     assert doc["part"] == "controller" and doc["config"]["batches"] == [2] and doc["config"]["steps"] == 10
     (r,) = doc["results"]
