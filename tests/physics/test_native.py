@@ -201,7 +201,8 @@ def test_the_ffi_handler_gives_the_callbacks_rollouts_bit_for_bit(actuator):
     m = robot.load_model(rc)
     spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=0.3, trace_every=1), m)
     vs = [robot.make_variant(d, 0.05, ((0.0, 1.0), (0.1 * (i + 1), 0.3 * i)))
-          for i, d in enumerate([0.08, 0.15, float("nan"), 0.25])]
+          for i, d in enumerate([0.08, 0.15, 0.2, 0.25])]
+    vs[2] = vs[2]._replace(hip_damping=vs[2].hip_damping * np.nan)  # a poisoned robot (make_variant refuses NaN)
     variants = jax.tree.map(lambda *a: jnp.stack(a), *vs)
     keys = jax.random.split(jax.random.key(2), 4)
     out, text = {}, {}
