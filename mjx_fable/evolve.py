@@ -589,6 +589,18 @@ def _check_resume(out: Path, saved_file: Path, resume: bool, load_saved: Callabl
 STUDY_FILE = "study.yaml"  # (study.records.STUDY_FILE: a study folder's marker)
 
 
+def _is_arm_folder(out: Path) -> bool:
+    """Whether `out` is an arm folder of a sweep's output: its parent holds the sweep's sweep.yaml (naming
+    `out` among its arms) and its checkpoint. (A config file named sweep.yaml beside a run is none.)"""
+    saved = out.parent / SWEEP_FILE
+    if not (saved.is_file() and has_checkpoint(out.parent)):
+        return False
+    try:
+        return out.name in dict(config_lib.load_sweep(saved).arms)
+    except config_lib.ConfigError:
+        return False
+
+
 def _check_saved(out: Path, saved_file: Path, resume: bool, in_study: bool = False) -> None:
     """Before the lock creates the folder: a resume needs a saved config; a folder inside a study (its
     evolution, written only by `reproduce` itself: `in_study`) or an arm of a sweep (written with its
@@ -600,7 +612,7 @@ def _check_saved(out: Path, saved_file: Path, resume: bool, in_study: bool = Fal
             raise config_lib.ConfigError(
                 f"{out} lies inside the study {above} (its {STUDY_FILE}): a study's evolution is written only by "
                 f"`mjx-fable reproduce --out {above}`, whose later stages use it; choose a folder outside it")
-    if (out_abs.parent / SWEEP_FILE).is_file():
+    if _is_arm_folder(out_abs):
         raise config_lib.ConfigError(
             f"{out} is the arm {out_abs.name} of the sweep {out_abs.parent}: its files are written with the sweep's; "
             f"continue the sweep with `mjx-fable evolve --out {out_abs.parent} --resume`, or choose another folder")
