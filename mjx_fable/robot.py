@@ -129,9 +129,9 @@ class RobotConfig:
         _check(0.0 < self.timestep <= 0.01, "timestep", f"must lie in (0, 0.01] s, got {self.timestep}")
         ratio = self.control_period / self.timestep
         _check(
-            self.control_period >= self.timestep and abs(ratio - round(ratio)) < 1e-6,
+            self.timestep <= self.control_period <= 1.0 and abs(ratio - round(ratio)) < 1e-6,
             "control_period",
-            f"must be a positive integer multiple of timestep={self.timestep}, got {self.control_period}",
+            f"must be a positive integer multiple of timestep={self.timestep}, at most 1 s, got {self.control_period}",
         )
         _check(self.solver in _SOLVERS, "solver", f"must be one of {sorted(_SOLVERS)}, got {self.solver!r}")
         _check(self.cone in _CONES, "cone", f"must be one of {sorted(_CONES)}, got {self.cone!r}")

@@ -119,21 +119,34 @@ def test_a_failed_video_encoder_keeps_the_old_video_and_fails(suffix, how, tmp_p
     assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == [path.name]
 
 
+def _short_trace(n: int = 8) -> dict:
+    """A replayable trace of n records: the robot's standing pose sliding along x."""
+    from mjx_fable import robot
+
+    qpos = np.tile(robot.load_model().key_qpos[0], (n, 1))
+    qpos[:, 0] = np.linspace(0.0, 0.2, n)
+    return {"qpos": qpos, "t": 0.2 * np.arange(1, n + 1), "xy": qpos[:, :2], "friction": np.ones(n)}
+
+
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
 def test_render_onto_a_full_disk_fails_the_command_and_the_videos_stage(tmp_path, monkeypatch, capsys):
-    traces = S1 / "base" / "traces.npz"
+    study = tmp_path / "study"
+    for stage in ("base", "dynamic"):
+        reproduce.save_traces(study / stage / "traces.npz", {arm: _short_trace() for arm in config.STUDY_ARMS})
     out = tmp_path / "old.mp4"
     out.write_bytes(b"a good video")
     _failing_encoder(monkeypatch, "silent")
-    assert cli.main(["render", str(traces), "--trace", "adapt_in_evo", "--size", "64x48", "--out", str(out)]) == 2
+    assert cli.main(["render", str(study / "base" / "traces.npz"), "--trace", "adapt_in_evo", "--size", "64x48",
+                     "--out", str(out)]) == 2
     assert f"cannot write {out}: the video encoder failed" in one_error(capsys)
     assert out.read_bytes() == b"a good video"
     # In a study the videos stage fails (it is not "skipped", and so never recorded as done).
-    study = config.load_study(S1 / "study.yaml", scale=config.study_scale(S1 / "study.yaml"))
-    ctx = reproduce.Context(study=study, out=_copy(S1, tmp_path / "study"), x64=False, log=lambda line: None)
+    ctx = reproduce.Context(study=config.load_study(scale="quick", overrides=["study.trace_every=10"]), out=study,
+                            x64=False, log=lambda line: None)
     monkeypatch.setattr(reproduce, "VIDEO_SIZE", (64, 48))
     with pytest.raises(files.FileError, match="the video encoder failed"):
         reproduce.stage_videos(ctx)
+    assert not (study / "videos").exists() or not list((study / "videos").iterdir())
 
 
 def test_a_newer_checkpoint_is_refused_and_never_overwritten_even_with_a_previous_one(run_folder, tmp_path, monkeypatch,
@@ -257,6 +270,8 @@ def test_a_read_only_out_is_one_line_for_every_command(read_only, run_folder, tm
     (["render", "RUN", "--seconds", "nan"], "--seconds: must lie in (0, 3600]"),
     (["render", "RUN", "--seconds", "1e9"], "--seconds: must lie in (0, 3600]"),
     (["evolve", "rollout.duration=1e8"], "rollout.duration: must lie in (0, 3600] s"),
+    (["evolve", "robot.control_period=100000.0"], "robot.control_period: must be a positive integer multiple of "
+                                                  "timestep=0.002, at most 1 s"),
     (["reproduce", "study.grid_duration=1e9"], "study.grid_duration: must lie in (0, 3600] s"),
     (["evaluate", "RUN", "--experiment", "base", "study.base_duration=5000"], "study.base_duration: must lie in (0, 3600]"),
     (["bench", "--native-threads", "-3"], "--native-threads: must be >= 1, got -3"),
