@@ -114,8 +114,8 @@ def test_a_kill_at_any_write_resumes_to_the_uninterrupted_result(point, referenc
     # What the kill left is whole: the best genome the last completed write put there, never part of one
     # (generation 0's when killed in generation 1's write of it or before it; `checkpoint:previous` is
     # reached only from generation 2 on, the first checkpoint having no predecessor).
-    doc = files.read_json(out / "best_genome.json", "genome file", keys=("generation", "runs"))
-    assert doc["generation"] == {"best_genome:replaced": 1, "checkpoint:previous": 2}.get(
+    doc = files.read_json(out / "best_genome.json", "genome file", keys=("generations_done", "runs"))
+    assert doc["generations_done"] - 1 == {"best_genome:replaced": 1, "checkpoint:previous": 2}.get(
         point, 1 if point.startswith("checkpoint:") else 0)
     monkeypatch.delenv(files.FAULT_ENV)
     evolve.run(cfg, out, resume=True)
@@ -132,16 +132,20 @@ def _write_doc(fmt: str, path: Path, version: int) -> None:
         files.atomic_write(path, config.dump(config.load(None, [f"evolve.seed={version}", "name=kill"])))
     elif fmt == "csv":
         reproduce.write_table(path, {c: np.full(3, version) for c in reproduce.TABLE_COLUMNS})
+    elif fmt == "npz":  # a checkpoint, its predecessor kept as .prev
+        files.save_npz(path, {"generations_done": np.asarray(version), "x": np.full(1000, float(version))},
+                       keep_previous=True)
     else:  # a JSON-lines log rewritten whole (a log trimmed on resume)
         files.write_lines(path, [{"generation": g, "version": version} for g in range(version + 1)])
 
 
 @pytest.mark.parametrize("stage", ["partial", "written"])
 @pytest.mark.parametrize("fmt, name", [("json", "best_genome.json"), ("yaml", "config.yaml"), ("csv", "table.csv"),
-                                       ("jsonl", "generations.jsonl")])
+                                       ("jsonl", "generations.jsonl"), ("npz", "checkpoint.npz")])
 def test_a_kill_in_mid_write_leaves_the_previous_complete_file(fmt, name, stage, tmp_path, monkeypatch, kill_at):
     # A kill with half the new bytes written (partial), or with the new file complete but not yet in place
     # (written), must leave the old file exactly as it was: a file written in place would be cut short.
+    # (For a checkpoint a resume would fall back to .prev and hide a cut newest one: this sees the file.)
     path = tmp_path / name
     _write_doc(fmt, path, 1)
     before = path.read_bytes()
@@ -151,7 +155,8 @@ def test_a_kill_in_mid_write_leaves_the_previous_complete_file(fmt, name, stage,
     assert path.read_bytes() == before
     monkeypatch.delenv(files.FAULT_ENV)
     _write_doc(fmt, path, 3)  # the next write replaces it whole, and leaves no temporary file behind
-    assert path.read_bytes() != before and [p.name for p in tmp_path.iterdir()] == [name]
+    kept = [name, files.previous_path(path).name] if fmt == "npz" else [name]
+    assert path.read_bytes() != before and sorted(p.name for p in tmp_path.iterdir()) == sorted(kept)
 
 
 def test_a_real_sigkill_in_mid_checkpoint_resumes_exactly(reference, tmp_path):
@@ -292,7 +297,7 @@ def _flip_array(ck: Path) -> bytes:
 @pytest.mark.parametrize("kind, message", [
     ("empty", "is empty"), ("truncated", "not an npz archive|truncated or damaged"), ("garbage", "not an npz archive"),
     ("pickle", "not an npz archive"), ("object array", "pickled (object) data"), ("newer format", "newer mjx_fable"),
-    ("flipped array", "checksum mismatch"), ("another kind", "not written by mjx-fable evolve"), ("another config", "has shape"),
+    ("flipped array", "checksum mismatch"), ("another kind", "not written by mjx-fable evolve"), ("another config", "belongs to another run (config"),
 ])
 def test_a_bad_checkpoint_is_named_and_nothing_is_overwritten(kind, message, reference, tmp_path, tmp_path_factory,
                                                                monkeypatch, capsys):
