@@ -434,7 +434,9 @@ def test_sweep_of_two_arms_writes_every_arm_and_resumes_bit_for_bit(tmp_path):
 # A two-arm MJX sweep at a tiny batch and 3 control steps (the arms differ in controller, genome,
 # population, runs and variants, the noisy robots making every rollout's key count; they share the robot
 # and the duration, so they can share a scan).
-ONE_SCAN = {"name": "one_scan", "rollout": {"duration": 0.06}, "robot": {"backend": "mjx"},
+# The feet alone collide: MJX compiles the SDF's 13 convex hulls slowly on a CPU (this test took 17 min
+# with them under load), and the one scan's bookkeeping, not the contact, is what is tested here.
+ONE_SCAN = {"name": "one_scan", "rollout": {"duration": 0.06}, "robot": {"backend": "mjx", "collision": "feet"},
             "evolve": {"generations": 1, "population": 3, "n_runs": 2},
             "arms": {"pid": {"evolve": {"evolve_pid": True},
                              "variants": {"hip_damping": [0.15, 0.25], "noise_level": [0.05, 0.1],
