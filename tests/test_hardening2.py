@@ -9,6 +9,7 @@ and the runs that do compile take seconds. The studies compared are the committe
 import errno
 import importlib.util
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -649,8 +650,12 @@ def test_a_study_duration_alone_scales_its_window_and_switches():
     given = config.load_tests(["study.dynamic_duration=6", "study.dynamic_window=[1,6]"])
     assert given.dynamic_window == (1.0, 6.0) and given.dynamic_schedule == ((0.0, 1.0), (2.5, 0.0), (5.0, 0.5))
     quick = config.load_tests(scale="quick")
-    assert quick.grid_robots == config.QUICK["study"]["grid_robots"] and quick.dynamic_duration == 6.0
-    assert config.load_study(scale="quick", overrides=["study.dynamic_duration=3"]).study.dynamic_window == (1.24, 3.0)
+    assert quick.grid_robots == config.QUICK["study"]["grid_robots"] and quick.dynamic_duration == config.QUICK["study"]["dynamic_duration"]
+    # The preset's window scaled to the new duration, its start on a whole control step (20 ms, rounded down).
+    q = config.QUICK["study"]
+    start = math.floor(q["dynamic_window"][0] * 3.0 / q["dynamic_duration"] / 0.02 + 1e-9) * 0.02
+    got = config.load_study(scale="quick", overrides=["study.dynamic_duration=3"]).study.dynamic_window
+    assert got == pytest.approx((start, 3.0))
 
 
 def test_run_folder_of_sees_a_study_two_levels_up(tmp_path, capsys):

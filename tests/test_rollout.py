@@ -418,7 +418,7 @@ def test_quantile_fitness_reads_the_distance_until_the_fall_too():
     metrics = rollout.Metrics(*([None] * len(rollout.Metrics._fields)))._replace(
         distance=jnp.asarray([[1.0, 2.0, 3.0, 4.0]]), distance_until_fall=jnp.asarray([[0.1, 2.0, 0.3, 4.0]]),
         invalid=jnp.zeros((1, 4), bool))
-    q = config.EvolveConfig(fitness="quantile", fitness_quantile=0.25)
+    q = config.EvolveConfig(fitness="quantile", fitness_quantile=0.25, fitness_fall="ignore")
     _, plain, _ = evolve._fitness(metrics, q)
     _, until, _ = evolve._fitness(metrics, dataclasses.replace(q, fitness_fall="until_fall"))
     np.testing.assert_allclose(plain, [np.quantile([1.0, 2.0, 3.0, 4.0], 0.25)])
