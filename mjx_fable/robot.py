@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_fable import _deprecated, physics
+from mjx_fable import physics
 from mjx_fable import actuator as actuator_lib
 
 MODEL_PATH = Path(__file__).parent / "models" / "fable_quadruped.xml"
@@ -520,8 +520,3 @@ def check_cone_friction(cone: str, frictions, key: str) -> None:
             "there (docs/physics.md); use robot.cone=elliptic for low-friction grounds"
         )
 
-
-def __getattr__(name: str):
-    """The physics backend's choice and placement lived here until issue 19 (now mjx_fable.physics): the
-    old names keep working, with a DeprecationWarning, for one release."""
-    return _deprecated.moved_name(__name__, name, physics)

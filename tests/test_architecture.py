@@ -5,8 +5,7 @@ Four rules, each a test that names every offence:
 1. **No import circle** between the package's modules (every import counts, at any depth).
 2. **Dependencies point down**: every module sits in one layer of `LAYERS` (bottom first) and imports only
    from its own layer or lower ones. A module missing from `LAYERS` fails too, so a new module is placed
-   on purpose. The deprecated shims of moved modules (`mjx_fable._deprecated.MOVED`) sit above everything:
-   they import their new home, and nothing in the package imports them.
+   on purpose.
 3. **No import inside a function** (a `def`, `async def` or `lambda` body), where it would hide a circle
    or an upward import from a reader: imports are at the top of the module. Exceptions: `IMPORT_EXCEPTIONS`
    (one: the CLI's import of its commands, for start-up time), each with its reason.
@@ -33,7 +32,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "mjx_fable"
 # Bottom first. A module may import from its own layer and the layers below it (circles are rule 1's).
 LAYERS: tuple[tuple[str, ...], ...] = (
     # The package root (environment set-up before jax and MuJoCo load), files and errors, the cache.
-    ("mjx_fable", "mjx_fable.errors", "mjx_fable.files", "mjx_fable.cache", "mjx_fable._deprecated"),
+    ("mjx_fable", "mjx_fable.errors", "mjx_fable.files", "mjx_fable.cache"),
     # Physics engines: generic MuJoCo stepping (MJX on the JAX device, native MuJoCo on the host) behind
     # one interface, the rule that picks one, and where its program runs.
     ("mjx_fable.physics", "mjx_fable.physics.mjx", "mjx_fable.physics.native", "mjx_fable.physics.native_ffi",
@@ -144,19 +143,6 @@ def internal(mods: dict[str, Path], mod: str) -> list[Import]:
     return out
 
 
-def moved(package: Path) -> set[str]:
-    """The deprecated shims: old module names listed in `mjx_fable/_deprecated.py`'s MOVED."""
-    path = package / "_deprecated.py"
-    if not path.is_file():
-        return set()
-    for node in ast.parse(path.read_text()).body:
-        if isinstance(node, (ast.Assign, ast.AnnAssign)) and getattr(node, "value", None) is not None:
-            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
-            if any(isinstance(t, ast.Name) and t.id == "MOVED" for t in targets):
-                return {f"mjx_fable.{k}" for k in ast.literal_eval(node.value)}
-    return set()
-
-
 # ---------------------------------------------------------------------------------------------- rules
 
 
@@ -207,18 +193,13 @@ def circles(package: Path = PACKAGE) -> list[str]:
 
 
 def upward(package: Path = PACKAGE) -> list[str]:
-    """Rule 2: modules missing from LAYERS, and imports into a higher layer or of a deprecated shim."""
+    """Rule 2: modules missing from LAYERS, and imports into a higher layer."""
     mods = modules(package)
-    shims = moved(package)
     layer = {m: i for i, names in enumerate(LAYERS) for m in names}
-    out = [f"{m}: in no layer of tests/test_architecture.py's LAYERS" for m in mods if m not in layer and m not in shims]
+    out = [f"{m}: in no layer of tests/test_architecture.py's LAYERS" for m in mods if m not in layer]
     for m in mods:
         for imp in internal(mods, m):
-            if m in shims:
-                continue
-            if imp.target in shims:
-                out.append(f"{m}:{imp.line} imports the deprecated {imp.target} (import its new home)")
-            elif m in layer and imp.target in layer and layer[imp.target] > layer[m]:
+            if m in layer and imp.target in layer and layer[imp.target] > layer[m]:
                 out.append(f"{m}:{imp.line} imports {imp.target}, a higher layer ({layer[m]} -> {layer[imp.target]})")
     return out
 
@@ -345,10 +326,9 @@ def test_docs_architecture_shows_every_module_of_the_package():
     """docs/architecture.md's layout block names every module (a new one is placed in the plan there too)."""
     text = (PACKAGE.parent / "docs" / "architecture.md").read_text()
     block = text.split("```")[1]
-    shims = moved(PACKAGE)
     missing = []
     for m, path in modules(PACKAGE).items():
-        if m in shims or m == "mjx_fable" or m == "mjx_fable._deprecated":
+        if m == "mjx_fable":
             continue
         rel = path.relative_to(PACKAGE)
         names = [f"{rel.parent.name}/"] if rel.name == "__init__.py" else [rel.name]

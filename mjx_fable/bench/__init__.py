@@ -21,7 +21,7 @@ from pathlib import Path
 
 from rich.console import Console
 
-from mjx_fable import _deprecated, files, physics, robot
+from mjx_fable import files, physics, robot
 from mjx_fable.bench import backends, common, crossing, settings, sweep, throughput, warm_start
 from mjx_fable.bench import controller as controller_part  # (`controller` is also --controller's value below)
 from mjx_fable.errors import ConfigError
@@ -176,8 +176,3 @@ def _main_other(args, part: str, batches: list[int], steps: int, repeats: int) -
     console.print(f"wrote {out}")
     return 0
 
-
-def __getattr__(name: str):
-    """The names of the one-module bench before issue 19 (bench.bench_rollout is
-    bench.throughput.bench_rollout now, ...), with a DeprecationWarning, for one release."""
-    return _deprecated.moved_name(__name__, name, backends, common, settings, sweep, throughput, warm_start)

@@ -1,4 +1,4 @@
-"""Tests of mjx_fable.cpg against Eqs. 1-4 of Massi et al. 2019 and a float64 NumPy reference loop."""
+"""Tests of mjx_fable.control.cpg against Eqs. 1-4 of Massi et al. 2019 and a float64 NumPy reference loop."""
 
 import math
 

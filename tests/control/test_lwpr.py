@@ -1,4 +1,4 @@
-"""Tests of mjx_fable.lwpr against the reference LWPR C library (1.2.6) and ALGORITHM.md.
+"""Tests of mjx_fable.control.lwpr against the reference LWPR C library (1.2.6) and ALGORITHM.md.
 
 Reference data (tests/control/data/lwpr; docs/lwpr.md, "Reference data"): the library's outputs on the 2-D
 "cross" benchmark for five settings: per-update return values, field counts, full state snapshots,

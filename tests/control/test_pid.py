@@ -1,4 +1,4 @@
-"""Tests of mjx_fable.pid: the sampled PID against a sequence worked out by hand."""
+"""Tests of mjx_fable.control.pid: the sampled PID against a sequence worked out by hand."""
 
 import jax
 import jax.numpy as jnp

@@ -1,6 +1,0 @@
-"""Moved to `mjx_fable.control` (issue 19); this path keeps working, with a DeprecationWarning, for one release."""
-
-from mjx_fable import _deprecated
-from mjx_fable import control as _new
-
-_deprecated.alias(__name__, _new)
