@@ -2,9 +2,9 @@
 
 Library API (see README):
 
-    from mjx_fable import config, evolve
+    from mjx_fable import config, problem as problem_lib
     cfg = config.load("configs/quick.yaml")
-    problem = evolve.build_problem(cfg)                    # robot, variants, jitted evaluator
+    problem = problem_lib.build_problem(cfg)               # robot, variants, jitted evaluator
     metrics, trace = problem.evaluate(problem.model, problem.variants, params, key)
 """
 

@@ -16,7 +16,9 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from mjx_fable import bench, cache, evolve, experiments, files, genome, physics, render, robot
+from mjx_fable import bench, cache, evolve, experiments, files, genome, physics, render, robot, runfolder
+
+from mjx_fable import problem as problem_lib
 from mjx_fable import config as config_lib
 from mjx_fable.study import compare, reproduce
 
@@ -59,7 +61,7 @@ def cmd_evolve(args) -> int:
         if args.out is None:
             raise config_lib.ConfigError("--resume needs --out DIR (the folder of the run to continue)")
         if base is None:
-            for saved in (Path(args.out) / evolve.SWEEP_FILE, Path(args.out) / "config.yaml"):
+            for saved in (Path(args.out) / runfolder.SWEEP_FILE, Path(args.out) / "config.yaml"):
                 if saved.is_file():
                     base = saved
                     break
@@ -83,7 +85,7 @@ def cmd_evolve(args) -> int:
         console=console,
     ) as bar:
         task = None
-        per_generation = sum(evolve.generation_batch(c) for _, c in (sweep.arms if sweep else [("", cfg)]))
+        per_generation = sum(problem_lib.generation_batch(c) for _, c in (sweep.arms if sweep else [("", cfg)]))
 
         def started(g, total):
             # The bar appears with the first generation this process runs (a resume starts where it stopped; a
@@ -116,10 +118,10 @@ def cmd_evolve(args) -> int:
     if sweep and len(results) > 1:
         _console(stderr=False).print(sweep_comparison(results))
     for result in results.values():
-        _wrote(console, *(result.out / f for f in ("config.yaml", "generations.jsonl", evolve.INDIVIDUALS_FILE,
-                                                   "best_genome.json", f"{evolve.FITNESS_FIGURE}.png",
-                                                   f"{evolve.FITNESS_FIGURE}.csv")))
-    _wrote(console, *(out / f for f in ((evolve.SWEEP_FILE,) if sweep else ()) + (evolve.CHECKPOINT_FILE,)))
+        _wrote(console, *(result.out / f for f in ("config.yaml", "generations.jsonl", runfolder.INDIVIDUALS_FILE,
+                                                   "best_genome.json", f"{runfolder.FITNESS_FIGURE}.png",
+                                                   f"{runfolder.FITNESS_FIGURE}.csv")))
+    _wrote(console, *(out / f for f in ((runfolder.SWEEP_FILE,) if sweep else ()) + (runfolder.CHECKPOINT_FILE,)))
     return 0
 
 

@@ -26,7 +26,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, files, genome, memory, physics, robot, rollout
+from mjx_fable import files, genome, memory, physics, robot, rollout
+from mjx_fable import problem as problem_lib
 
 
 def _enable_x64(on: bool):
@@ -83,7 +84,7 @@ def evaluate_genome(
     x, record = load_genome(genome_path, gspec, run)
     with _enable_x64(x64):
         dtype = jnp.float64 if x64 else jnp.float32
-        params = jax.tree.map(lambda a: a[None], evolve.physical_to_params(cfg, gspec, jnp.asarray(x, dtype)))
+        params = jax.tree.map(lambda a: a[None], problem_lib.physical_to_params(cfg, gspec, jnp.asarray(x, dtype)))
         m = robot.load_model(cfg.robot)
         spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
         n_grid = len(vcfg.hip_damping) * len(vcfg.friction)
@@ -158,7 +159,7 @@ def controller_params(c: Controller) -> rollout.Params:
     x = np.asarray(c.x, np.float64)
     if x.shape != (gspec.size,):
         raise config_lib.ConfigError(f"controller {c.label}: genome has shape {x.shape}, its arm needs ({gspec.size},)")
-    return evolve.physical_to_params(c.cfg, gspec, jnp.asarray(x, jnp.result_type(float)))
+    return problem_lib.physical_to_params(c.cfg, gspec, jnp.asarray(x, jnp.result_type(float)))
 
 
 def _test_config(controllers: list[Controller], duration: float, window: tuple[float, float],
@@ -305,7 +306,7 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     chunk = max(1, min(chunk, -(-n // n_dev))) * n_dev  # per device, times the devices
     _check_chunk(spec if shard else rollout.for_call(spec, chunk), chunk // n_dev, max_batch)
     if shard:
-        spec = evolve._sharded_backend(spec, "study.shard")
+        spec = problem_lib.sharded_backend(spec, "study.shard")
     else:  # auto: per chunk (physics.choose); native on a GPU machine runs on the host
         spec = rollout.for_call(spec, chunk)
         # Copied to the host once (a no-op elsewhere), not chunk by chunk.

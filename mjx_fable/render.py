@@ -35,7 +35,8 @@ from PIL import Image, ImageDraw, ImageFont
 
 import mjx_fable
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, files, genome, memory, physics, robot, rollout
+from mjx_fable import files, genome, memory, physics, robot, rollout
+from mjx_fable import problem as problem_lib
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 DEFAULT_SIZE = (640, 480)  # width, height: multiples of 16, as H.264 encoders want
@@ -361,7 +362,7 @@ def genome_trace(cfg, x: np.ndarray, *, damping: float, noise: float, schedule, 
     gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
     m = robot.load_model(cfg.robot)
     spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
-    params = jax.tree.map(lambda a: a[None], evolve.physical_to_params(cfg, gspec, np.asarray(x, np.float32)))
+    params = jax.tree.map(lambda a: a[None], problem_lib.physical_to_params(cfg, gspec, np.asarray(x, np.float32)))
     variants = robot.stack_variants([variant])
     spec = rollout.for_call(spec, 1)
     with physics.device(spec.backend):

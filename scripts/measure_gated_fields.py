@@ -25,7 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import io_callback
 
-from mjx_fable import config, evolve, files
+from mjx_fable import config, files
+
+from mjx_fable import problem as problem_lib
 from mjx_fable.control import lwpr
 
 
@@ -55,11 +57,11 @@ def main() -> None:
     lwpr.update_with_origin = counted
     cfg = config.load(None, [f"rollout.duration={args.duration}", "rollout.controller=pid+cerebellum",
                              "evolve.evolve_pid=false"])
-    problem = evolve.build_problem(cfg)
+    problem = problem_lib.build_problem(cfg)
     doc = files.read_json(Path(args.genome), "best genome", keys=("runs",))
     gait = doc["runs"][0]["params"]
     x = np.asarray([[gait[n] for n in problem.gspec.names]], np.float32)
-    params = evolve.physical_population_to_params(problem, jnp.asarray(x))
+    params = problem_lib.physical_population_to_params(problem, jnp.asarray(x))
     metrics, _ = jax.block_until_ready(problem.evaluate(problem.model, problem.variants, params, jax.random.key(args.seed)))
     c, n = np.concatenate(counts), np.concatenate(fields)
     out = {

@@ -35,10 +35,11 @@ def measure(controller: str, k: int, trace_every: int, seconds: float, batches: 
     m = robot.load_model(cfg.robot)
     spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
     fn = rollout.make_evaluate_flat(spec)
-    from mjx_fable import evolve, genome
+    from mjx_fable import genome
+    from mjx_fable import problem as problem_lib
 
     gspec = genome.genome_spec(evolve_pid=False)
-    one = evolve.physical_to_params(cfg, gspec, np.asarray(gspec.initial, np.float32))
+    one = problem_lib.physical_to_params(cfg, gspec, np.asarray(gspec.initial, np.float32))
     totals = {}
     for b in batches:
         params = jax.tree.map(lambda a: np.broadcast_to(a, (b,) + np.shape(a)), one)

@@ -8,7 +8,9 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from mjx_fable import cli, evolve, rollout
+from mjx_fable import cli, rollout
+
+from mjx_fable import problem as problem_lib
 
 
 def stub_problem(problem, distance_fn):
@@ -36,16 +38,16 @@ def bowl(params, p, v, key):
 
 
 def use_bowl(monkeypatch=None):
-    """Make evolve.build_problem return the bowl stub (via monkeypatch in tests, directly in a script)."""
-    real = evolve.build_problem
+    """Make problem_lib.build_problem return the bowl stub (via monkeypatch in tests, directly in a script)."""
+    real = problem_lib.build_problem
 
     def build(cfg):
         return stub_problem(real(cfg), bowl)
 
     if monkeypatch is None:
-        evolve.build_problem = build
+        problem_lib.build_problem = build
     else:
-        monkeypatch.setattr(evolve, "build_problem", build)
+        monkeypatch.setattr(problem_lib, "build_problem", build)
 
 
 if __name__ == "__main__":

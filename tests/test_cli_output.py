@@ -13,7 +13,8 @@ import pandas as pd
 import pytest
 
 from _stubs import bowl, stub_problem
-from mjx_fable import bench, cli, config, evolve, robot
+from mjx_fable import bench, cli, config, robot
+from mjx_fable import problem as problem_lib
 from mjx_fable.study import reproduce
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,8 +31,8 @@ def _walking_bowl(params, p, v, key):
 
 @pytest.fixture
 def stub_physics(monkeypatch):
-    real = evolve.build_problem
-    monkeypatch.setattr(evolve, "build_problem", lambda cfg: stub_problem(real(cfg), _walking_bowl))
+    real = problem_lib.build_problem
+    monkeypatch.setattr(problem_lib, "build_problem", lambda cfg: stub_problem(real(cfg), _walking_bowl))
     monkeypatch.setenv("COLUMNS", "80")  # what rich assumes outside a terminal
 
 

@@ -11,7 +11,8 @@ from jax.experimental import io_callback
 from jax.extend.core import jaxprs_in_params
 
 from _stubs import bowl, stub_problem, use_bowl
-from mjx_fable import cli, config, evolve, experiments, genome, rollout
+from mjx_fable import cli, config, evolve, experiments, genome, rollout, runfolder
+from mjx_fable import problem as problem_lib
 
 TINY = ["name=tiny", "rollout.duration=0.2", "evolve.generations=2", "evolve.population=4"]
 
@@ -187,7 +188,7 @@ def _state_before_each_generation(problem, n_gen):
 def test_saved_best_genome_is_the_scored_vector_and_reevaluates_exactly(runs):
     full, _, _ = runs
     cfg = config.load(full / "config.yaml")
-    problem = evolve.build_problem(cfg)
+    problem = problem_lib.build_problem(cfg)
     history = _state_before_each_generation(problem, cfg.evolve.generations)
     rows = [json.loads(x) for x in (full / "generations.jsonl").read_text().splitlines()]
     assert [h[1].distance.max() for h in history] == [r["best_distance"] for r in rows]  # same run replayed
@@ -202,7 +203,7 @@ def test_saved_best_genome_is_the_scored_vector_and_reevaluates_exactly(runs):
     # Re-evaluated with the evolution's key, dtype and batch shape, it walks the logged distance exactly.
     k_eval = jax.random.split(before.key, 4)[2]
     x_all = jnp.asarray(log.x).at[0, i].set(jnp.asarray(x_saved, jnp.float32))
-    params = jax.vmap(lambda xx: evolve.physical_population_to_params(problem, xx))(x_all)
+    params = jax.vmap(lambda xx: problem_lib.physical_population_to_params(problem, xx))(x_all)
     metrics, _ = jax.jit(jax.vmap(problem.evaluate, in_axes=(None, None, 0, 0)))(
         problem.model, problem.variants, params, jax.random.split(k_eval, cfg.evolve.n_runs))
     assert float(jnp.mean(metrics.distance[0, i])) == saved["distance_m"] == rows[g]["best_distance"]
@@ -210,7 +211,7 @@ def test_saved_best_genome_is_the_scored_vector_and_reevaluates_exactly(runs):
 
 def test_all_invalid_generation_keeps_the_strategy_and_the_cli_prints_nan(monkeypatch, tmp_path, capsys):
     cfg = config.load(None, TINY)
-    all_bad = stub_problem(evolve.build_problem(cfg),
+    all_bad = stub_problem(problem_lib.build_problem(cfg),
                            lambda params, p, v, key: (jnp.zeros((p, v)), jnp.ones((p, v), bool)))
     strategy = evolve.make_strategy(cfg.evolve, all_bad.gspec.size)
     state = evolve.init_state(all_bad, strategy, jax.random.key(0))
@@ -220,7 +221,7 @@ def test_all_invalid_generation_keeps_the_strategy_and_the_cli_prints_nan(monkey
         np.testing.assert_array_equal(a, b)  # not told: mean, sigma, paths, covariance, counter unchanged
     assert float(new.best_fitness[0]) == np.inf and float(new.best_distance[0]) == 0.0
     # End to end through the CLI: no crash on the undefined RMSE, the log says what happened.
-    monkeypatch.setattr(evolve, "build_problem", lambda c: all_bad)
+    monkeypatch.setattr(problem_lib, "build_problem", lambda c: all_bad)
     out = tmp_path / "bad"
     assert cli.main(["evolve", "--out", str(out), *TINY]) == 0
     err = capsys.readouterr().err
@@ -244,8 +245,8 @@ def test_best_so_far_is_the_running_maximum(monkeypatch, tmp_path):
         return gen + 0.01 * params.cpg.omega[:, :1] * jnp.ones((p, v)), jnp.zeros((p, v), bool)
 
     cfg = config.load(None, [*TINY, "evolve.generations=4"])
-    real = evolve.build_problem
-    monkeypatch.setattr(evolve, "build_problem", lambda c: stub_problem(real(c), distance))
+    real = problem_lib.build_problem
+    monkeypatch.setattr(problem_lib, "build_problem", lambda c: stub_problem(real(c), distance))
     out = tmp_path / "climb"
     evolve.run(cfg, out)
     rows = [json.loads(x) for x in (out / "generations.jsonl").read_text().splitlines()]
@@ -270,8 +271,8 @@ def test_the_best_so_far_survives_later_worse_generations(monkeypatch, tmp_path)
         return off + 0.01 * params.cpg.omega[:, :1] * jnp.ones((p, v)), jnp.zeros((p, v), bool)
 
     cfg = config.load(None, [*TINY, f"evolve.generations={len(offsets)}"])
-    real = evolve.build_problem
-    monkeypatch.setattr(evolve, "build_problem", lambda c: stub_problem(real(c), distance))
+    real = problem_lib.build_problem
+    monkeypatch.setattr(problem_lib, "build_problem", lambda c: stub_problem(real(c), distance))
     out = tmp_path / "ups_and_downs"
     result = evolve.run(cfg, out)
     rows = [json.loads(x) for x in (out / "generations.jsonl").read_text().splitlines()]
@@ -282,7 +283,7 @@ def test_the_best_so_far_survives_later_worse_generations(monkeypatch, tmp_path)
     saved = json.loads((out / "best_genome.json").read_text())["runs"][0]
     assert saved["distance_m"] == pytest.approx(best[0], rel=1e-6)
     assert float(result.best_distance[0]) == pytest.approx(best[0], rel=1e-6)
-    ind = evolve.load_individuals(out)
+    ind = runfolder.load_individuals(out)
     first = int(np.argmax(ind["distance"][0, 0]))
     gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
     np.testing.assert_array_equal(genome.from_dict(gspec, saved["params"]).astype(np.float32), ind["x"][0, 0, first])
@@ -297,7 +298,7 @@ def test_a_generation_with_one_invalid_rollout_is_told():
         d, _ = bowl(params, p, v, key)
         return d, jnp.zeros((p, v), bool).at[0, 0].set(True)
 
-    problem = stub_problem(evolve.build_problem(cfg), one_bad)
+    problem = stub_problem(problem_lib.build_problem(cfg), one_bad)
     strategy = evolve.make_strategy(cfg.evolve, problem.gspec.size)
     state = evolve.init_state(problem, strategy, jax.random.key(0))
     new, log = evolve.make_generation(problem, strategy)(state)
@@ -312,7 +313,7 @@ def test_each_run_and_generation_draws_its_own_noise():
     # A stand-in whose distances are a function of the evaluation key alone: S runs sharing one key would
     # score identically, and so would a generation reusing the last one's.
     cfg = config.load(None, [*TINY, "evolve.n_runs=3"])
-    problem = stub_problem(evolve.build_problem(cfg),
+    problem = stub_problem(problem_lib.build_problem(cfg),
                            lambda params, p, v, key: (jax.random.uniform(key, (p, v)), jnp.zeros((p, v), bool)))
     strategy = evolve.make_strategy(cfg.evolve, problem.gspec.size)
     generation = evolve.make_generation(problem, strategy)
@@ -332,13 +333,13 @@ def test_first_generation_spread_equals_sigma_init(strategy):
     # population around the initial mean is sigma_init (3 % is ~8 standard errors at 2000 x 17 samples).
     sigma = 0.3
     cfg = config.load(None, [f"evolve.strategy={strategy}", "evolve.population=2000", f"evolve.sigma_init={sigma}"])
-    problem = evolve.build_problem(cfg)
+    problem = problem_lib.build_problem(cfg)
     strat = evolve.make_strategy(cfg.evolve, problem.gspec.size)
     state = evolve.init_state(problem, strat, jax.random.key(1))
     params = evolve.strategy_params(strat, cfg.evolve)
     st0 = jax.tree.map(lambda a: a[0], state.strategy)
     z, _ = strat.ask(jax.random.key(2), st0, params)
-    spread = float(jnp.std(z - evolve.initial_mean(cfg, problem.gspec)))
+    spread = float(jnp.std(z - problem_lib.initial_mean(cfg, problem.gspec)))
     assert spread == pytest.approx(sigma, rel=0.03), (strategy, spread)
 
 
@@ -346,7 +347,7 @@ def test_random_search_draws_uniformly_over_the_genome_bounds():
     # The baseline: every generation uniform over the normalised box, i.e. over every parameter's
     # Table 1/2 bounds, whatever sigma_init says (std of U[0, 1] = 1/sqrt(12); 3 % as above).
     cfg = config.load(None, ["evolve.strategy=RandomSearch", "evolve.population=2000"])
-    problem = evolve.build_problem(cfg)
+    problem = problem_lib.build_problem(cfg)
     strat = evolve.make_strategy(cfg.evolve, problem.gspec.size)
     state = evolve.init_state(problem, strat, jax.random.key(1))
     z, _ = strat.ask(jax.random.key(2), jax.tree.map(lambda a: a[0], state.strategy), evolve.strategy_params(strat, cfg.evolve))
@@ -412,13 +413,13 @@ def test_sweep_of_two_arms_writes_every_arm_and_resumes_bit_for_bit(tmp_path):
                [json.loads(x)["best_distance_per_run"] for x in b]
         # Every scored individual is logged (the resumed run too, without the generation cut short),
         # and the best genome is one of them, bit for bit.
-        ind_a, ind_b = evolve.load_individuals(full / arm), evolve.load_individuals(cut / arm)
+        ind_a, ind_b = runfolder.load_individuals(full / arm), runfolder.load_individuals(cut / arm)
         assert ind_a["x"].shape == (2, 2, 4 if arm == "after_evo" else 3, sizes[arm])
         np.testing.assert_array_equal(ind_a["x"], ind_b["x"])
         np.testing.assert_array_equal(ind_a["distance"], ind_b["distance"])
         for r, rec in enumerate(runs):
             best = genome.from_dict(genome.genome_spec(evolve_pid=arm == "after_evo"), rec["params"]).astype(np.float32)
-            top, dist, _ = evolve.top_individuals(full / arm, r, 2)
+            top, dist, _ = runfolder.top_individuals(full / arm, r, 2)
             np.testing.assert_array_equal(top[0], best)
             assert dist[0] == pytest.approx(rec["distance_m"], rel=1e-6) and dist[0] >= dist[-1]
     # Each arm runs its own controller: only the adapt-in-evo arm grows receptive fields.
@@ -466,7 +467,7 @@ def _scans_of_length(jaxpr, n: int) -> int:
 def test_the_arms_of_an_mjx_sweep_step_in_one_scan_with_each_arms_own_results():
     with jax.enable_x64(True):
         sweep = config.sweep_from_data(ONE_SCAN, [], "the test sweep", "one_scan")
-        problems = {n: evolve.build_problem(c) for n, c in sweep.arms}
+        problems = {n: problem_lib.build_problem(c) for n, c in sweep.arms}
         assert evolve.one_scan_problem(problems) is None
         strategies = {n: evolve.make_strategy(c.evolve, problems[n].gspec.size) for n, c in sweep.arms}
         states = {n: evolve.init_state(problems[n], strategies[n], jax.random.key(c.evolve.seed)) for n, c in sweep.arms}
@@ -502,7 +503,7 @@ def test_the_arms_of_an_mjx_sweep_step_in_one_scan_with_each_arms_own_results():
 def test_arms_that_cannot_share_a_scan_run_one_scan_each_and_say_why(overrides, reason, monkeypatch, tmp_path,
                                                                       capsys):
     sweep = config.sweep_from_data(ONE_SCAN, overrides, "the test sweep", "one_scan")
-    assert reason in evolve.one_scan_problem({n: evolve.build_problem(c) for n, c in sweep.arms})
+    assert reason in evolve.one_scan_problem({n: problem_lib.build_problem(c) for n, c in sweep.arms})
 
     def refuse(*a, **k):
         raise AssertionError("the arms were put in one scan")
@@ -591,8 +592,8 @@ def test_fitness_draws_score_each_individual_over_independent_noise_draws_in_one
     # own noise key, all in the generation's one evaluation call; an individual's distance is the mean over
     # the R draws, which differ (5 % encoder noise).
     cfg = config.load(None, [*TINY, "variants.noise_level=[0.05]", "evolve.fitness_draws=3"])
-    problem = evolve.build_problem(cfg)
-    assert problem.variants.hip_damping.shape == (3,) and evolve.generation_batch(cfg) == 4 * 3
+    problem = problem_lib.build_problem(cfg)
+    assert problem.variants.hip_damping.shape == (3,) and problem_lib.generation_batch(cfg) == 4 * 3
     calls = []
     inner = problem.evaluate
 

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from mjx_fable import config, evolve, experiments, files, genome, robot
+from mjx_fable import config, experiments, files, genome, robot, runfolder
 
 DT = 0.01  # s, the control period these tests are written for (pinned in _controllers; the default is 20 ms)
 CHUNK_ATOL = 1e-6
@@ -112,18 +112,18 @@ def test_top_individuals_are_best_first_unique_and_valid(tmp_path):
         row(0, [[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]], [0.5, 0.9, 5.0], [False, False, True]),  # 5.0 is invalid
         row(1, [[2.0, 0.0], [4.0, 0.0], [5.0, 0.0]], [0.9, 0.7, None], [False, False, False]),  # a twin, a null
     ]
-    (tmp_path / evolve.INDIVIDUALS_FILE).write_text("".join(json.dumps(r) + "\n" for r in lines))
-    x, d, g = evolve.top_individuals(tmp_path, 0, 3)
+    (tmp_path / runfolder.INDIVIDUALS_FILE).write_text("".join(json.dumps(r) + "\n" for r in lines))
+    x, d, g = runfolder.top_individuals(tmp_path, 0, 3)
     np.testing.assert_array_equal(x[:, 0], [2.0, 4.0, 1.0])
     np.testing.assert_allclose(d, [0.9, 0.7, 0.5])
     assert g.tolist() == [0, 1, 0]
     with pytest.raises(config.ConfigError, match="run 1"):
-        evolve.top_individuals(tmp_path, 1, 3)
-    (tmp_path / evolve.INDIVIDUALS_FILE).write_text('{"generation": 0, "x"\n')
+        runfolder.top_individuals(tmp_path, 1, 3)
+    (tmp_path / runfolder.INDIVIDUALS_FILE).write_text('{"generation": 0, "x"\n')
     with pytest.raises(files.FileError, match="line 1"):
-        evolve.load_individuals(tmp_path)
+        runfolder.load_individuals(tmp_path)
     with pytest.raises(FileNotFoundError, match="individuals"):
-        evolve.load_individuals(tmp_path / "nowhere")
+        runfolder.load_individuals(tmp_path / "nowhere")
 
 
 def test_auto_batch_fits_the_memory_it_is_given(monkeypatch):

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from _stubs import use_bowl
-from mjx_fable import cache, cli, config, evolve, files
+from mjx_fable import cache, cli, config, evolve, files, runfolder
 from mjx_fable.study import reproduce
 
 HERE = Path(__file__).resolve().parent
@@ -362,6 +362,6 @@ def test_raising_generations_on_resume_extends_a_sweep(tmp_path, monkeypatch):
     evolve.run_sweep(config.load_sweep(sweep_file), out)
     evolve.run_sweep(config.load_sweep(sweep_file, ["evolve.generations=3"]), longer)
     assert cli.main(["evolve", "--out", str(out), "--resume", "evolve.generations=3"]) == 0
-    assert config.load_sweep(out / evolve.SWEEP_FILE) == config.load_sweep(sweep_file, ["evolve.generations=3"])
+    assert config.load_sweep(out / runfolder.SWEEP_FILE) == config.load_sweep(sweep_file, ["evolve.generations=3"])
     assert content(out) == content(longer)
 

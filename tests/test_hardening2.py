@@ -21,6 +21,7 @@ import yaml
 
 from _stubs import use_bowl
 from mjx_fable import cli, commands, config, evolve, files, memory, render
+from mjx_fable import problem as problem_lib
 from mjx_fable.study import reproduce
 
 HERE = Path(__file__).resolve().parent
@@ -205,9 +206,9 @@ def test_a_real_sigint_stops_evolve_with_one_line_and_resume_continues(tmp_path)
     """A real Ctrl-C (SIGINT to the process) in the middle of a stub evolution."""
     out = tmp_path / "run"
     code = ("import signal, sys; sys.path.insert(0, sys.argv[1]); from _stubs import use_bowl; use_bowl();"
-            "from mjx_fable import cli, evolve; real = evolve.save_checkpoint\n"
+            "from mjx_fable import cli, runfolder; real = runfolder.save_checkpoint\n"
             "def ck(*a, **k):\n    real(*a, **k); signal.raise_signal(signal.SIGINT)\n"
-            "evolve.save_checkpoint = ck; sys.exit(cli.main(sys.argv[2:]))")
+            "runfolder.save_checkpoint = ck; sys.exit(cli.main(sys.argv[2:]))")
     p = subprocess.run([sys.executable, "-c", code, str(HERE), "evolve", "--out", str(out), *STUB],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 130, p.stderr[-2000:]
@@ -284,7 +285,7 @@ def test_every_duration_and_count_has_a_bound_named_before_any_work(argv, messag
     def no_work(*a, **k):
         raise AssertionError("worked although an option is out of its bounds")
 
-    monkeypatch.setattr(evolve, "build_problem", no_work)
+    monkeypatch.setattr(problem_lib, "build_problem", no_work)
     monkeypatch.setattr(render, "genome_trace", no_work)
     argv = [str(run_folder) if a == "RUN" else a for a in argv]
     if argv[0] in ("evolve", "reproduce", "bench"):

@@ -10,7 +10,9 @@ import jax
 import numpy as np
 import pytest
 
-from mjx_fable import cli, config, evolve, experiments, genome, memory, robot, rollout
+from mjx_fable import cli, config, evolve, experiments, genome, memory, robot, rollout, runfolder
+
+from mjx_fable import problem as problem_lib
 
 ROOT = Path(__file__).resolve().parents[1]
 GENOME = ROOT / "benchmarks" / "evolve_default_cpu"
@@ -78,9 +80,9 @@ def test_an_evolution_that_cannot_fit_is_refused_naming_the_population(tmp_path,
 
 def test_the_refusal_follows_the_estimate_and_the_free_memory(monkeypatch):
     cfg = config.load(None, ["rollout.duration=0.2", "evolve.population=4"])
-    arms = [evolve._Arm("", cfg, Path("unused"))]
-    problems = {"": evolve.build_problem(cfg)}
-    batch = evolve.generation_batch(cfg)
+    arms = [runfolder.Arm("", cfg, Path("unused"))]
+    problems = {"": problem_lib.build_problem(cfg)}
+    batch = problem_lib.generation_batch(cfg)
     per = memory.rollout_bytes(problems[""].spec)
     monkeypatch.setattr(memory, "_host_available", lambda: batch * per)  # exactly enough
     evolve._check_memory(arms, problems, "native")
@@ -94,10 +96,10 @@ def test_a_sweep_counts_every_arm_of_the_generation_not_only_the_largest(monkeyp
     arm alone fits, the three together do not."""
     cfgs = {name: config.load(None, ["rollout.duration=0.2", f"evolve.population={p}", f"name={name}"])
             for name, p in (("a", 8), ("b", 4), ("c", 4))}
-    arms = [evolve._Arm(name, cfg, Path("unused")) for name, cfg in cfgs.items()]
-    problems = {name: evolve.build_problem(cfg) for name, cfg in cfgs.items()}
+    arms = [runfolder.Arm(name, cfg, Path("unused")) for name, cfg in cfgs.items()]
+    problems = {name: problem_lib.build_problem(cfg) for name, cfg in cfgs.items()}
     per = memory.rollout_bytes(problems["a"].spec)
-    total = sum(evolve.generation_batch(cfg) for cfg in cfgs.values()) * per
+    total = sum(problem_lib.generation_batch(cfg) for cfg in cfgs.values()) * per
     monkeypatch.setattr(memory, "_host_available", lambda: total)  # exactly enough for all three
     evolve._check_memory(arms, problems, "native")
     monkeypatch.setattr(memory, "_host_available", lambda: total - per)  # the largest alone still fits

@@ -11,6 +11,8 @@ import pytest
 from mujoco import mjx
 
 from mjx_fable import config, control, evolve, genome, robot, rollout
+
+from mjx_fable import problem as problem_lib
 from mjx_fable.control import pid
 
 DT = 0.01  # s, the control period these tests are written for (pinned: the default is 20 ms)
@@ -248,7 +250,7 @@ def test_pid_controller_carries_no_cerebellum(setup):
 
 def test_build_problem_passes_the_controller_and_its_config():
     cfg = config.load(None, ["rollout.controller=pid+cerebellum", "cerebellum.max_rfs=7", "rollout.duration=0.1"])
-    problem = evolve.build_problem(cfg)
+    problem = problem_lib.build_problem(cfg)
     ctrl = problem.spec.controller
     assert ctrl.name == "pid+cerebellum"
     state = ctrl.init(jnp.float32)

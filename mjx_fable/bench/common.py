@@ -16,7 +16,8 @@ from pathlib import Path
 import jax
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, robot
+from mjx_fable import robot
+from mjx_fable import problem as problem_lib
 
 
 SCHEMA = 1
@@ -113,7 +114,7 @@ class Setup:
 
     cfg: config_lib.ExperimentConfig
     steps: int  # control steps per timed rollout
-    problem: evolve.Problem
+    problem: problem_lib.Problem
     m: object  # mujoco.MjModel
 
     @property
@@ -134,7 +135,7 @@ def make_setup(steps: int, overrides=()) -> Setup:
     base = base_config(overrides)
     dur = steps * base.robot.control_period
     cfg = dataclasses.replace(base, rollout=dataclasses.replace(base.rollout, duration=dur))
-    problem = evolve.build_problem(cfg)
+    problem = problem_lib.build_problem(cfg)
     return Setup(cfg=cfg, steps=steps, problem=problem, m=robot.load_model(cfg.robot))
 
 

@@ -14,6 +14,7 @@ import jax
 
 from mjx_fable import config as config_lib
 from mjx_fable import evolve, files, physics
+from mjx_fable import problem as problem_lib
 from mjx_fable.bench import common
 from mjx_fable.physics import native
 
@@ -48,7 +49,7 @@ def run_sweep(out: Path, seeds: list[int], horizon_s: float, generations: int, b
                       f"rollout.duration={horizon_s}", f"robot.backend={backend}"]
             sweep = config_lib.sweep_from_data(config_lib.PAPER_BOTH, [*overrides, *timing],
                                                "the embedded paper_both sweep", "paper_both")
-            batch = sum(evolve.generation_batch(cfg) for _, cfg in sweep.arms)
+            batch = sum(problem_lib.generation_batch(cfg) for _, cfg in sweep.arms)
             if physics.ENGINES[physics.choose(backend, batch)].host:
                 _time_run_sweep(out, doc, sweep, s, backend, batch, horizon_s, console)
             else:

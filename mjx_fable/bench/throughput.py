@@ -40,6 +40,7 @@ from rich.table import Table
 
 from mjx_fable import config as config_lib
 from mjx_fable import evolve, files, genome, robot
+from mjx_fable import problem as problem_lib
 from mjx_fable.bench import common
 from mjx_fable.physics import native
 
@@ -63,7 +64,7 @@ def rollout_args(s: common.Setup, batch: int, seed: int) -> tuple:
     z0 = jnp.asarray(genome.initial_search(p.gspec), jnp.float32)
     # z ~ N(z0, sigma_init^2 I): what CMA-ES's first generation evaluates.
     z = z0 + s.cfg.evolve.sigma_init * jax.random.normal(k_z, (batch, p.gspec.size))
-    params = jax.block_until_ready(evolve.decode_population(p, z))
+    params = jax.block_until_ready(problem_lib.decode_population(p, z))
     return (p.model, p.variants, params, k_eval)
 
 
@@ -198,7 +199,7 @@ def bench_generation(steps: int, population: int, repeats: int, overrides=()) ->
         rollout=dataclasses.replace(base.rollout, duration=dur),
         evolve=dataclasses.replace(base.evolve, population=population, n_runs=1),
     )
-    problem = evolve.build_problem(cfg)
+    problem = problem_lib.build_problem(cfg)
     strategy = evolve.make_strategy(cfg.evolve, problem.gspec.size)
     state = evolve.init_state(problem, strategy, jax.random.key(cfg.evolve.seed))
     generation = evolve.make_generation(problem, strategy)

@@ -38,7 +38,7 @@ import jax
 import numpy as np
 import pandas as pd
 
-from mjx_fable import actuator, budget, evolve, experiments, files, genome, physics, plots, render, robot
+from mjx_fable import actuator, budget, evolve, experiments, files, genome, physics, plots, render, robot, runfolder
 from mjx_fable import config as config_lib
 from mjx_fable.study import report, stats
 from mjx_fable.study.records import (STAGES, STAGES_FILE, STUDY_FILE, TABLE_COLUMNS, load_stages,  # noqa: F401
@@ -112,7 +112,7 @@ class StageResult(NamedTuple):
 
 
 def stage_evolve(ctx: Context) -> StageResult:
-    resume = evolve.has_checkpoint(ctx.evolution)
+    resume = runfolder.has_checkpoint(ctx.evolution)
 
     def progress(done, total, rows):
         ctx.log(f"  evolution: generation {done}/{total}: " + ", ".join(
@@ -146,10 +146,10 @@ def _candidates(ctx: Context, arm: str) -> tuple[list[experiments.Controller], l
         best_x = np.asarray(best_x, np.float32)
         found = [(best_x, float(best_rec["distance_m"] or 0.0), None)]
         try:
-            xs, dist, gens = evolve.top_individuals(folder, run, k)
+            xs, dist, gens = runfolder.top_individuals(folder, run, k)
             found += [(x, float(d), int(g)) for x, d, g in zip(xs, dist, gens)]
         except FileNotFoundError:
-            ctx.log(f"  select: {folder / evolve.INDIVIDUALS_FILE} missing; run {run}'s best genome is the only candidate")
+            ctx.log(f"  select: {folder / runfolder.INDIVIDUALS_FILE} missing; run {run}'s best genome is the only candidate")
         seen = set()
         for x, d, g in sorted(found, key=lambda t: (-t[1], t[2] is None)):  # a logged twin names its generation
             if x.tobytes() in seen or len(seen) == k:

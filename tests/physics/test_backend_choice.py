@@ -15,7 +15,9 @@ import pytest
 
 from mujoco import mjx
 
-from mjx_fable import config, evolve, experiments, physics, robot, rollout
+from mjx_fable import config, evolve, experiments, physics, robot, rollout, runfolder
+
+from mjx_fable import problem as problem_lib
 from mjx_fable.physics import native
 
 TINY = ["evolve.generations=1", "evolve.population=4", "rollout.duration=0.2", "cerebellum.max_rfs=8"]
@@ -67,15 +69,15 @@ def test_physics_device_places_new_arrays_and_programs_on_the_host(fake_gpu):
 
 def test_a_sweep_chooses_one_backend_for_the_batch_of_all_its_arms(fake_gpu, monkeypatch):
     sweep = config.sweep_from_data(config.PAPER_BOTH, ["evolve.n_runs=3"], "paper", "paper_both")
-    arms = [evolve._Arm(name, cfg, None) for name, cfg in sweep.arms]
-    batch = sum(evolve.generation_batch(cfg) for _, cfg in sweep.arms)
+    arms = [runfolder.Arm(name, cfg, None) for name, cfg in sweep.arms]
+    batch = sum(problem_lib.generation_batch(cfg) for _, cfg in sweep.arms)
     assert batch == 2 * 3 * 10  # two arms x 3 runs x population 10 x 1 variant
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", str(batch))
     assert evolve.arms_backend(arms) == "native"
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", str(batch - 1))
     assert evolve.arms_backend(arms) == "mjx"  # all arms or none: one program, one device
     mixed = config.sweep_from_data(config.PAPER_BOTH, ["arms.adapt_in_evo.robot.backend=mjx"], "paper", "paper_both")
-    assert evolve.arms_backend([evolve._Arm(n, c, None) for n, c in mixed.arms]) == "mixed"
+    assert evolve.arms_backend([runfolder.Arm(n, c, None) for n, c in mixed.arms]) == "mixed"
 
 
 def _evolve(tmp_path, name):
@@ -107,9 +109,9 @@ def test_a_native_evolution_on_an_accelerator_machine_runs_on_the_host_and_equal
 
 def test_a_test_chunk_on_an_accelerator_machine_runs_natively_on_the_host_up_to_the_crossover(monkeypatch):
     cfg = config.load(None, ["rollout.duration=0.2"])
-    problem = evolve.build_problem(cfg)
-    x = np.tile(evolve.initial_mean(cfg, problem.gspec), (3, 1))
-    params = evolve.physical_population_to_params(problem, jnp.asarray(x, jnp.float32))
+    problem = problem_lib.build_problem(cfg)
+    x = np.tile(problem_lib.initial_mean(cfg, problem.gspec), (3, 1))
+    params = problem_lib.physical_population_to_params(problem, jnp.asarray(x, jnp.float32))
     variants = jax.tree.map(lambda a: jnp.stack([a] * 3), robot.make_variant())
     keys = jax.random.split(jax.random.key(1), 3)
     model = mjx.put_model(robot.load_model(cfg.robot))
@@ -146,11 +148,11 @@ def on(tree):
     return sorted({str(d) for leaf in jax.tree.leaves(tree) for d in leaf.devices()})
 
 seen = {}
-real_build = evolve.build_problem
+real_build = problem_lib.build_problem
 def build(cfg):
     seen["problem"] = p = real_build(cfg)
     return p
-evolve.build_problem = build
+problem_lib.build_problem = build
 cfg = config.load(None, ["evolve.generations=1", "evolve.population=4", "rollout.duration=0.1",
                          "cerebellum.max_rfs=8", "rollout.controller=pid+cerebellum"])
 result = evolve.run(cfg, sys.argv[1])
@@ -167,8 +169,8 @@ def flat(spec, key):
         return res
     return call
 experiments._flat_evaluator = flat
-x = np.tile(evolve.initial_mean(cfg, p.gspec), (2, 1)).astype(np.float32)
-params = evolve.physical_population_to_params(p, jax.numpy.asarray(x))
+x = np.tile(problem_lib.initial_mean(cfg, p.gspec), (2, 1)).astype(np.float32)
+params = problem_lib.physical_population_to_params(p, jax.numpy.asarray(x))
 variants = jax.tree.map(lambda a: jax.numpy.stack([a] * 2), robot.make_variant())
 keys = jax.random.split(jax.random.key(1), 2)
 m = experiments.evaluate_rollouts(p.spec, mjx.put_model(robot.load_model(cfg.robot)), variants, params, keys).metrics
