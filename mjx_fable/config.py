@@ -409,7 +409,7 @@ def load(path: str | Path | None = None, overrides: list[str] = ()) -> Experimen
     data: dict = {}
     if path is not None:
         path = Path(path)
-        data = _read_yaml(path)
+        data = read_yaml(path)
         if ARMS_KEY in data:
             raise ConfigError(f"config file {path}: is a sweep (it has an `{ARMS_KEY}` section), and this command "
                               "takes one run's config: give an arm's own config.yaml (OUT/ARM/config.yaml of the "
@@ -447,7 +447,7 @@ _RESERVED_ARM_NAMES = ("checkpoint", "sweep")  # would sit beside out/checkpoint
 ARMS_KEY = "arms"
 
 
-def _read_yaml(path: Path) -> dict:
+def read_yaml(path: Path) -> dict:
     """A config file's mapping, its `format_version` (written by the tool's dumps) checked and removed."""
     if not path.exists():
         raise ConfigError(f"config file not found: {path}")
@@ -499,14 +499,14 @@ def _as_it_ran(data: dict) -> dict:
 
 def is_sweep(path: str | Path | None) -> bool:
     """Whether a config file describes a sweep (has an `arms` section)."""
-    return path is not None and ARMS_KEY in _read_yaml(Path(path))
+    return path is not None and ARMS_KEY in read_yaml(Path(path))
 
 
 def load_sweep(path: str | Path, overrides: list[str] = ()) -> SweepConfig:
     """A sweep file <- overrides. `section.key=value` applies to every arm, `arms.NAME.section.key=value`
     to one arm. Each arm is validated as a whole config; errors name `arms.NAME.section.key`."""
     path = Path(path)
-    return sweep_from_data(_read_yaml(path), overrides, f"config file {path}", path.stem)
+    return sweep_from_data(read_yaml(path), overrides, f"config file {path}", path.stem)
 
 
 def sweep_from_data(data: dict, overrides: list[str] = (), source: str = "sweep", default_name: str = "sweep") -> SweepConfig:
@@ -767,7 +767,7 @@ def load_study(path: str | Path | None = None, overrides: list[str] = (), scale:
         data, source, stem = PAPER_BOTH, "the embedded paper_both sweep", "paper_both"
     else:
         path = Path(path)
-        data, source, stem = _read_yaml(path), f"config file {path}", path.stem
+        data, source, stem = read_yaml(path), f"config file {path}", path.stem
         if ARMS_KEY not in data:
             raise ConfigError(f"{source}: is not a study: a study file is a sweep with the arms "
                               f"{' and '.join(STUDY_ARMS)} (an `{ARMS_KEY}` section) and optionally a `study` "
@@ -884,7 +884,7 @@ def load_tests(overrides: list[str] = (), scale: str = "paper", robot_cfg: Robot
 
 def study_scale(path: str | Path) -> str:
     """The scale a resolved study file (study.yaml, dump_study) records ("paper" for one without)."""
-    return str(_read_yaml(Path(path)).get("scale", "paper"))
+    return str(read_yaml(Path(path)).get("scale", "paper"))
 
 
 def dump_study(s: Study) -> str:

@@ -41,7 +41,7 @@ def main():
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     saved = args.study / records.STUDY_FILE
-    study = config_lib.load_study(saved, scale=str(config_lib._read_yaml(saved).get("scale", "paper")))
+    study = config_lib.load_study(saved, scale=str(config_lib.read_yaml(saved).get("scale", "paper")))
     st = study.study
     n_runs = study.sweep.arm("adapt_in_evo").evolve.n_runs
     doc = {"study": str(args.study), "draws": args.draws, "machine": {"platform": platform.platform(),

@@ -1,6 +1,6 @@
 """The package's house plan, checked from its source (ast; nothing is imported): docs/architecture.md.
 
-Four rules, each a test that names every offence:
+Five rules, each a test that names every offence:
 
 1. **No import circle** between the package's modules (every import counts, at any depth).
 2. **Dependencies point down**: every module sits in one layer of `LAYERS` (bottom first) and imports only
@@ -16,6 +16,8 @@ Four rules, each a test that names every offence:
    extend, insert, remove, pop, popitem, clear, update, setdefault, add, discard, sort, reverse), in its
    module or through an import of it. A record of what ran belongs to the caller that records it; a
    cache is `functools.cache`. Exceptions: `STATE_EXCEPTIONS`, each with its reason.
+5. **No module uses another module's private names** (`other._name` or `from other import _name`):
+   what one module needs from another is public there, so a reader of `other` sees what depends on it.
 
 Run as a script on any package folder to list the offences there:
 `python tests/test_architecture.py /path/to/mjx_fable` (main's layout before issue 19 fails rules 1-4).
@@ -307,6 +309,52 @@ def mutable_state(package: Path = PACKAGE) -> list[str]:
     return out
 
 
+def _dotted(node: ast.expr) -> list[str] | None:
+    """["a", "b", "c"] for the expression a.b.c (names and attributes only), else None."""
+    parts = []
+    while isinstance(node, ast.Attribute):
+        parts.append(node.attr)
+        node = node.value
+    if not isinstance(node, ast.Name):
+        return None
+    return [node.id, *reversed(parts)]
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def private_names(package: Path = PACKAGE) -> list[str]:
+    """Rule 5: a module that uses another module's private name (`other._name`, `from other import
+    _name`), where a reader of `other` cannot see who depends on it: what one module needs from another
+    is public there, with a docstring."""
+    mods = modules(package)
+    out = []
+    for m, path in mods.items():
+        tree = ast.parse(path.read_text(), str(path))
+        aliases = _aliases(mods, m, tree)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                base = _resolve(m, node, path.name == "__init__.py")
+                if base in mods and base != m:
+                    out += [f"{m}:{node.lineno} imports {base}.{a.name}, a private name of another module"
+                            for a in node.names if _private(a.name) and f"{base}.{a.name}" not in mods]
+            if not isinstance(node, ast.Attribute) or not _private(node.attr):
+                continue
+            parts = _dotted(node.value)
+            if not parts or parts[0] not in aliases:
+                continue
+            owner = aliases[parts[0]]
+            for sub in parts[1:]:  # a.b.c: the module a.b where b is a submodule of a
+                if f"{owner}.{sub}" not in mods:
+                    owner = None
+                    break
+                owner = f"{owner}.{sub}"
+            if owner is not None and owner != m:
+                out.append(f"{m}:{node.lineno} uses {owner}.{node.attr}, a private name of another module")
+    return sorted(set(out))
+
+
 # ---------------------------------------------------------------------------------------------- tests
 
 
@@ -324,6 +372,10 @@ def test_no_import_inside_a_function():
 
 def test_no_module_level_mutable_state():
     assert mutable_state() == []
+
+
+def test_no_module_uses_another_modules_private_names():
+    assert private_names() == []
 
 
 def test_docs_architecture_shows_every_module_of_the_package():
@@ -370,6 +422,18 @@ def test_the_rules_catch_what_they_are_for(tmp_path):
            "and never changed)" in state
     assert "mjx_fable.config:6 declares global _seen" in state
     assert "mjx_fable.rollout:4 changes the module-level mjx_fable.robot.NOTED" in state
+    # Rule 5: another module's private name, by attribute (through a subpackage too) or by import; a
+    # module's own private names, dunders and a private name of a non-module object are fine.
+    (pkg / "study" / "stats.py").write_text("def _holm():\n    pass\n\n\ndef holm():\n    return _holm()\n")
+    (pkg / "budget.py").write_text("import mjx_fable.study.stats\nfrom mjx_fable import config as cfg, study\n"
+                                   "from mjx_fable.robot import _hidden\n\n"
+                                   "def f(x):\n    return cfg._seen, study.stats._holm, mjx_fable.study.stats.holm, "
+                                   "cfg.__name__, x._private\n")
+    assert private_names(pkg) == [
+        "mjx_fable.budget:3 imports mjx_fable.robot._hidden, a private name of another module",
+        "mjx_fable.budget:6 uses mjx_fable.config._seen, a private name of another module",
+        "mjx_fable.budget:6 uses mjx_fable.study.stats._holm, a private name of another module",
+    ]
 
 
 if __name__ == "__main__":
@@ -377,7 +441,8 @@ if __name__ == "__main__":
     total = 0
     for rule, check in (("1. import circles", circles), ("2. upward imports / no layer", upward),
                         ("3. imports inside functions", imports_in_functions),
-                        ("4. module-level mutable state", mutable_state)):
+                        ("4. module-level mutable state", mutable_state),
+                        ("5. another module's private names", private_names)):
         found = check(root)
         total += len(found)
         print(f"{rule}: {len(found)}")

@@ -94,7 +94,7 @@ def setting_differences(studies: list[tuple[str, Path]]) -> list[str]:
     """The test settings (the `study` section, less OPERATIONAL, and every arm's `robot` section, less
     its backend) in which a study differs from the first one, one line each."""
     def settings(path: Path) -> dict:
-        data = config_lib._read_yaml(path / records.STUDY_FILE)
+        data = config_lib.read_yaml(path / records.STUDY_FILE)
         flat = {f"study.{k}": v for k, v in (data.get("study") or {}).items() if k not in OPERATIONAL}
         for arm, cfg in (data.get(config_lib.ARMS_KEY) or {}).items():
             flat.update({f"arms.{arm}.robot.{k}": v for k, v in (cfg.get("robot") or {}).items()
