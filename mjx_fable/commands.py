@@ -295,8 +295,7 @@ def _evaluate_experiment(args, genome_path: Path, base) -> int:
             bar.update(task, completed=done, total=total, description=f"{args.experiment} test")
             bar.console.print(f"  {done}/{total} rollouts ({time.perf_counter() - t0:.1f} s)")
 
-        table, _ = fn([ctrl], study, args.x64, progress=progress)
-    experiments.pop_physics(table)  # the CSV keeps a stage table's columns
+        table = fn([ctrl], study, args.x64, progress=progress).table
     title = (f"{genome_path}: {args.experiment} test with the cerebellum (mean ± std over robots x repeats; forward: "
              "signed x displacement)")
     out = Table(title=title)

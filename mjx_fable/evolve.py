@@ -229,7 +229,7 @@ def one_scan_problem(problems: dict[str, problem_lib.Problem]) -> str | None:
     sharded = [name for name, p in problems.items() if p.cfg.evolve.shard]
     if sharded:
         return f"arms.{sharded[0]}.evolve.shard splits its own population over the devices"
-    return rollout.one_scan_problem([p.spec.with_backend(problem_lib.generation_batch(p.cfg)) for p in problems.values()])
+    return rollout.one_scan_problem([p.spec for p in problems.values()])
 
 
 def sweep_generation_fn(problems: dict[str, problem_lib.Problem], strategies: dict, one_scan: bool = True):
@@ -331,8 +331,12 @@ def arms_backend(arms: list[runfolder.Arm]) -> str:
 
 
 def _with_backend(cfg: config_lib.ExperimentConfig, backend: str) -> config_lib.ExperimentConfig:
-    """`cfg` stepping with `backend` (for building its problem only: files keep the config as given)."""
-    if backend in ("mixed", cfg.robot.backend):
+    """`cfg` stepping with `backend` (for building its problem only: files keep the config as given).
+    "mixed": each arm its own engine, in a program on the default device, where an auto arm steps
+    with what runs there (physics.resolve: native on a CPU, MJX on an accelerator)."""
+    if backend == "mixed":
+        backend = physics.resolve(cfg.robot.backend, sharded=cfg.evolve.shard)
+    if backend == cfg.robot.backend:
         return cfg
     return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, backend=backend))
 
@@ -357,7 +361,7 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
     # Every config problem surfaces here, before anything is written.
     problems = {a.name: problem_lib.build_problem(_with_backend(a.cfg, backend)) for a in arms}
     # The engine each arm steps ("mixed": each arm's own), returned in its Result for the caller's record.
-    engines = {name: p.spec.with_backend(problem_lib.generation_batch(p.cfg)).backend for name, p in problems.items()}
+    engines = {name: p.spec.backend for name, p in problems.items()}
     _check_memory(arms, problems, backend)  # before the strategies, whose states grow with the population
     strategies = {a.name: make_strategy(a.cfg.evolve, problems[a.name].gspec.size) for a in arms}
     for folder in dict.fromkeys([out, *(a.folder for a in arms)]):
@@ -370,7 +374,7 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
     if len(arms) > 1:
         reason = one_scan_problem(problems) if one_scan else "one scan per arm asked for"
         # Native (a host engine) steps each arm on its own by design, the CPU's default: no note there.
-        host = all(physics.ENGINES[p.spec.with_backend(problem_lib.generation_batch(p.cfg)).backend].host for p in problems.values())
+        host = all(physics.ENGINES[p.spec.backend].host for p in problems.values())
         if reason is not None and not (one_scan and host):
             runfolder.note(f"sweep arms {', '.join(a.name for a in arms)}: each arm's rollouts in its own scan, one after "
                   f"the other ({reason})")

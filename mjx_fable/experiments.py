@@ -151,6 +151,16 @@ class Controller(NamedTuple):
     x: np.ndarray
 
 
+class TestRun(NamedTuple):
+    """A test's rollouts: `table` (a dict of equal-length columns, one row per rollout), `traces` (each
+    Trace field as an array with that leading axis, or None without a trace) and `physics` (the engines
+    that stepped it, as `for_call` chose them: what a study stage records)."""
+
+    table: dict
+    traces: dict | None
+    physics: list
+
+
 TABLE_METRICS = ("distance", "forward", "rmse", "rmse_window", "mean_abs_torque", "max_abs_u_pl", "min_up")
 
 
@@ -197,11 +207,11 @@ def auto_batch(spec: rollout.RolloutSpec, n: int, fraction: float = 0.5) -> int:
 HOST_BYTES_PER_ROLLOUT = 2048
 
 
-def check_test_size(test: str, n: int, duration: float, trace_every: int, control_period: float, x64: bool,
+def check_test_size(test: str, n: int, duration: float, trace_every: int, robot_cfg: robot.RobotConfig, x64: bool,
                     keys: tuple[str, ...]) -> None:
     """ConfigError naming keys[0] (and the other keys to lower) unless the host memory holds a test of `n`
     rollouts: inputs, metrics, table and traces (kept per chunk and joined), before anything is built."""
-    records = int(round(duration / control_period)) // trace_every if trace_every else 0
+    records = robot_cfg.steps(duration) // trace_every if trace_every else 0
     per = HOST_BYTES_PER_ROLLOUT + 3 * memory.trace_bytes(records, 8 if x64 else 4)
     memory.check(keys[0], f"the {test} test", n, per, True, " or ".join(keys))
 
@@ -220,7 +230,7 @@ def _select_size(cfg: config_lib.ExperimentConfig, study: config_lib.StudyConfig
                  repeats: int | None = None) -> tuple[int, int]:
     """(rollouts, trace_every) of a selection of `n_candidates` on `cfg`'s variants, `repeats` draws each
     (None: study.select_repeats)."""
-    steps = int(round(cfg.rollout.duration / cfg.robot.control_period))
+    steps = cfg.robot.steps(cfg.rollout.duration)
     trace_every = study.trace_every if study.trace_every and steps % study.trace_every == 0 else 0
     repeats = study.select_repeats if repeats is None else repeats
     return n_candidates * cfg.variants.n_robots * len(cfg.variants.friction) * repeats, trace_every
@@ -232,18 +242,18 @@ def check_study_sizes(study: config_lib.Study, x64: bool = False) -> None:
     st = study.study
     after = study.sweep.arm("adapt_after_evo")
     n_runs = after.evolve.n_runs
-    dt = after.robot.control_period
+    rc = after.robot
     arms = 2 if st.selection == "repeats" else 1  # both arms' candidates, or adapt-after-evo's alone
     n, trace_every = _select_size(after, st, n_runs * st.select_top)
-    check_test_size("selection", arms * n, after.rollout.duration, trace_every, dt, x64,
+    check_test_size("selection", arms * n, after.rollout.duration, trace_every, rc, x64,
                     ("study.select_top", "study.select_repeats"))
     for test, (n, duration, keys) in study_test_sizes(st, 2 * n_runs).items():
-        check_test_size(test, n, duration, st.trace_every, dt, x64, keys)
+        check_test_size(test, n, duration, st.trace_every, rc, x64, keys)
 
 
 def _check_study_test(test: str, controllers: list, study: config_lib.StudyConfig, x64: bool) -> None:
     n, duration, keys = study_test_sizes(study, len(controllers))[test]
-    check_test_size(test, n, duration, study.trace_every, controllers[0].cfg.robot.control_period, x64, keys)
+    check_test_size(test, n, duration, study.trace_every, controllers[0].cfg.robot, x64, keys)
 
 
 def _flat_evaluator(spec: rollout.RolloutSpec, cache_key):
@@ -353,19 +363,17 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
              ground_labels: list, repeats: int, duration: float, window: tuple[float, float], seed: int,
              trace_every: int = 0, max_batch: int = 0, x64: bool = False,
              progress: Callable[[int, int], None] | None = None, shard: bool = False,
-             controller: str = "pid+cerebellum") -> tuple[dict[str, np.ndarray], dict | None]:
+             controller: str = "pid+cerebellum") -> TestRun:
     """Every controller on every robot x ground x repetition, with the cerebellum (`controller`: the
     rollout controller every genome runs with), as one batch.
 
     Robots are (damping[r], noise[r]); a ground is a friction schedule ((0, mu0), (t1, mu1), ...), all
     with the same number of segments. Repetition n of robot r on ground f draws the same encoder noise
     for every controller (paired comparisons), from key fold_in(key(seed), (r * F + f) * N + n).
-    Returns (table, traces): the table is a dict of equal-length columns, one row per rollout
-    (controller, arm, run, robot, ground, repeat, hip_damping, noise_level, friction, the metrics of
-    TABLE_METRICS, share_*, n_rfs_max, overflow, fallen, invalid, physics: the engine that stepped it),
-    ordered controller, robot, ground, repeat (`pop_physics` takes the physics column off before a table
-    is written; the study records it per stage); traces (trace_every > 0) maps each Trace field to an
-    array with that leading axis.
+    Returns a TestRun: the table is a dict of equal-length columns, one row per rollout (controller, arm,
+    run, robot, ground, repeat, hip_damping, noise_level, friction, the metrics of TABLE_METRICS, share_*,
+    n_rfs_max, overflow, fallen, invalid), ordered controller, robot, ground, repeat; traces
+    (trace_every > 0) maps each Trace field to an array with that leading axis; physics names the engine.
     """
     damping = np.asarray(damping, np.float64).reshape(-1)
     noise = np.asarray(noise, np.float64).reshape(-1)
@@ -421,15 +429,8 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
     table["overflow"] = np.sum(metrics.n_overflow, axis=1)
     table["fallen"] = np.asarray(metrics.fallen)
     table["invalid"] = np.asarray(metrics.invalid)
-    table["physics"] = np.asarray([engine] * len(c_i))  # the engine that stepped it (physics.choose)
     traces = None if trace is None else {k: np.asarray(v) for k, v in trace._asdict().items()}
-    return table, traces
-
-
-def pop_physics(table: dict[str, np.ndarray]) -> list[str]:
-    """Take a test table's `physics` column off (in place); returns the engines it names, in the order
-    first used (what a stage records in reproduce's stages.json), [] for a table without one."""
-    return list(dict.fromkeys(table.pop("physics", np.asarray([])).tolist()))
+    return TestRun(table, traces, [engine])
 
 
 def schedule_text(schedule) -> str:
@@ -454,11 +455,11 @@ def selection_robots(cfg: config_lib.ExperimentConfig, noise_floor: float = 0.0)
 
 def reevaluate(candidates: list[Controller], study: config_lib.StudyConfig, repeats: int, noise_floor: float,
                controller: str = "pid+cerebellum", x64: bool = False, max_batch: int = 0,
-               progress: Callable[[int, int], None] | None = None, seed_offset: int = 0) -> dict[str, np.ndarray]:
+               progress: Callable[[int, int], None] | None = None, seed_offset: int = 0) -> TestRun:
     """Every candidate (genomes of one arm) on its evolution's robots and frictions (`selection_robots`)
     and horizon, `repeats` encoder-noise draws each, distance over the whole run (the fitness's window),
     with `controller`. All candidates go in one batch, and candidate i meets the same draws as every other
-    (paired). Returns the table (run_test's) with a `candidate` column = index into `candidates`."""
+    (paired). Returns run_test's TestRun, its table with a `candidate` column = index into `candidates`."""
     cfg = candidates[0].cfg
     v = cfg.variants
     schedules = [((0.0, float(mu)),) for mu in v.friction]
@@ -466,14 +467,14 @@ def reevaluate(candidates: list[Controller], study: config_lib.StudyConfig, repe
     # The study's trace setting when it fits the horizon (the trace is dropped; a test of the same horizon
     # then reuses this program), else none.
     n, trace_every = _select_size(cfg, study, len(candidates), repeats)
-    check_test_size("selection", n, cfg.rollout.duration, trace_every, cfg.robot.control_period, x64,
+    check_test_size("selection", n, cfg.rollout.duration, trace_every, cfg.robot, x64,
                     ("study.select_top", "study.select_repeats"))
     damping, noise = selection_robots(cfg, noise_floor)
-    table, _ = run_test(labelled, damping, noise, schedules, list(v.friction), repeats,
-                        cfg.rollout.duration, (0.0, cfg.rollout.duration), study.seed + seed_offset, trace_every,
-                        max_batch, x64, progress, shard=study.shard, controller=controller)
+    table, _, engines = run_test(labelled, damping, noise, schedules, list(v.friction), repeats,
+                                 cfg.rollout.duration, (0.0, cfg.rollout.duration), study.seed + seed_offset,
+                                 trace_every, max_batch, x64, progress, shard=study.shard, controller=controller)
     table["candidate"] = np.asarray([int(lbl.rsplit("#", 1)[1]) for lbl in table["controller"]])
-    return table
+    return TestRun(table, None, engines)
 
 
 def candidate_scores(table: dict[str, np.ndarray], n_candidates: int, fall_mode: str = "ignore") -> list[dict]:
@@ -514,7 +515,8 @@ def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig
     evolution's own robots and horizon (score = mean distance over the whole run, the fitness), ranked
     fall-aware (`rank_key`). All candidates of all runs go in one batch. Returns (table with a `candidate`
     column = index into `candidates`, {run: index of its best})."""
-    table = reevaluate(candidates, study, study.select_repeats, 0.0, x64=x64, max_batch=max_batch, progress=progress)
+    table = reevaluate(candidates, study, study.select_repeats, 0.0, x64=x64, max_batch=max_batch,
+                       progress=progress).table
     return table, choose_winners(candidates, candidate_scores(table, len(candidates)))
 
 

@@ -38,9 +38,10 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
     except ValueError as e:
         raise config_lib.ConfigError(str(e)) from None
     if cfg.evolve.shard:
-        spec = sharded_backend(spec, "evolve.shard")
-    # mjx.put_* commit to the default device; a native run on a GPU machine keeps everything on the host.
-    spec = dataclasses.replace(spec, data0=physics.to_device(spec.backend, spec.data0))
+        physics.check_shardable(spec.backend, "evolve.shard")
+    # The engine, chosen once for a generation's batch (a config that names one keeps it). mjx.put_*
+    # commit to the default device; a native run on a GPU machine keeps everything on the host.
+    spec = rollout.for_call(spec, generation_batch(cfg), cfg.evolve.shard)
     mx = physics.to_device(spec.backend, mjx.put_model(m))
     variants = evolution_variants(cfg)
     model_b, in_axes = robot.batch_model(mx, spec.index, variants)
@@ -70,7 +71,7 @@ def sharded_backend(spec: rollout.RolloutSpec, key: str) -> rollout.RolloutSpec:
     """A sharded run steps its physics in MJX (what jax.sharding splits): auto resolves to it, and an
     engine on the host's cores (robot.backend=native) is refused (physics.check_shardable)."""
     physics.check_shardable(spec.backend, key)
-    return spec.with_backend(0, sharded=True)
+    return rollout.for_call(spec, 0, sharded=True)
 
 
 def physical_to_params(cfg: config_lib.ExperimentConfig, gspec: genome.GenomeSpec, x: jax.Array) -> rollout.Params:

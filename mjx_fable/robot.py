@@ -175,6 +175,11 @@ class RobotConfig:
         """Physics steps per control step."""
         return int(round(self.control_period / self.timestep))
 
+    def steps(self, seconds: float) -> int:
+        """Control steps in `seconds` (rounded to the nearest whole step): the one conversion of a time
+        into control steps, for every duration, window and horizon."""
+        return int(round(seconds / self.control_period))
+
 
 def _module_quat(leg: str, fixed_joint_deg: float) -> np.ndarray:
     """Orientation of a module's joint-1 frame for a fixed joint-1 angle.

@@ -173,10 +173,12 @@ class _Acc(NamedTuple):
 
 
 def for_call(spec: "RolloutSpec", batch: int, sharded: bool = False) -> "RolloutSpec":
-    """`spec` for one call of `batch` rollouts from a command: the backend chosen by the stage rule
-    (physics.choose) and the initial state on the device that backend runs on. The choice is the returned
-    spec's `backend`, for the caller to record (evolve.Result.physics, a test table's physics column).
-    Run the call inside `physics.device(spec.backend)` with its inputs `physics.to_device`d."""
+    """`spec` for one call of `batch` rollouts: the engine chosen once (physics.choose; a spec already
+    resolved keeps its engine) and the initial state on the device that engine runs on. This is the one
+    place "auto" is resolved: the rollout and the evaluators take a resolved spec and never choose again.
+    The choice is the returned spec's `backend`, for the caller to record (evolve.Result.physics,
+    experiments.Rollouts.physics). Run the call inside `physics.device(spec.backend)` with its inputs
+    `physics.to_device`d."""
     backend = physics.choose(spec.backend, batch, sharded)
     return dataclasses.replace(spec, backend=backend, data0=physics.to_device(backend, spec.data0))
 
@@ -199,36 +201,30 @@ class RolloutSpec:
     index: robot.RobotIndex
     data0: mjx.Data
     controller: control.Controller
-    backend: str = "mjx"  # an engine's name, or "auto" (resolved per batch by `with_backend`)
+    backend: str = "mjx"  # an engine's name, or "auto" until `for_call` resolves it
     engines: Any = None  # {name: physics.Engine} for every engine `backend` may resolve to
-
-    def with_backend(self, batch: int, sharded: bool = False) -> "RolloutSpec":
-        """This spec with "auto" resolved for a call of `batch` rollouts (physics.resolve)."""
-        resolved = physics.resolve(self.backend, batch, sharded)
-        return self if resolved == self.backend else dataclasses.replace(self, backend=resolved)
 
     @property
     def engine(self) -> physics.Engine:
-        """The physics engine of a resolved spec (`with_backend`, `for_call`)."""
+        """The physics engine of a resolved spec (`for_call`)."""
         if self.backend not in (self.engines or {}):
             raise ValueError(f"rollout spec: no {self.backend!r} physics engine (built for "
-                             f"{sorted(self.engines or {})}); resolve auto with with_backend or for_call")
+                             f"{sorted(self.engines or {})}); resolve auto with rollout.for_call(spec, batch) first")
         return self.engines[self.backend]
 
     @property
     def n_steps(self) -> int:
-        return int(round(self.cfg.duration / self.robot_cfg.control_period))
+        return self.robot_cfg.steps(self.cfg.duration)
 
     @property
     def window(self) -> tuple[int, int]:
-        dt = self.robot_cfg.control_period
         end = self.cfg.duration if self.cfg.window_end is None else self.cfg.window_end
-        return int(round(self.cfg.window_start / dt)), int(round(end / dt))
+        return self.robot_cfg.steps(self.cfg.window_start), self.robot_cfg.steps(end)
 
     @property
     def rmse_window_start(self) -> int:
         """First control step (0-based) whose tracking error enters `Metrics.rmse_window`."""
-        return int(round(self.cfg.rmse_start / self.robot_cfg.control_period))
+        return self.robot_cfg.steps(self.cfg.rmse_start)
 
     @property
     def block(self) -> int:
@@ -244,14 +240,14 @@ def make_spec(
 ) -> RolloutSpec:
     """Build the static rollout description for model `m` (compiled with `robot_cfg`); the controller
     named by `cfg.controller` reads `cerebellum_cfg` if it has a cerebellum."""
-    spec_n = int(round(cfg.duration / robot_cfg.control_period))
+    spec_n = robot_cfg.steps(cfg.duration)
     if spec_n < 1:
         raise ValueError(f"rollout.duration={cfg.duration} is shorter than one control period")
     if cfg.trace_every and spec_n % cfg.trace_every:
         raise ValueError(
             f"rollout.trace_every={cfg.trace_every} must divide the number of control steps ({spec_n})"
         )
-    if int(round(cfg.rmse_start / robot_cfg.control_period)) >= spec_n:
+    if robot_cfg.steps(cfg.rmse_start) >= spec_n:
         raise ValueError(f"rollout.rmse_window_start={cfg.rmse_start} leaves no control step before the end")
     index = robot.robot_index(m)
     d = mujoco.MjData(m)
@@ -446,7 +442,6 @@ def rollout(
       last step of each block), or is None when no trace was asked for (trace_every = 0), in which case
       nothing per step is stored at all.
     """
-    spec = spec.with_backend(1)  # a no-op when the evaluator resolved it for its batch
     dtype = spec.data0.qpos.dtype
     zeros3 = jnp.zeros(3, dtype)
     scheduled = variant.n_segments > 1
@@ -481,9 +476,11 @@ def make_evaluate(spec: RolloutSpec, in_axes: mjx.Model):
     given variant (common random numbers), so a ranking compares gaits rather than luck.
     """
 
+    s = spec
+    s.engine  # noqa: B018  (a spec not resolved by for_call fails here, with its reason, not inside the trace)
+
     def evaluate(model, variants, params, key):
         n_var = variants.hip_damping.shape[0]
-        s = spec.with_backend(n_var * jax.tree.leaves(params)[0].shape[0])
         keys = jax.random.split(key, n_var)
         over_variants = jax.vmap(
             lambda m, v, p, k: rollout(s, m, v, p, k), in_axes=(in_axes, 0, None, 0)
@@ -505,9 +502,10 @@ def make_evaluate_flat(spec: RolloutSpec):
     cut into chunks (experiments.evaluate_rollouts) and pair controllers on the same noise draws.
     """
 
-    def evaluate(model, variants, params, keys):
-        s = spec.with_backend(keys.shape[0])
+    s = spec
+    s.engine  # noqa: B018  (resolved by for_call, see make_evaluate)
 
+    def evaluate(model, variants, params, keys):
         def one(v, p, k):
             return rollout(s, robot.apply_variant(model, s.index, v), v, p, k)
 
@@ -517,7 +515,7 @@ def make_evaluate_flat(spec: RolloutSpec):
 
 
 def one_scan_problem(specs: list[RolloutSpec]) -> str | None:
-    """Why the batches of `specs` (resolved, `with_backend`) cannot step in one scan
+    """Why the batches of `specs` (resolved, `for_call`) cannot step in one scan
     (`make_evaluate_arms`), or None where they can.
 
     They can where the physics is the same: one engine that runs on the JAX device (an engine on the
@@ -526,7 +524,8 @@ def one_scan_problem(specs: list[RolloutSpec]) -> str | None:
     physics or the cerebellum that set the pace there), the same robot section (the model, timestep,
     control period and actuator; the backend aside) and the same number of control steps, without a
     trace. Controllers, genomes, gains, variants, windows and batch sizes may differ."""
-    specs = [s.with_backend(1) for s in specs]  # auto resolved as inside a program
+    for s in specs:
+        s.engine  # noqa: B018  (each resolved by for_call)
     first = specs[0]
     for s in specs[1:]:
         if s.backend != first.backend:
@@ -582,15 +581,14 @@ def make_evaluate_arms(specs: list[RolloutSpec], in_axes: mjx.Model):
         )
 
     def evaluate(arms):
-        total = sum(keys.shape[0] * jax.tree.leaves(params)[0].shape[1] * variants.hip_damping.shape[0]
-                    for _, variants, params, keys in arms)
-        ss = [s.with_backend(total) for s in specs]
+        ss = specs
         lead = ss[0]
         dtype = lead.data0.qpos.dtype
         batches = [flat(*arm) for arm in arms]
         sizes = [int(np.prod(b["shape"])) for b in batches]
         ends = np.cumsum(sizes)
         starts = ends - np.asarray(sizes)
+        total = int(ends[-1])  # every arm's robots
 
         def part(tree, i):
             return jax.tree.map(lambda a: a[starts[i]:ends[i]], tree)

@@ -309,7 +309,7 @@ def measure_setting(rcfg, rcfg_roll, variants, params, key) -> dict:
     jax.block_until_ready(metrics)
     t2 = time.perf_counter()
     n_rollouts = metrics.distance.size
-    n_ctrl = int(round(rcfg_roll.duration / rcfg.control_period))
+    n_ctrl = rcfg.steps(rcfg_roll.duration)
     return {
         "distance": np.asarray(metrics.distance, np.float64),
         "invalid": int(np.sum(np.asarray(metrics.invalid))),
@@ -616,7 +616,7 @@ def part_closed_loop(rcfg: robot.RobotConfig, duration: float) -> dict:
         d_nat, q_nat = native_closed_loop(m, rcfg, rcfg_roll, p_i, 0.0, jax.random.key(0), trace_every=10)
         q_mjx = np.asarray(trace.q[i, 0])
         diff = np.abs(q_mjx - q_nat).max(axis=1)
-        n1 = int(round(1.0 / (10 * rcfg.control_period)))
+        n1 = rcfg.steps(0.1)
         row = {"gait": name, "distance_mjx_m": float(metrics.distance[i, 0]), "distance_native_m": d_nat,
                "hip_diff_max_first_1s_rad": float(diff[:n1].max()), "hip_diff_max_rad": float(diff.max()),
                "hip_diff_rms_rad": float(np.sqrt(np.mean((q_mjx - q_nat) ** 2)))}

@@ -58,9 +58,8 @@ def main():
                 cands.append(experiments.Controller(f"{arm}/run{run}", arm, run, cfg, np.asarray(x, np.float32)))
                 fitness.append(float(rec["distance_m"] or 0.0))
             t0 = time.time()
-            table = experiments.reevaluate(cands, st, args.draws, level, cfg.rollout.controller)
+            table = experiments.reevaluate(cands, st, args.draws, level, cfg.rollout.controller).table
             wall = time.time() - t0
-            experiments.pop_physics(table)
             scores = experiments.candidate_scores(table, len(cands), cfg.evolve.fitness_fall)
             for run, (f, sc) in enumerate(zip(fitness, scores)):
                 rows.append({"arm": arm, "run": run, "controller": cfg.rollout.controller, "fitness_m": f,

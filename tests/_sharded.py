@@ -22,8 +22,8 @@ x = np.asarray(genome.genome_spec(evolve_pid=False).initial, np.float32)
 ctrls = [experiments.Controller("a", "adapt_in_evo", 0, cfg, x)]
 args = dict(damping=[0.15, 0.22, 0.1], noise=[0.0, 0.05, 0.02], schedules=[((0.0, 1.0),), ((0.0, 0.3),)],
             ground_labels=[1.0, 0.3], repeats=1, duration=0.2, window=(0.1, 0.2), seed=5, x64=True)
-one, _ = experiments.run_test(ctrls, **args)  # 6 rollouts: padded to 8 when sharded over 4 devices
-sharded, _ = experiments.run_test(ctrls, shard=True, **args)
+one, _, _ = experiments.run_test(ctrls, **args)  # 6 rollouts: padded to 8 when sharded over 4 devices
+sharded, _, _ = experiments.run_test(ctrls, shard=True, **args)
 out = {"grid": {k: [np.asarray(one[k], np.float64).tolist(), np.asarray(sharded[k], np.float64).tolist()]
                 for k in ("distance", "rmse", "rmse_window")}}
 

@@ -39,9 +39,9 @@ def test_chunked_equals_unchunked_in_float64_shapes_and_determinism():
     ctrls = _controllers()
     args = dict(damping=[0.15, 0.22], noise=[0.0, 0.05], schedules=[((0.0, 1.0),), ((0.0, 0.3),)],
                 ground_labels=[1.0, 0.3], repeats=2, duration=0.2, window=(0.1, 0.2), seed=5, trace_every=5, x64=True)
-    whole, tr = experiments.run_test(ctrls, **args)
-    chunked, tr_c = experiments.run_test(ctrls, max_batch=3, **args)  # 16 rollouts in chunks of 3 (last padded)
-    again, _ = experiments.run_test(ctrls, **args)
+    whole, tr, _ = experiments.run_test(ctrls, **args)
+    chunked, tr_c, _ = experiments.run_test(ctrls, max_batch=3, **args)  # 16 rollouts in chunks of 3 (last padded)
+    again, _, _ = experiments.run_test(ctrls, **args)
     n = 2 * 2 * 2 * 2
     assert all(len(v) == n for v in whole.values())
     assert tr["q"].shape == (n, 4, 4) and tr["t"].shape == (n, 4)
@@ -68,7 +68,7 @@ def test_friction_schedule_switches_at_the_right_steps_and_controllers_share_noi
     a, _ = _controllers()
     twin = a._replace(label="twin")
     sched = ((0.0, 1.0), (0.04, 0.0), (0.07, 0.5))
-    table, tr = experiments.run_test([a, twin], [0.19], [0.05], [sched], ["dyn"], repeats=2, duration=0.1,
+    table, tr, _ = experiments.run_test([a, twin], [0.19], [0.05], [sched], ["dyn"], repeats=2, duration=0.1,
                                      window=(0.04, 0.1), seed=0, trace_every=1)
     # Record i holds the state after control step i (t = (i + 1) dt), run at the friction in force at
     # (i + 0.5) dt: 1 for steps 0-3, 0 (floored to MIN_FRICTION) for 4-6, 0.5 from step 7 on.

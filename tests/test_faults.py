@@ -464,7 +464,7 @@ def test_a_nan_robot_in_a_grid_is_counted_ranked_worst_and_leaves_the_batch_unch
     args = dict(noise=[0.0, 0.05], schedules=[((0.0, 1.0),), ((0.0, 0.3),)], ground_labels=[1.0, 0.3], repeats=2,
                 duration=0.2, window=(0.1, 0.2), seed=5, trace_every=5, x64=True)
     ctrls = _controllers()
-    clean, _ = experiments.run_test(ctrls, damping=[0.15, 0.22], **args)
+    clean = experiments.run_test(ctrls, damping=[0.15, 0.22], **args).table
     real = robot.make_variant
 
     def poisoned(hip_damping=robot.NOMINAL_DAMPING, *a, **k):  # robot 1's damping becomes NaN inside the batch
@@ -472,7 +472,7 @@ def test_a_nan_robot_in_a_grid_is_counted_ranked_worst_and_leaves_the_batch_unch
         return v._replace(hip_damping=v.hip_damping * np.nan) if hip_damping == 0.22 else v
 
     monkeypatch.setattr(robot, "make_variant", poisoned)
-    bad, _ = experiments.run_test(ctrls, damping=[0.15, 0.22], **args)
+    bad = experiments.run_test(ctrls, damping=[0.15, 0.22], **args).table
     hit = bad["robot"] == 1
     assert len(bad["distance"]) == len(clean["distance"]) == 16  # nothing stopped
     assert bad["invalid"][hit].all() and not bad["invalid"][~hit].any()  # counted in its cells
@@ -499,7 +499,7 @@ def test_a_selection_candidate_with_an_invalid_rollout_ranks_below_every_valid_o
         table = {"controller": np.asarray([c.label for c in labelled for _ in range(2)]),
                  "distance": np.asarray([3.0, 0.0, 1.0, 1.0]), "invalid": np.asarray([False, True, False, False]),
                  "fallen": np.zeros(4, bool)}
-        return table, None
+        return experiments.TestRun(table, None, ["native"])
 
     monkeypatch.setattr(experiments, "run_test", fake_run_test)
     _, best = experiments.select_after_evo(cands, config.StudyConfig())
@@ -514,9 +514,9 @@ def test_a_selection_candidate_that_falls_ranks_below_one_that_stays_upright(mon
 
     def fake(distance, fallen):
         def run(labelled, *args, **kwargs):
-            return {"controller": np.asarray([c.label for c in labelled for _ in range(2)]),
-                    "distance": np.asarray(distance), "invalid": np.zeros(len(distance), bool),
-                    "fallen": np.asarray(fallen)}, None
+            return experiments.TestRun({"controller": np.asarray([c.label for c in labelled for _ in range(2)]),
+                                        "distance": np.asarray(distance), "invalid": np.zeros(len(distance), bool),
+                                        "fallen": np.asarray(fallen)}, None, ["native"])
         return run
 
     cands = [experiments.Controller("after", "adapt_after_evo", 0, cfg, x) for _ in range(3)]
@@ -538,20 +538,20 @@ def test_the_repeats_selection_ranks_either_arm_fall_aware_over_its_draws(monkey
     def fake(distance, fallen):
         def run(labelled, damping, noise, schedules, grounds, repeats, *args, **kwargs):
             seen.update(noise=list(noise), repeats=repeats, controller=kwargs.get("controller"))
-            return {"controller": np.asarray([c.label for c in labelled for _ in range(repeats)]),
-                    "distance": np.asarray(distance), "invalid": np.zeros(len(distance), bool),
-                    "fallen": np.asarray(fallen)}, None
+            return experiments.TestRun({"controller": np.asarray([c.label for c in labelled for _ in range(repeats)]),
+                                        "distance": np.asarray(distance), "invalid": np.zeros(len(distance), bool),
+                                        "fallen": np.asarray(fallen)}, None, ["native"])
         return run
 
     cands = [experiments.Controller("in", "adapt_in_evo", 0, cfg, x) for _ in range(3)]
     monkeypatch.setattr(experiments, "run_test", fake([3.0, 3.0, 3.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.4],
                                                       [False, False, True, False, True, True, False, False, False]))
-    table = experiments.reevaluate(cands, st, st.select_repeats, st.select_noise)
+    table = experiments.reevaluate(cands, st, st.select_repeats, st.select_noise).table
     assert seen == {"noise": [0.02], "repeats": 3, "controller": "pid+cerebellum"}  # the noise-free robot gets 2 %
     scores = experiments.candidate_scores(table, 3, cfg.evolve.fitness_fall)
     assert [s["fallen"] for s in scores] == [1, 2, 0]
     assert experiments.choose_winners(cands, scores) == {0: 2}  # the one that never falls
     monkeypatch.setattr(experiments, "run_test", fake([3.0, 3.0, 3.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.4],
                                                       [False, False, True, False, False, True, False, True, False]))
-    table = experiments.reevaluate(cands, st, st.select_repeats, st.select_noise)
+    table = experiments.reevaluate(cands, st, st.select_repeats, st.select_noise).table
     assert experiments.choose_winners(cands, experiments.candidate_scores(table, 3)) == {0: 0}  # equal falls: farthest

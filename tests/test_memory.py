@@ -54,7 +54,7 @@ def test_the_host_estimate_of_a_test_bounds_what_it_keeps():
     ctrl = experiments.Controller("a_long_controller_label/run12", "adapt_in_evo", 0, cfg, x)
     sched = ((0.0, 1.0), (0.04, 0.0), (0.07, 0.5))
     n, duration, trace_every = 2 * 2 * 3, 0.1, 2
-    table, traces = experiments.run_test([ctrl, ctrl._replace(label="b")], [0.15, 0.2], [0.0, 0.05], [sched], ["dyn"],
+    table, traces, _ = experiments.run_test([ctrl, ctrl._replace(label="b")], [0.15, 0.2], [0.0, 0.05], [sched], ["dyn"],
                                          repeats=3, duration=duration, window=(0.0, duration), seed=0,
                                          trace_every=trace_every, x64=True)
     # What it keeps, counted independently: every column and trace array, twice (per chunk and joined).

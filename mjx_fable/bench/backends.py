@@ -33,7 +33,7 @@ def run_backends(out: Path, steps: int, batches: list[int], repeats: int, overri
         r["native_speedup"] = r["mjx"]["wall_s"] / r["native"]["wall_s"]
         files.write_json(out, doc)
     if paper_generation:
-        n = int(round(config_lib.ExperimentConfig().rollout.duration / setups["native"].cfg.robot.control_period))
+        n = setups["native"].cfg.robot.steps(config_lib.ExperimentConfig().rollout.duration)
         t0 = time.perf_counter()
         doc["paper_generation"] = throughput.bench_generation(n, 10, repeats, overrides + ["robot.backend=native"])
         files.write_json(out, doc)

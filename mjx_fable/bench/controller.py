@@ -19,7 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from mjx_fable import files, physics
+from mjx_fable import files
 from mjx_fable.bench import common, throughput
 from mjx_fable.physics import native
 
@@ -52,7 +52,7 @@ def bench_pair(steps: int, batch: int, repeats: int, overrides, seed: int) -> di
             jax.block_until_ready(compiled(*args))
             walls[ctrl].append(time.perf_counter() - w0)
             cpus[ctrl].append(time.process_time() - c0)
-    row = {"batch": batch, "steps": steps, "physics": physics.resolve(s.problem.spec.backend, batch, False)}
+    row = {"batch": batch, "steps": steps, "physics": s.problem.spec.backend}
     for ctrl, (_, _, info) in progs.items():
         wall, cpu = common.median(walls[ctrl]), common.median(cpus[ctrl])
         row[ctrl] = dict(info, wall_s=wall, wall_samples_s=walls[ctrl], cpu_s=cpu, cpu_samples_s=cpus[ctrl],

@@ -69,7 +69,7 @@ def _finish(r: dict, doc: dict, sweep, horizon_s: float) -> None:
     median of the others)."""
     w = r["generation_wall_s"]
     steady = common.median(w[1:]) if len(w) > 1 else w[0]
-    control_steps = round(horizon_s / sweep.arms[0][1].robot.control_period)
+    control_steps = sweep.arms[0][1].robot.steps(horizon_s)
     r["compile_s_est"] = max(0.0, w[0] - steady) if len(w) > 1 else None
     r["ms_per_control_step"] = 1e3 * steady / control_steps
     # The fastest steady call: on a machine shared with other work, the least disturbed sample.

@@ -89,7 +89,7 @@ def rollout_stats(s: common.Setup, batch: int, t_lower: float, t_compile: float,
     """The fields of a timed rollout (bench_rollout): compile, first call, median wall and rates, and the
     metrics' sanity counts."""
     wall = common.median(walls)
-    n_120 = int(round(config_lib.ExperimentConfig().rollout.duration / s.cfg.robot.control_period))
+    n_120 = s.cfg.robot.steps(config_lib.ExperimentConfig().rollout.duration)
     dist = np.asarray(metrics.distance)
     return {
         "trace_lower_s": t_lower,
@@ -213,7 +213,7 @@ def bench_generation(steps: int, population: int, repeats: int, overrides=()) ->
         state, _ = jax.block_until_ready(compiled(state))
         walls.append(time.perf_counter() - t0)
     wall = common.median(walls)
-    n_120 = int(round(base.rollout.duration / base.robot.control_period))
+    n_120 = base.robot.steps(base.rollout.duration)
     return {
         "population": population,
         "steps": steps,

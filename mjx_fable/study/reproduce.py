@@ -184,8 +184,9 @@ def stage_select(ctx: Context) -> StageResult:
     for arm in (report.NEARER, report.FARTHER) if repeats_mode else (report.NEARER,):
         cands, origin = _candidates(ctx, arm)
         ctx.log(f"  select: {arm}: {len(cands)} candidates x {st.select_repeats} draws")
-        table = experiments.reevaluate(cands, st, st.select_repeats, noise, x64=ctx.x64, max_batch=st.max_batch)
-        engines += experiments.pop_physics(table)
+        table, _, used = experiments.reevaluate(cands, st, st.select_repeats, noise, x64=ctx.x64,
+                                                max_batch=st.max_batch)
+        engines += used
         fall_mode = ctx.study.sweep.arm(arm).evolve.fitness_fall
         scores = experiments.candidate_scores(table, len(cands), fall_mode)
         best = experiments.choose_winners(cands, scores)
@@ -200,9 +201,9 @@ def stage_select(ctx: Context) -> StageResult:
             if own == "pid+cerebellum":  # its evolution's controller is the test's: the same rollouts
                 own_scores = [scores[i] for i in bests]
             else:
-                own_table = experiments.reevaluate([cands[i] for i in bests], st, st.select_repeats, noise, own,
-                                                   ctx.x64, st.max_batch, seed_offset=0)
-                engines += experiments.pop_physics(own_table)
+                own_table, _, used = experiments.reevaluate([cands[i] for i in bests], st, st.select_repeats, noise,
+                                                            own, ctx.x64, st.max_batch, seed_offset=0)
+                engines += used
                 own_scores = experiments.candidate_scores(own_table, len(bests), fall_mode)
             curse += [{"arm": arm, "run": origin[i]["run"], "controller": own, "fitness_m": origin[i]["distance_evolution_m"],
                        "reevaluated_mean_m": sc["mean"], "reevaluated_std_m": sc["std"], "draws": sc["rollouts"],
@@ -288,8 +289,7 @@ def _representatives_by_controller(table: dict, traces: dict) -> dict[str, dict]
 
 def _run_test_stage(ctx: Context, name: str, fn) -> StageResult:
     ctx.log(f"  {name}: evaluating")
-    table, traces = fn(winners(ctx), ctx.study.study, ctx.x64)
-    engines = experiments.pop_physics(table)
+    table, traces, engines = fn(winners(ctx), ctx.study.study, ctx.x64)
     write_table(ctx.out / name / "table.csv", table)
     summary = {}
     for c in dict.fromkeys(table["controller"].tolist()):

@@ -143,6 +143,7 @@ jax.devices = lambda backend=None: [host] if backend == "cpu" else real_devices(
 jax.default_backend = lambda: "gpu"
 from mujoco import mjx
 from mjx_fable import config, evolve, experiments, robot, rollout
+from mjx_fable import problem as problem_lib
 
 def on(tree):
     return sorted({str(d) for leaf in jax.tree.leaves(tree) for d in leaf.devices()})
