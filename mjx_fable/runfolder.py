@@ -350,6 +350,22 @@ def individuals_row(g: int, log: tuple) -> dict:
     }
 
 
+def genome_file(source: Path) -> Path:
+    """The best_genome.json a command reads from a run folder or a file; a sweep folder or a reproduce
+    folder names the arm folders that hold one."""
+    path = source / "best_genome.json" if source.is_dir() else source
+    if path.is_file():
+        return path
+    hint = ""
+    for folder in (source, source / "evolution"):
+        if source.is_dir() and (folder / "sweep.yaml").is_file():
+            arms = sorted(p.name for p in folder.iterdir() if (p / "best_genome.json").is_file())
+            hint = f" ({source} is a {'reproduce' if folder != source else 'sweep'} folder; its arms: " + \
+                ", ".join(str(folder / a) for a in arms) + ")"
+            break
+    raise config_lib.ConfigError(f"genome file not found: {path}{hint}")
+
+
 def load_individuals(folder: str | Path) -> dict[str, np.ndarray]:
     """An arm's individuals.jsonl as arrays with leading (generation, run, individual): x (G, S, P, n)
     float32 and distance, rmse, rmse_window (float64, NaN for null), invalid, fallen (bool), generation (G,)."""

@@ -63,13 +63,14 @@ LAYERS: tuple[tuple[str, ...], ...] = (
      "mjx_fable.bench.warm_start", "mjx_fable.bench.backends", "mjx_fable.bench.sweep", "mjx_fable.bench.crossing",
      "mjx_fable.bench.controller"),
     # The command line (light: the parser) above what each command does (the whole stack).
-    ("mjx_fable.cli", "mjx_fable.commands"),
+    ("mjx_fable.cli", "mjx_fable.cli.__main__", "mjx_fable.cli.commands", "mjx_fable.cli.common",
+     "mjx_fable.cli.evolve_cmd", "mjx_fable.cli.evaluate_cmd", "mjx_fable.cli.study_cmd", "mjx_fable.cli.render_cmd"),
 )
 
 # "module:function" -> why its import cannot be at the top.
 IMPORT_EXCEPTIONS: dict[str, str] = {
     "mjx_fable.cli:main": "the command line answers --help and argument errors in a fraction of a second: "
-                          "mjx_fable.commands (jax, MuJoCo, pandas, matplotlib: 5-10 s) is imported only once the "
+                          "mjx_fable.cli.commands (jax, MuJoCo, pandas, matplotlib: 5-10 s) is imported only once the "
                           "arguments parse, for the command that runs (issue 26)",
 }
 

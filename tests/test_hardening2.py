@@ -20,7 +20,8 @@ import pytest
 import yaml
 
 from _stubs import use_bowl
-from mjx_fable import cli, commands, config, evolve, files, memory, render
+from mjx_fable import cli, config, evolve, files, memory, render
+from mjx_fable.cli import commands
 from mjx_fable import problem as problem_lib
 from mjx_fable.study import reproduce
 

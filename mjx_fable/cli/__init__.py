@@ -5,8 +5,10 @@ protocol); `--config FILE` and `section.key=value` overrides change it. Errors i
 keys, bounds, files) are printed as one line naming the problem, with exit status 2; a Ctrl-C as one
 line saying what it left, with exit status 130.
 
-This module is light on purpose: it parses the arguments and only then imports `mjx_fable.commands`
-(jax, MuJoCo, pandas: seconds), so `--help` and a mistyped option answer at once. The few facts the
+This module is light on purpose: it parses the arguments and only then imports `mjx_fable.cli.commands`
+(jax, MuJoCo, pandas: seconds), so `--help` and a mistyped option answer at once; each command's
+module in this package (`evolve_cmd`, `evaluate_cmd`, `study_cmd`, `render_cmd`) prints what the rooms
+below compute. The few facts the
 parser shows (the stages, the scales, the nominal damping) are copies of their owners' (`records.STAGES`,
 `config.SCALES`, `robot.NOMINAL_DAMPING`, `bench.PARTS`); tests/test_cli_output.py checks they agree.
 """
@@ -190,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # The heavy stack (jax, MuJoCo, pandas, matplotlib) loads here, for the command that runs: the
         # parser above answers --help and argument errors at once (docs/architecture.md, rule 3's exception).
-        from mjx_fable import commands
+        from mjx_fable.cli import commands
 
         return commands.run(args)
     except (ConfigError, FileError, FileNotFoundError, FileExistsError) as e:
