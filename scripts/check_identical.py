@@ -11,7 +11,9 @@ code before the change, then check the code after it against them, on the same m
 `run` calls the command line (`python -m mjx_fable.cli`, the tree on PYTHONPATH, JAX on the CPU) for:
 
 * evolve: configs/quick.yaml with 2 generations (native physics, the `pid` controller);
-* evolve_mjx: the MJX backend with the cerebellum learning in the loop and the Gazebo actuator, tiny;
+* evolve_mjx: the MJX backend with the cerebellum learning in the loop and the Gazebo actuator, tiny
+  (the feet collide alone: MJX compiles the SDF's 13 hulls for minutes on a CPU, and this command checks
+  the rollout's and the loop's plumbing, not the contact);
 * evaluate: the first run's genome on 2 robots x 2 frictions x 2 repeats with encoder noise, as JSON;
 * reproduce: the whole study at quick scale with tests/study/test_reproduce.py's TINY sizes.
 
@@ -54,7 +56,7 @@ def commands(tree: Path, out: Path) -> list[tuple[str, list[str]]]:
     return [
         ("evolve", ["evolve", "--config", quick, "evolve.generations=2", "--out", str(out / "evolve")]),
         ("evolve_mjx", ["evolve", "robot.backend=mjx", "rollout.controller=pid+cerebellum", "evolve.evolve_pid=false",
-                        "robot.actuator=gazebo_effort", "cerebellum.max_rfs=8", "rollout.duration=0.4",
+                        "robot.actuator=gazebo_effort", "robot.collision=feet", "cerebellum.max_rfs=8", "rollout.duration=0.4",
                         "evolve.generations=2", "evolve.population=4", "variants.friction=[0.5,1.0]",
                         "--out", str(out / "evolve_mjx")]),
         ("evaluate", ["evaluate", str(out / "evolve"), "--damping", "0.1,0.2", "--noise", "0.05",
