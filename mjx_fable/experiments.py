@@ -26,6 +26,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
 from mjx_fable import config as config_lib
+
+from mjx_fable import study_config
 from mjx_fable import files, genome, memory, physics, robot, rollout
 from mjx_fable import problem as problem_lib
 
@@ -216,7 +218,7 @@ def check_test_size(test: str, n: int, duration: float, trace_every: int, robot_
     memory.check(keys[0], f"the {test} test", n, per, True, " or ".join(keys))
 
 
-def study_test_sizes(study: config_lib.StudyConfig, n_controllers: int) -> dict[str, tuple[int, float, tuple[str, ...]]]:
+def study_test_sizes(study: study_config.StudyConfig, n_controllers: int) -> dict[str, tuple[int, float, tuple[str, ...]]]:
     """Per test after the selection: (rollouts, horizon s, keys that set its size)."""
     return {
         "base": (n_controllers * study.base_repeats, study.base_duration, ("study.base_repeats",)),
@@ -226,7 +228,7 @@ def study_test_sizes(study: config_lib.StudyConfig, n_controllers: int) -> dict[
     }
 
 
-def _select_size(cfg: config_lib.ExperimentConfig, study: config_lib.StudyConfig, n_candidates: int,
+def _select_size(cfg: config_lib.ExperimentConfig, study: study_config.StudyConfig, n_candidates: int,
                  repeats: int | None = None) -> tuple[int, int]:
     """(rollouts, trace_every) of a selection of `n_candidates` on `cfg`'s variants, `repeats` draws each
     (None: study.select_repeats)."""
@@ -236,7 +238,7 @@ def _select_size(cfg: config_lib.ExperimentConfig, study: config_lib.StudyConfig
     return n_candidates * cfg.variants.n_robots * len(cfg.variants.friction) * repeats, trace_every
 
 
-def check_study_sizes(study: config_lib.Study, x64: bool = False) -> None:
+def check_study_sizes(study: study_config.Study, x64: bool = False) -> None:
     """Every test of `mjx-fable reproduce` checked against the host memory (check_test_size) before the
     study starts, so that a grid too large for the machine is refused now, not after the evolutions."""
     st = study.study
@@ -251,7 +253,7 @@ def check_study_sizes(study: config_lib.Study, x64: bool = False) -> None:
         check_test_size(test, n, duration, st.trace_every, rc, x64, keys)
 
 
-def _check_study_test(test: str, controllers: list, study: config_lib.StudyConfig, x64: bool) -> None:
+def _check_study_test(test: str, controllers: list, study: study_config.StudyConfig, x64: bool) -> None:
     n, duration, keys = study_test_sizes(study, len(controllers))[test]
     check_test_size(test, n, duration, study.trace_every, controllers[0].cfg.robot, x64, keys)
 
@@ -442,7 +444,7 @@ def _rows(table: dict, mask: np.ndarray) -> dict:
     return {k: v[mask] for k, v in table.items()}
 
 
-SELECTIONS = config_lib.SELECTIONS
+SELECTIONS = study_config.SELECTIONS
 
 
 def selection_robots(cfg: config_lib.ExperimentConfig, noise_floor: float = 0.0) -> tuple[list[float], list[float]]:
@@ -453,7 +455,7 @@ def selection_robots(cfg: config_lib.ExperimentConfig, noise_floor: float = 0.0)
     return list(damping), [max(float(n), float(noise_floor)) for n in noise]
 
 
-def reevaluate(candidates: list[Controller], study: config_lib.StudyConfig, repeats: int, noise_floor: float,
+def reevaluate(candidates: list[Controller], study: study_config.StudyConfig, repeats: int, noise_floor: float,
                controller: str = "pid+cerebellum", x64: bool = False, max_batch: int = 0,
                progress: Callable[[int, int], None] | None = None, seed_offset: int = 0) -> TestRun:
     """Every candidate (genomes of one arm) on its evolution's robots and frictions (`selection_robots`)
@@ -507,7 +509,7 @@ def choose_winners(candidates: list[Controller], scores: list[dict]) -> dict[int
     return best
 
 
-def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
+def select_after_evo(candidates: list[Controller], study: study_config.StudyConfig, x64: bool = False,
                      max_batch: int = 0, progress: Callable[[int, int], None] | None = None
                      ) -> tuple[dict[str, np.ndarray], dict[int, int]]:
     """The paper's adapt-after-evo selection (Sect. 3, study.selection = "paper"): the cerebellum plugged
@@ -520,7 +522,7 @@ def select_after_evo(candidates: list[Controller], study: config_lib.StudyConfig
     return table, choose_winners(candidates, candidate_scores(table, len(candidates)))
 
 
-def base_comparison(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
+def base_comparison(controllers: list[Controller], study: study_config.StudyConfig, x64: bool = False,
                     progress: Callable[[int, int], None] | None = None):
     """Each winner with the cerebellum on the nominal robot (damping 0.15, noise study.base_noise,
     friction 1), study.base_repeats times, distance in study.base_window. progress(done, total) after
@@ -531,7 +533,7 @@ def base_comparison(controllers: list[Controller], study: config_lib.StudyConfig
                     study.trace_every, study.max_batch, x64, progress, shard=study.shard)
 
 
-def robustness_grid(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
+def robustness_grid(controllers: list[Controller], study: study_config.StudyConfig, x64: bool = False,
                     progress: Callable[[int, int], None] | None = None):
     """The 15 perturbed robots (drawn from study.grid_seed) x study.grid_frictions x repetitions."""
     _check_study_test("grid", controllers, study, x64)  # before the robots are drawn
@@ -542,7 +544,7 @@ def robustness_grid(controllers: list[Controller], study: config_lib.StudyConfig
                     study.trace_every, study.max_batch, x64, progress, shard=study.shard)
 
 
-def dynamic_friction(controllers: list[Controller], study: config_lib.StudyConfig, x64: bool = False,
+def dynamic_friction(controllers: list[Controller], study: study_config.StudyConfig, x64: bool = False,
                      progress: Callable[[int, int], None] | None = None):
     """The representative robot under the friction schedule (paper: 1 -> 0 at 50 s -> 0.5 at 100 s)."""
     _check_study_test("dynamic", controllers, study, x64)

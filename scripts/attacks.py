@@ -44,6 +44,7 @@ sys.path.insert(0, str(ROOT))
 
 from mjx_fable import cli, files, render  # noqa: E402  (the checkout's package, whatever is installed)
 
+
 CLASSES = ("clear-error", "correct", "traceback", "silent-wrong", "lost")
 BAD = ("traceback", "silent-wrong", "lost")
 S1 = ROOT / "benchmarks" / "reproduce_paper_cpu_native_fidelity"
@@ -799,9 +800,9 @@ def a_experiment_scale_quick(lab):
 
 
 def a_dynamic_one_key(lab):
-    from mjx_fable import config
+    from mjx_fable import study_config
 
-    s = config.load_tests(["study.dynamic_duration=6"])
+    s = study_config.load_tests(["study.dynamic_duration=6"])
     ok = s.dynamic_window == (2.5, 6.0) and [t for t, _ in s.dynamic_schedule] == [0.0, 2.5, 5.0]
     return Verdict("correct", "window (2.5, 6) and switches at 2.5, 5 s") if ok else \
         Verdict("silent-wrong", f"{s.dynamic_window} {s.dynamic_schedule}")

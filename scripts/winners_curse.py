@@ -29,6 +29,8 @@ import jax
 import numpy as np
 
 from mjx_fable import config as config_lib
+
+from mjx_fable import study_config
 from mjx_fable import experiments, genome
 from mjx_fable.study import records
 
@@ -41,14 +43,14 @@ def main():
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     saved = args.study / records.STUDY_FILE
-    study = config_lib.load_study(saved, scale=str(config_lib.read_yaml(saved).get("scale", "paper")))
+    study = study_config.load_study(saved, scale=str(config_lib.read_yaml(saved).get("scale", "paper")))
     st = study.study
     n_runs = study.sweep.arm("adapt_in_evo").evolve.n_runs
     doc = {"study": str(args.study), "draws": args.draws, "machine": {"platform": platform.platform(),
            "cpus": os.cpu_count(), "jax_backend": jax.default_backend()}, "levels": {}}
     for level in [float(x) for x in args.noise.split(",")]:
         rows = []
-        for arm in config_lib.STUDY_ARMS:
+        for arm in study_config.STUDY_ARMS:
             cfg = study.sweep.arm(arm)
             gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
             path = args.study / "evolution" / arm / "best_genome.json"
@@ -81,7 +83,7 @@ def markdown(doc: dict) -> str:
         for r in rows:
             lines.append(f"| {r['arm']} | {r['run']} | {r['fitness_m']:.3f} | {r['mean_m']:.3f} ± {r['std_m']:.3f} "
                          f"({r['min_m']:.2f}-{r['max_m']:.2f}) | {r['fallen']} / {r['draws']} | {r['curse_m']:+.3f} |")
-        for arm in config_lib.STUDY_ARMS:
+        for arm in study_config.STUDY_ARMS:
             c = [r["curse_m"] for r in rows if r["arm"] == arm]
             f = [r["fitness_m"] for r in rows if r["arm"] == arm]
             m = [r["mean_m"] for r in rows if r["arm"] == arm]

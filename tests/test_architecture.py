@@ -49,6 +49,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("mjx_fable.rollout", "mjx_fable.genome", "mjx_fable.memory", "mjx_fable.budget", "mjx_fable.plots"),
     # The configuration gathers the sections' dataclasses.
     ("mjx_fable.config",),
+    # The study's configuration: its sweep (config's) and the tests after it.
+    ("mjx_fable.study_config",),
     # What an evolution evaluates (config -> robot, variants, decoding, jitted evaluator), then what it
     # leaves in its folder (checkpoints, resume, logs), then the loop between them.
     ("mjx_fable.problem",),

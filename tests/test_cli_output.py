@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 
 from _stubs import bowl, stub_problem
-from mjx_fable import bench, cli, config, robot
+from mjx_fable import bench, cli, robot, study_config
 from mjx_fable import problem as problem_lib
 from mjx_fable.study import reproduce
 
@@ -129,7 +129,7 @@ def test_help_names_what_each_option_does():
     assert "study.grid_robots" in acts["evaluate"]["overrides"].help and "rollout." in acts["evaluate"]["overrides"].help
     assert all(stage in acts["reproduce"]["redo"].help for stage in reproduce.STAGES)
     # The light parser's copies of its owners' facts (cli.py imports none of the stack) agree with them.
-    assert cli.STAGES == reproduce.STAGES and cli.SCALES == config.SCALES and cli.BENCH_PARTS == bench.PARTS
+    assert cli.STAGES == reproduce.STAGES and cli.SCALES == study_config.SCALES and cli.BENCH_PARTS == bench.PARTS
     assert cli.NOMINAL_DAMPING == robot.NOMINAL_DAMPING and acts["render"]["damping"].default == robot.NOMINAL_DAMPING
     assert acts["bench"]["part"].choices == [*bench.PARTS, "all"]
     assert ".gif" in acts["render"]["out"].help and "12.5" in acts["render"]["out"].help

@@ -8,6 +8,8 @@ import yaml
 
 from mjx_fable import config
 
+from mjx_fable import study_config
+
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
@@ -30,7 +32,7 @@ def test_every_shipped_config_loads(path):
     if config.is_sweep(path):
         assert len(config.load_sweep(path).arms) >= 2
         if path.name.startswith("reproduce"):
-            assert config.load_study(path).sweep.name == config.load_sweep(path).name
+            assert study_config.load_study(path).sweep.name == config.load_sweep(path).name
         return
     cfg = config.load(path)
     assert config.load(None, []) != cfg or path.name == "adapt_after_evo.yaml"

@@ -24,6 +24,7 @@ import pytest
 
 from _stubs import use_bowl
 from mjx_fable import cli, config, evolve, experiments, files, robot
+from mjx_fable import study_config
 from mjx_fable.study import reproduce
 
 HERE = Path(__file__).resolve().parent
@@ -399,9 +400,9 @@ def test_folders_that_are_not_runs_are_named(tmp_path, capsys):
 def _study_folder(tmp_path: Path) -> Path:
     """A reproduce folder whose stages up to `grid` are recorded as done, with stand-in results."""
     out = tmp_path / "study"
-    study = config.load_study(scale="quick")
+    study = study_config.load_study(scale="quick")
     out.mkdir()
-    (out / reproduce.STUDY_FILE).write_text(config.dump_study(study))
+    (out / reproduce.STUDY_FILE).write_text(study_config.dump_study(study))
     done = {"done": True, "wall_s": 1.0, "finished": "2026-12-16 00:00:00", "machine": {}, "summary": {}}
     files.write_json(out / reproduce.STAGES_FILE, {"machine": {}, **{s: done for s in ("evolve", "select", "budget", "base", "dynamic", "grid")}})
     files.write_json(out / "select" / "winners.json", {"winners": [], "candidates": []})
@@ -434,7 +435,7 @@ def test_bad_traces_and_selection_files_are_named(tmp_path):
     with pytest.raises(files.FileError, match="traces .*traces.npz: truncated or damaged"):
         reproduce.load_traces(out / "base" / "traces.npz")
     (out / "select" / "winners.json").write_text('{"winners": [')
-    ctx = reproduce.Context(study=config.load_study(scale="quick"), out=out, x64=False, log=print)
+    ctx = reproduce.Context(study=study_config.load_study(scale="quick"), out=out, x64=False, log=print)
     with pytest.raises(files.FileError, match="selection .*winners.json: not JSON"):
         reproduce.winners(ctx)
 
@@ -502,7 +503,7 @@ def test_a_selection_candidate_with_an_invalid_rollout_ranks_below_every_valid_o
         return experiments.TestRun(table, None, ["native"])
 
     monkeypatch.setattr(experiments, "run_test", fake_run_test)
-    _, best = experiments.select_after_evo(cands, config.StudyConfig())
+    _, best = experiments.select_after_evo(cands, study_config.StudyConfig())
     assert best == {0: 1}
 
 
@@ -521,9 +522,9 @@ def test_a_selection_candidate_that_falls_ranks_below_one_that_stays_upright(mon
 
     cands = [experiments.Controller("after", "adapt_after_evo", 0, cfg, x) for _ in range(3)]
     monkeypatch.setattr(experiments, "run_test", fake([3.0, 2.0, 2.5, 2.5, 0.5, 0.4], [False, True, True, True, False, False]))
-    assert experiments.select_after_evo(cands, config.StudyConfig())[1] == {0: 2}
+    assert experiments.select_after_evo(cands, study_config.StudyConfig())[1] == {0: 2}
     monkeypatch.setattr(experiments, "run_test", fake([3.0, 2.0, 2.5, 2.5, 0.5, 0.4], [False, True, True, True, True, False]))
-    assert experiments.select_after_evo(cands, config.StudyConfig())[1] == {0: 0}
+    assert experiments.select_after_evo(cands, study_config.StudyConfig())[1] == {0: 0}
 
 
 def test_the_repeats_selection_ranks_either_arm_fall_aware_over_its_draws(monkeypatch):
@@ -532,7 +533,7 @@ def test_the_repeats_selection_ranks_either_arm_fall_aware_over_its_draws(monkey
     # in any draw ranks below every one that never did, whatever its distance; among equal falls the farther.
     cfg = config.load_sweep(Path(__file__).resolve().parents[1] / "configs" / "paper_both.yaml").arm("adapt_in_evo")
     x = np.zeros(14, np.float32)
-    st = config.StudyConfig(select_repeats=3)
+    st = study_config.StudyConfig(select_repeats=3)
     seen = {}
 
     def fake(distance, fallen):

@@ -19,6 +19,7 @@ import pytest
 
 from _stubs import use_bowl
 from mjx_fable import cache, cli, config, evolve, files, runfolder
+from mjx_fable import study_config
 from mjx_fable.study import reproduce
 
 HERE = Path(__file__).resolve().parent
@@ -163,7 +164,7 @@ def test_a_fresh_evolve_refuses_a_folder_of_another_kind(run_folder, tmp_path, m
     use_bowl(monkeypatch)
     study = tmp_path / "study"
     study.mkdir()
-    (study / reproduce.STUDY_FILE).write_text(config.dump_study(config.load_study(scale="quick")))
+    (study / reproduce.STUDY_FILE).write_text(study_config.dump_study(study_config.load_study(scale="quick")))
     sweep_file = tmp_path / "two.yaml"
     sweep_file.write_text(SWEEP)
     run = _copy(run_folder, tmp_path)
@@ -204,7 +205,7 @@ def _done_study(tmp_path: Path, scale: str) -> Path:
     returns at once)."""
     out = tmp_path / f"study_{scale}"
     out.mkdir()
-    (out / reproduce.STUDY_FILE).write_text(config.dump_study(config.load_study(scale=scale)))
+    (out / reproduce.STUDY_FILE).write_text(study_config.dump_study(study_config.load_study(scale=scale)))
     done = {"done": True, "wall_s": 1.0, "finished": "2026-12-16 00:00:00", "machine": {}, "summary": {}}
     files.write_json(out / reproduce.STAGES_FILE, {"machine": {}, **{s: done for s in reproduce.STAGES}})
     return out
@@ -232,8 +233,8 @@ def test_reproduce_refuses_an_evolve_folder_and_a_study_of_the_other_scale(run_f
 
 @pytest.mark.parametrize("path", [None, CONFIGS / "paper_both.yaml", CONFIGS / "reproduce_robust.yaml"])
 def test_quick_scale_applies_on_top_of_every_study_config(path, tmp_path):
-    q = config.QUICK
-    study = config.load_study(path, scale="quick")
+    q = study_config.QUICK
+    study = study_config.load_study(path, scale="quick")
     for arm, cfg in study.sweep.arms:
         assert (cfg.evolve.generations, cfg.evolve.population, cfg.rollout.duration) == \
             (q["evolve"]["generations"], q["evolve"]["population"], q["rollout"]["duration"]), arm
@@ -243,23 +244,23 @@ def test_quick_scale_applies_on_top_of_every_study_config(path, tmp_path):
     text = (CONFIGS / "paper_both.yaml").read_text().replace("evolve: {evolve_pid: false}",
                                                               "evolve: {evolve_pid: false, population: 12}")
     (tmp_path / "arms.yaml").write_text(text)
-    s = config.load_study(tmp_path / "arms.yaml", ["arms.adapt_after_evo.evolve.population=8", "evolve.generations=2"],
+    s = study_config.load_study(tmp_path / "arms.yaml", ["arms.adapt_after_evo.evolve.population=8", "evolve.generations=2"],
                           scale="quick")
     assert s.sweep.arm("adapt_in_evo").evolve.population == q["evolve"]["population"]
     assert s.sweep.arm("adapt_after_evo").evolve.population == 8
     assert {c.evolve.generations for _, c in s.sweep.arms} == {2}
     # The resolved study reads back equal at its scale (the preset is not applied twice), and only at it.
-    (tmp_path / "study.yaml").write_text(config.dump_study(s))
-    assert config.load_study(tmp_path / "study.yaml", scale="quick") == s
+    (tmp_path / "study.yaml").write_text(study_config.dump_study(s))
+    assert study_config.load_study(tmp_path / "study.yaml", scale="quick") == s
     with pytest.raises(config.ConfigError, match="is a resolved quick-scale study, not paper"):
-        config.load_study(tmp_path / "study.yaml", scale="paper")
+        study_config.load_study(tmp_path / "study.yaml", scale="paper")
 
 
 def test_reproduce_prints_the_sizes_that_will_run(run_folder, tmp_path, capsys):
     run = _copy(run_folder, tmp_path)  # refused after the header: nothing runs
     assert cli.main(["reproduce", "--scale", "quick", "--config", str(CONFIGS / "paper_both.yaml"), "--out", str(run)]) == 2
     err = capsys.readouterr().err
-    for arm in config.STUDY_ARMS:
+    for arm in study_config.STUDY_ARMS:
         assert f"{arm}: 6 generations x 8 individuals x 1 variants x 10 s" in err, err
     assert "grid 4 robots x 3 frictions x 2 x 10 s" in err, err
 
@@ -282,7 +283,7 @@ def test_a_friction_switch_past_the_horizon_and_an_empty_list_item_are_errors(ru
         assert cli.main([*argv, "--out", str(tmp_path / "v.gif")] if argv[0] == "render" else argv) == 2, argv
         assert message in one_error(capsys), argv
     with pytest.raises(config.ConfigError, match="stay below dynamic_duration"):
-        config.load_study(scale="quick", overrides=["study.dynamic_schedule=[[0,1],[2,0],[10,0.5]]"])
+        study_config.load_study(scale="quick", overrides=["study.dynamic_schedule=[[0,1],[2,0],[10,0.5]]"])
 
 
 # ---------------------------------------------------------------------------------------------

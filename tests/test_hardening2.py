@@ -21,6 +21,7 @@ import yaml
 
 from _stubs import use_bowl
 from mjx_fable import cli, config, evolve, files, memory, render
+from mjx_fable import study_config
 from mjx_fable.cli import commands
 from mjx_fable import problem as problem_lib
 from mjx_fable.study import reproduce
@@ -135,7 +136,7 @@ def _short_trace(n: int = 8) -> dict:
 def test_render_onto_a_full_disk_fails_the_command_and_the_videos_stage(tmp_path, monkeypatch, capsys):
     study = tmp_path / "study"
     for stage in ("base", "dynamic"):
-        reproduce.save_traces(study / stage / "traces.npz", {arm: _short_trace() for arm in config.STUDY_ARMS})
+        reproduce.save_traces(study / stage / "traces.npz", {arm: _short_trace() for arm in study_config.STUDY_ARMS})
     out = tmp_path / "old.mp4"
     out.write_bytes(b"a good video")
     _failing_encoder(monkeypatch, "silent")
@@ -144,7 +145,7 @@ def test_render_onto_a_full_disk_fails_the_command_and_the_videos_stage(tmp_path
     assert f"cannot write {out}: the video encoder failed" in one_error(capsys)
     assert out.read_bytes() == b"a good video"
     # In a study the videos stage fails (it is not "skipped", and so never recorded as done).
-    ctx = reproduce.Context(study=config.load_study(scale="quick", overrides=["study.trace_every=10"]), out=study,
+    ctx = reproduce.Context(study=study_config.load_study(scale="quick", overrides=["study.trace_every=10"]), out=study,
                             x64=False, log=lambda line: None)
     monkeypatch.setattr(reproduce, "VIDEO_SIZE", (64, 48))
     with pytest.raises(files.FileError, match="the video encoder failed"):
@@ -326,7 +327,7 @@ def test_the_stats_stage_names_a_nan_in_the_grid_table(tmp_path):
     out = _copy(S1, tmp_path / "study")
     grid = out / "grid" / "table.csv"
     grid.write_text(_with_cell(grid.read_text(), 3, "distance", "nan"))
-    study = config.load_study(out / "study.yaml", scale=config.study_scale(out / "study.yaml"))
+    study = study_config.load_study(out / "study.yaml", scale=study_config.study_scale(out / "study.yaml"))
     ctx = reproduce.Context(study=study, out=out, x64=False, log=lambda line: None)
     with pytest.raises(files.FileError, match=r"row 3 has distance = nan"):
         reproduce.stage_stats(ctx)
@@ -471,7 +472,7 @@ def test_best_genome_names_the_generation_that_scored(run_folder):
 def test_evolve_refuses_a_study_s_evolution_and_a_sweep_s_arm(tmp_path, monkeypatch, capsys):
     use_bowl(monkeypatch)
     study = tmp_path / "study"
-    reproduce.run(config.load_study(scale="quick", overrides=STUB[1:]), study, log=lambda line: None, until="evolve")
+    reproduce.run(study_config.load_study(scale="quick", overrides=STUB[1:]), study, log=lambda line: None, until="evolve")
     sweep_file = tmp_path / "two.yaml"
     sweep_file.write_text(SWEEP)
     evolve.run_sweep(config.load_sweep(sweep_file), tmp_path / "sweep")
@@ -646,17 +647,17 @@ def test_evolve_says_what_a_generation_evaluates_before_it_starts(tmp_path, monk
 
 
 def test_a_study_duration_alone_scales_its_window_and_switches():
-    s = config.load_tests(["study.dynamic_duration=6", "study.base_duration=6"])
+    s = study_config.load_tests(["study.dynamic_duration=6", "study.base_duration=6"])
     assert s.dynamic_window == (2.5, 6.0) and s.dynamic_schedule == ((0.0, 1.0), (2.5, 0.0), (5.0, 0.5))
-    assert s.base_window == (3.0, 5.0) and s.grid_window == config.StudyConfig().grid_window
-    given = config.load_tests(["study.dynamic_duration=6", "study.dynamic_window=[1,6]"])
+    assert s.base_window == (3.0, 5.0) and s.grid_window == study_config.StudyConfig().grid_window
+    given = study_config.load_tests(["study.dynamic_duration=6", "study.dynamic_window=[1,6]"])
     assert given.dynamic_window == (1.0, 6.0) and given.dynamic_schedule == ((0.0, 1.0), (2.5, 0.0), (5.0, 0.5))
-    quick = config.load_tests(scale="quick")
-    assert quick.grid_robots == config.QUICK["study"]["grid_robots"] and quick.dynamic_duration == config.QUICK["study"]["dynamic_duration"]
+    quick = study_config.load_tests(scale="quick")
+    assert quick.grid_robots == study_config.QUICK["study"]["grid_robots"] and quick.dynamic_duration == study_config.QUICK["study"]["dynamic_duration"]
     # The preset's window scaled to the new duration, its start on a whole control step (20 ms, rounded down).
-    q = config.QUICK["study"]
+    q = study_config.QUICK["study"]
     start = math.floor(q["dynamic_window"][0] * 3.0 / q["dynamic_duration"] / 0.02 + 1e-9) * 0.02
-    got = config.load_study(scale="quick", overrides=["study.dynamic_duration=3"]).study.dynamic_window
+    got = study_config.load_study(scale="quick", overrides=["study.dynamic_duration=3"]).study.dynamic_window
     assert got == pytest.approx((start, 3.0))
 
 

@@ -13,6 +13,8 @@ from pathlib import Path
 import jax
 
 from mjx_fable import config as config_lib
+
+from mjx_fable import study_config
 from mjx_fable import evolve, files, physics
 from mjx_fable import problem as problem_lib
 from mjx_fable.bench import common
@@ -35,7 +37,7 @@ def run_sweep(out: Path, seeds: list[int], horizon_s: float, generations: int, b
     one scan and with one scan per arm, the two called in turn on the same states so that both meet the
     same machine load: rows "scan": "one" and "per arm", the first carrying `per_arm_over_one_scan`,
     the per-arm time per control step over the one-scan time."""
-    paper = config_lib.sweep_from_data(config_lib.PAPER_BOTH, [], "the embedded paper_both sweep", "paper_both")
+    paper = config_lib.sweep_from_data(study_config.PAPER_BOTH, [], "the embedded paper_both sweep", "paper_both")
     paper_h = paper.arms[0][1].rollout.duration
     paper_g = paper.arms[0][1].evolve.generations
     doc = {"schema": common.SCHEMA, "part": "sweep", "meta": common.metadata(native.default_threads()),
@@ -47,7 +49,7 @@ def run_sweep(out: Path, seeds: list[int], horizon_s: float, generations: int, b
         for backend in backends:
             timing = [f"evolve.n_runs={s}", f"evolve.generations={generations}",
                       f"rollout.duration={horizon_s}", f"robot.backend={backend}"]
-            sweep = config_lib.sweep_from_data(config_lib.PAPER_BOTH, [*overrides, *timing],
+            sweep = config_lib.sweep_from_data(study_config.PAPER_BOTH, [*overrides, *timing],
                                                "the embedded paper_both sweep", "paper_both")
             batch = sum(problem_lib.generation_batch(cfg) for _, cfg in sweep.arms)
             if physics.ENGINES[physics.choose(backend, batch)].host:

@@ -10,7 +10,7 @@ This module is light on purpose: it parses the arguments and only then imports `
 module in this package (`evolve_cmd`, `evaluate_cmd`, `study_cmd`, `render_cmd`) prints what the rooms
 below compute. The few facts the
 parser shows (the stages, the scales, the nominal damping) are copies of their owners' (`records.STAGES`,
-`config.SCALES`, `robot.NOMINAL_DAMPING`, `bench.PARTS`); tests/test_cli_output.py checks they agree.
+`study_config.SCALES`, `robot.NOMINAL_DAMPING`, `bench.PARTS`); tests/test_cli_output.py checks they agree.
 """
 
 from __future__ import annotations

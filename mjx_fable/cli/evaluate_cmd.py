@@ -10,6 +10,8 @@ import numpy as np
 from rich.table import Table
 
 from mjx_fable import config as config_lib
+
+from mjx_fable import study_config
 from mjx_fable import experiments, files, genome, robot, runfolder
 from mjx_fable.cli import common
 from mjx_fable.study import reproduce
@@ -82,7 +84,7 @@ def _evaluate_experiment(args, genome_path: Path, base) -> int:
     genome, with the cerebellum, at the study's settings (`study.key=value` overrides them)."""
     study_over = [o for o in args.overrides if o.split("=", 1)[0].strip().startswith("study.")]
     cfg = config_lib.load(base, [o for o in args.overrides if o not in study_over])
-    study = config_lib.load_tests(study_over, args.scale or "paper", cfg.robot)
+    study = study_config.load_tests(study_over, args.scale or "paper", cfg.robot)
     gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
     x, record = experiments.load_genome(genome_path, gspec, args.run)
     run = int(record.get("run") or 0)

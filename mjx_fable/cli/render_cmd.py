@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from mjx_fable import config as config_lib
+
+from mjx_fable import study_config
 from mjx_fable import experiments, genome, render, runfolder
 from mjx_fable.cli import common
 from mjx_fable.study import reproduce
@@ -29,7 +31,7 @@ def cmd_render(args) -> int:
             raise config_lib.ConfigError(f"--trace: {name!r} not in {source}; it holds {sorted(traces)}")
         trace = traces[name]
         study_file = source.parent.parent / reproduce.STUDY_FILE
-        cfg = (config_lib.load_study(study_file, scale=config_lib.study_scale(study_file)).sweep.arms[0][1]
+        cfg = (study_config.load_study(study_file, scale=study_config.study_scale(study_file)).sweep.arms[0][1]
                if study_file.is_file() else config_lib.load(args.config, args.overrides))
         t = np.asarray(trace.get("t", []))
         if t.size < 2:

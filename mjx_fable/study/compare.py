@@ -36,6 +36,8 @@ import pandas as pd
 import scipy.stats
 
 from mjx_fable import config as config_lib
+
+from mjx_fable import study_config
 from mjx_fable import experiments, files, plots
 from mjx_fable.study import records
 
@@ -81,7 +83,7 @@ def load_tables(studies: list[tuple[str, Path]]) -> pd.DataFrame:
     frames = []
     for label, path in studies:
         saved = path / records.STUDY_FILE
-        study = config_lib.load_study(saved, scale=config_lib.study_scale(saved))
+        study = study_config.load_study(saved, scale=study_config.study_scale(saved))
         sizes = experiments.study_test_sizes(study.study, 2 * study.sweep.arm("adapt_in_evo").evolve.n_runs)
         for test in TESTS:
             df = records.read_table(path / test / "table.csv", COLUMNS, rows=sizes[test][0])

@@ -12,13 +12,12 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from mjx_fable import config as config_lib
-from mjx_fable import files, robot
+from mjx_fable import files, robot, study_config
 from mjx_fable.study import records, stats
 
 SIMULATING = ("evolve", "select", "base", "dynamic", "grid")  # the stages that step physics
 
-ARMS = config_lib.STUDY_ARMS
+ARMS = study_config.STUDY_ARMS
 FARTHER, NEARER = "adapt_in_evo", "adapt_after_evo"  # the paper's ordering: the first walks farther
 
 

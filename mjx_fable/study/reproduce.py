@@ -39,6 +39,8 @@ import numpy as np
 import pandas as pd
 
 from mjx_fable import actuator, budget, evolve, experiments, files, genome, physics, plots, render, robot, runfolder
+
+from mjx_fable import study_config
 from mjx_fable import config as config_lib
 from mjx_fable.study import report, stats
 from mjx_fable.study.records import (STAGES, STAGES_FILE, STUDY_FILE, TABLE_COLUMNS, load_stages,  # noqa: F401
@@ -86,7 +88,7 @@ def machine() -> dict:
 
 @dataclasses.dataclass
 class Context:
-    study: config_lib.Study
+    study: study_config.Study
     out: Path
     x64: bool
     log: Callable[[str], None]
@@ -346,7 +348,7 @@ def stage_stats(ctx: Context) -> StageResult:
 
 def _fitness_curves(ctx: Context) -> dict[str, np.ndarray]:
     curves = {}
-    for arm in config_lib.STUDY_ARMS:
+    for arm in study_config.STUDY_ARMS:
         rows = files.read_jsonl(ctx.evolution / arm / "generations.jsonl", "log", keys=("generation", "best_distance"))
         if ctx.n_runs > 1:
             per = np.asarray([r["best_distance_per_run"] for r in rows], np.float64)  # (G, S)
@@ -454,7 +456,7 @@ STAGE_FNS = {
 # ---------------------------------------------------------------------------------------------
 
 
-def run(study: config_lib.Study, out: str | Path, redo: str | None = None, x64: bool = False,
+def run(study: study_config.Study, out: str | Path, redo: str | None = None, x64: bool = False,
         log: Callable[[str], None] = print, until: str | None = None) -> dict:
     """Run (or continue) the whole study in `out`, holding the folder's lock (files.folder_lock) throughout.
     A folder that holds a study continues it only with an equal study (the saved study.yaml is the
@@ -469,7 +471,7 @@ def run(study: config_lib.Study, out: str | Path, redo: str | None = None, x64: 
         return _run(study, out, redo, x64, log, until)
 
 
-def _run(study: config_lib.Study, out: Path, redo: str | None, x64: bool, log: Callable[[str], None],
+def _run(study: study_config.Study, out: Path, redo: str | None, x64: bool, log: Callable[[str], None],
          until: str | None) -> dict:
     saved = out / STUDY_FILE
     if not saved.is_file():
@@ -480,7 +482,7 @@ def _run(study: config_lib.Study, out: Path, redo: str | None, x64: bool, log: C
                 f"{out} holds {other[0]} but no {STUDY_FILE}: it is not a reproduce folder (an evolve run, a sweep or a "
                 "comparison?); choose another --out")
     if saved.is_file():
-        old = config_lib.load_study(saved, scale=config_lib.study_scale(saved))
+        old = study_config.load_study(saved, scale=study_config.study_scale(saved))
         if old != study:
             raise config_lib.ConfigError(
                 f"{out} holds a different study ({saved}); rerun it with the same settings (or only --out, "
@@ -488,7 +490,7 @@ def _run(study: config_lib.Study, out: Path, redo: str | None, x64: bool, log: C
             )
     else:
         files.check_writable(out)
-        files.atomic_write(saved, config_lib.dump_study(study))
+        files.atomic_write(saved, study_config.dump_study(study))
     stages = load_stages(out)
     if redo is not None:
         for s in STAGES[STAGES.index(redo):]:

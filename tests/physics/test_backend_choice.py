@@ -17,6 +17,8 @@ from mujoco import mjx
 
 from mjx_fable import config, evolve, experiments, physics, robot, rollout, runfolder
 
+from mjx_fable import study_config
+
 from mjx_fable import problem as problem_lib
 from mjx_fable.physics import native
 
@@ -68,7 +70,7 @@ def test_physics_device_places_new_arrays_and_programs_on_the_host(fake_gpu):
 
 
 def test_a_sweep_chooses_one_backend_for_the_batch_of_all_its_arms(fake_gpu, monkeypatch):
-    sweep = config.sweep_from_data(config.PAPER_BOTH, ["evolve.n_runs=3"], "paper", "paper_both")
+    sweep = config.sweep_from_data(study_config.PAPER_BOTH, ["evolve.n_runs=3"], "paper", "paper_both")
     arms = [runfolder.Arm(name, cfg, None) for name, cfg in sweep.arms]
     batch = sum(problem_lib.generation_batch(cfg) for _, cfg in sweep.arms)
     assert batch == 2 * 3 * 10  # two arms x 3 runs x population 10 x 1 variant
@@ -76,7 +78,7 @@ def test_a_sweep_chooses_one_backend_for_the_batch_of_all_its_arms(fake_gpu, mon
     assert evolve.arms_backend(arms) == "native"
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", str(batch - 1))
     assert evolve.arms_backend(arms) == "mjx"  # all arms or none: one program, one device
-    mixed = config.sweep_from_data(config.PAPER_BOTH, ["arms.adapt_in_evo.robot.backend=mjx"], "paper", "paper_both")
+    mixed = config.sweep_from_data(study_config.PAPER_BOTH, ["arms.adapt_in_evo.robot.backend=mjx"], "paper", "paper_both")
     assert evolve.arms_backend([runfolder.Arm(n, c, None) for n, c in mixed.arms]) == "mixed"
 
 

@@ -13,6 +13,7 @@ import yaml
 
 import mjx_fable
 from mjx_fable import cli, config, files
+from mjx_fable import study_config
 from mjx_fable.study import reproduce
 from mjx_fable.study import report as reportlib
 
@@ -32,14 +33,14 @@ TINY = [
 
 
 def test_embedded_paper_sweep_is_configs_paper_both():
-    assert config.sweep_from_data(config.PAPER_BOTH, [], "embedded", "paper_both") == config.load_sweep(CONFIGS / "paper_both.yaml")
-    s = config.load_study()
-    assert s.scale == "paper" and s.study == config.StudyConfig()
+    assert config.sweep_from_data(study_config.PAPER_BOTH, [], "embedded", "paper_both") == config.load_sweep(CONFIGS / "paper_both.yaml")
+    s = study_config.load_study()
+    assert s.scale == "paper" and s.study == study_config.StudyConfig()
     assert s.study.grid_robots == 15 and s.study.grid_frictions == (0.3, 0.5, 0.95) and s.study.grid_repeats == 10
     assert s.study.dynamic_schedule == ((0.0, 1.0), (50.0, 0.0), (100.0, 0.5))
-    q = config.load_study(scale="quick", overrides=["evolve.n_runs=3", "study.grid_robots=5"])
+    q = study_config.load_study(scale="quick", overrides=["evolve.n_runs=3", "study.grid_robots=5"])
     assert q.study.grid_robots == 5 and q.sweep.arm("adapt_after_evo").evolve.n_runs == 3
-    assert q.sweep.arm("adapt_in_evo").rollout.duration == config.QUICK["rollout"]["duration"]
+    assert q.sweep.arm("adapt_in_evo").rollout.duration == study_config.QUICK["rollout"]["duration"]
 
 
 @pytest.mark.parametrize("overrides, match", [
@@ -56,14 +57,14 @@ def test_embedded_paper_sweep_is_configs_paper_both():
 ])
 def test_bad_study_settings_are_named(overrides, match):
     with pytest.raises(config.ConfigError, match=match):
-        config.load_study(overrides=overrides)
+        study_config.load_study(overrides=overrides)
 
 
 def test_bad_scale_and_stage_are_named(tmp_path):
     with pytest.raises(config.ConfigError, match="--scale"):
-        config.load_study(scale="huge")
+        study_config.load_study(scale="huge")
     with pytest.raises(config.ConfigError, match="--redo"):
-        reproduce.run(config.load_study(), tmp_path, redo="nope")
+        reproduce.run(study_config.load_study(), tmp_path, redo="nope")
 
 
 def _holm(p):
@@ -311,7 +312,7 @@ def test_the_videos_stage_renders_the_winners_of_the_first_video_runs_runs(video
                                                                            monkeypatch):
     """study.video_runs = V renders both arms' base and dynamic videos of runs 0 .. V-1 (all runs where
     V exceeds them) and nothing at 0; the renderer is replaced by a recorder (no GL needed)."""
-    study = config.load_study(overrides=["evolve.n_runs=3", f"study.video_runs={video_runs}"])
+    study = study_config.load_study(overrides=["evolve.n_runs=3", f"study.video_runs={video_runs}"])
     ctx = reproduce.Context(study=study, out=tmp_path, x64=False, log=lambda msg: None)
     labels = [f"{arm}/run{r}" for arm in ("adapt_in_evo", "adapt_after_evo") for r in range(3)]
     monkeypatch.setattr(reproduce, "load_traces", lambda path: {label: {} for label in labels})
@@ -331,7 +332,7 @@ def test_the_videos_stage_renders_the_winners_of_the_first_video_runs_runs(video
 
 
 def test_an_evolution_killed_and_resumed_counts_the_generations_before_the_resume_in_its_wall_time(tmp_path):
-    study = config.load_study(scale="quick", overrides=[*TINY, "evolve.generations=3", "rollout.duration=0.2"])
+    study = study_config.load_study(scale="quick", overrides=[*TINY, "evolve.generations=3", "rollout.duration=0.2"])
     out = tmp_path / "study"
 
     def log_and_kill_after_one(line):
@@ -358,20 +359,20 @@ def test_a_study_yaml_written_before_a_key_existed_reads_as_it_ran():
     # The committed ten-run study predates cerebellum.lwpr_inputs and study.selection: it ran with the
     # measured inputs and the paper's selection, and must read so (config.AS_IT_RAN), not as today's
     # defaults; a new study gets today's, and its dump names them, so it reads back equal.
-    old = config.load_study(Path(__file__).resolve().parents[2] / "benchmarks" / "reproduce_paper_cpu_native_s10"
+    old = study_config.load_study(Path(__file__).resolve().parents[2] / "benchmarks" / "reproduce_paper_cpu_native_s10"
                             / "study.yaml", scale="paper")
     assert old.study.selection == "paper" and old.study.select_repeats == 1
     assert {cfg.cerebellum.lwpr_inputs for _, cfg in old.sweep.arms} == {"measured"}
-    new = config.load_study()
+    new = study_config.load_study()
     assert new.study.selection == "repeats" and new.sweep.arm("adapt_in_evo").cerebellum.lwpr_inputs == "desired"
-    dumped = yaml.safe_load(config.dump_study(new))
+    dumped = yaml.safe_load(study_config.dump_study(new))
     assert dumped["study"]["selection"] == "repeats" and dumped["arms"]["adapt_in_evo"]["cerebellum"]["lwpr_inputs"] == "desired"
 
 
 def test_report_total_counts_the_generations_before_an_evolution_s_resume(tmp_path):
     """report.md's wall-time table: a resumed evolution's row and the total include the generations run
     before the resume (from the log), not only the resuming process's time."""
-    ctx = reproduce.Context(study=config.load_study(scale="quick"), out=tmp_path, x64=False, log=lambda line: None)
+    ctx = reproduce.Context(study=study_config.load_study(scale="quick"), out=tmp_path, x64=False, log=lambda line: None)
     machine = {"device": "cpu", "backend": "cpu"}
     stages = {"machine": machine,
               "evolve": {"done": True, "wall_s": 10.0, "finished": "t", "machine": machine, "physics": ["native"],
@@ -387,7 +388,7 @@ def test_the_stats_stage_tests_the_arm_within_each_ground(tmp_path):
     """A behavioural check of the stats stage's factors (arm, ground), which only a crash caught when
     swapped: on a grid where adapt-in-evo walks 0.5 m farther on every ground and the grounds do not differ,
     the arm's effect is huge, the ground's nil, and the simple effects are the arms compared per ground."""
-    study = config.load_study(scale="quick")
+    study = study_config.load_study(scale="quick")
     st = study.study
     rng = np.random.default_rng(0)
     rows = []
