@@ -120,7 +120,7 @@ MAX_FITNESS_DRAWS = 1000
 class EvolveConfig:
     """The evolution loop. sigma_init is in the normalised search space, where [0, 1] spans each
     parameter's bounds (0.3 of the range, Hansen 2006's advice for a box). n_runs independent
-    strategy states step in lockstep (S in DESIGN.md); the paper is n_runs = 1."""
+    strategy states step in lockstep (the sweep axis S, docs/architecture.md); the paper is n_runs = 1."""
 
     strategy: str = "CMA_ES"
     generations: int = 16
@@ -419,8 +419,7 @@ def load(path: str | Path | None = None, overrides: list[str] = ()) -> Experimen
 
 @dataclasses.dataclass(frozen=True)
 class SweepConfig:
-    """A sweep: named arms, each a whole experiment config, evolved in lockstep (DESIGN.md, "Arms of a
-    sweep"). A sweep file is an experiment file plus `arms: {name: {section: {key: value}}}`; each arm is
+    """A sweep: named arms, each a whole experiment config, evolved in lockstep (docs/architecture.md, "The sweep axis"). A sweep file is an experiment file plus `arms: {name: {section: {key: value}}}`; each arm is
     the file's sections with its own overrides on top. Arms may differ in anything (genome, controller,
     population, runs, seed) except `evolve.generations`, which lockstep shares."""
 

@@ -1,6 +1,6 @@
 """The evolution loop: evosax ask -> decode -> one jitted evaluation -> tell, S runs in lockstep.
 
-The unit is a batch of `n_runs` independent strategy states (DESIGN.md, "the sweep axis"): one vmapped
+The unit is a batch of `n_runs` independent strategy states (docs/architecture.md, "The sweep axis"): one vmapped
 ask, one evaluation call over all S x population x variants rollouts, one vmapped tell, all inside one
 `jit` per generation. S = 1 is the paper.
 

@@ -1,6 +1,6 @@
 """The Fable quadruped: MJCF loading, physics options, and batched robot variants.
 
-Three containers (STYLE.md):
+Three containers, each for one kind of value (static config, batched arrays, static indices):
 * `RobotConfig` (static, frozen): physics options and the model option "fixed joint angle".
 * `Variant` (batchable pytree of arrays): what differs between robots of a robustness grid —
   hip damping, encoder-noise level and a piecewise-constant ground-friction schedule.
@@ -57,7 +57,7 @@ LEG_MASS = 0.1  # kg, the top (leg) link of a Fable module (SDF)
 # The SDF's leg link: centre of mass on the hip axis, inertia 2.45e-4 kg m^2 about that axis (its izz; the
 # SDF link frame has z along joint 2). In MuJoCo's leg body frame the hip axis is y, and with the centre of
 # mass at the joint (the body origin) no parallel-axis term is added, so 2.45e-4 goes in the y slot of the
-# CoM-frame diagonal. DESIGN.md records no other component: a large inertia about y means mass spread in
+# CoM-frame diagonal. The SDF gives no other component: a large inertia about y means mass spread in
 # the x-z plane, for which I_x + I_z >= I_y (MuJoCo rejects less); each is set to 0.525 I_y, i.e. a thin
 # plate with a little thickness. They enter only the torso's roll and yaw (joint 1 is fixed).
 OFFSET_LEG_POS = (0.0, 0.0, -0.03)  # m, the "offset" leg CoM below the hip
@@ -198,7 +198,7 @@ def hip_axis(leg: str, convention: str) -> np.ndarray:
 
     With joint 1 at +90 deg the NRP model's (`4_legs_model.sdf`) joint-2 axes end up mirrored between the
     sides: a positive angle swings a left foot forward (+x) and a right foot backward, and the CPG's angle
-    went to the joint as it was (DESIGN.md, "Hip sign"). Axis (0, -1, 0) swings a foot forward for a
+    went to the joint as it was (docs/decisions.md, "Hip sign"). Axis (0, -1, 0) swings a foot forward for a
     positive angle; "nrp" gives the right legs (0, +1, 0), "uniform" gives every leg (0, -1, 0). Because
     the sign is in the model, q, the reference, its clipping, the PID, the torque, the RMSE and the traces
     are all in the paper's joint coordinates.

@@ -1,7 +1,7 @@
 """One robot, one parameter set: CPG -> encoder -> controller -> torque -> MJX physics, as one `lax.scan`.
 
 The rollout is written for a single robot; `evaluate` batches it with `vmap` over individuals and over
-variants under one `jit` (DESIGN.md, "Architecture"). Metrics stream in the scan carry; traces are kept
+variants under one `jit` (docs/architecture.md). Metrics stream in the scan carry; traces are kept
 only on request, decimated.
 
 Per control step k (period dt_c, `substeps` physics steps of `timestep` each):

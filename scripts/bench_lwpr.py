@@ -35,7 +35,7 @@ N_IN = 5
 
 
 def cerebellum_config(max_rfs: int) -> lwpr.LWPRConfig:
-    """The paper's LWPR hyper-parameters (DESIGN.md, Cerebellum), rest at the library defaults."""
+    """The paper's LWPR hyper-parameters (docs/decisions.md, "Cerebellum"), rest at the library defaults."""
     return lwpr.LWPRConfig(n_in=N_IN, max_rfs=max_rfs, init_D=0.7, init_alpha=500.0, w_gen=0.6,
                            add_threshold=0.95)
 

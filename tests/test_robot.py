@@ -1,4 +1,4 @@
-"""Robot model facts (DESIGN.md numbers) and variant construction."""
+"""Robot model facts (docs/decisions.md, "Robot") and variant construction."""
 
 import json
 from pathlib import Path
@@ -58,7 +58,7 @@ def _foot_dx(m, hip_angles):
 
 
 def test_nrp_convention_positive_hip_swings_the_plus_y_feet_forward_the_minus_y_feet_back(model):
-    # DESIGN.md "Hip sign": the NRP model's mirrored joint-2 axes. With the SDF's leg numbering (the
+    # docs/decisions.md "Hip sign": the NRP model's mirrored joint-2 axes. With the SDF's leg numbering (the
     # default) legs 1 and 3 stand on the -y side and swing back for a positive angle, 2 and 4 forward.
     assert robot.RobotConfig().hip_convention == "nrp"
     dx = _foot_dx(model, 0.3)

@@ -2,7 +2,7 @@
 
 A port of the incremental algorithm of Vijayakumar, D'Souza & Schaal (2005, Neural Computation 17:2602)
 as the reference C library of Klanke, Vijayakumar & Schaal (JMLR 2008, version 1.2.6) computes it,
-step by step as written down in ``shared/lwpr/ALGORITHM.md`` (section numbers "§" below refer to it).
+step by step as written down in ``docs/lwpr_algorithm.md`` (section numbers "§" below refer to it).
 
 The library grows a list of receptive fields (RFs); here a model has ``K = config.max_rfs`` preallocated
 slots and ``R = n_in`` projection directions per slot (the library never uses more than ``n_in``).

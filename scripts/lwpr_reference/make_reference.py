@@ -2,7 +2,7 @@
 
 Reads the cross stream from tests/data/lwpr/cross.npz (X_stream/Y_stream order, X_test grid), runs the
 compiled generator once per setting and writes trace_cross_{setting}.npz and snap_cross_{setting}.npz
-in the layout of shared/lwpr/reference/README.md, plus, where the library is the modified one (its
+in the layout of docs/lwpr.md ("Reference data"), plus, where the library is the modified one (its
 lwpr_predict fills a weights buffer), `test_weights_final` (1681, num_rfs): the weights its Python
 `predict` returns on the test grid after the last update (and `test_weights_at` after update
 `weights_at_n` for the settings in WEIGHTS_AT). numpy only; build the generator first (README.md).

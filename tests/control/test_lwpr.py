@@ -1,4 +1,4 @@
-"""Tests of mjx_fable.control.lwpr against the reference LWPR C library (1.2.6) and ALGORITHM.md.
+"""Tests of mjx_fable.control.lwpr against the reference LWPR C library (1.2.6) and docs/lwpr_algorithm.md.
 
 Reference data (tests/control/data/lwpr; docs/lwpr.md, "Reference data"): the library's outputs on the 2-D
 "cross" benchmark for five settings: per-update return values, field counts, full state snapshots,
@@ -51,7 +51,7 @@ STATE_ATOL_REL = 1e-12
 # Field name in the snapshots where it differs from ours.
 SNAP_NAME = {"nreg": "nReg", "lam": "lambda"}
 # Per-direction fields: (K, R, N) matrices here are (K, N, R) there; (K, R) vectors. Directions beyond
-# a field's nReg are zero in the snapshots and pristine "new direction" values here (ALGORITHM.md §5.1).
+# a field's nReg are zero in the snapshots and pristine "new direction" values here (docs/lwpr_algorithm.md §5.1).
 DIRECTION_MATRICES = ("U", "P", "SXresYres", "SSXres")
 DIRECTION_VECTORS = ("beta", "SSs2", "SSYres", "H", "r", "sum_w", "sum_e_cv2", "n_data", "lam", "s")
 
@@ -164,7 +164,7 @@ def test_float32_accuracy_close_to_float64(reference_runs, cross, setting):
     e64 = nmse(r64.test_pred[rows], cross["Y_test"])
     np.testing.assert_allclose(e32, e64, rtol=F32_NMSE_REL)
     np.testing.assert_allclose(e32[-1], e64[-1], rtol=F32_FINAL_NMSE_REL)
-    # Field counts may drift in float32 (ALGORITHM.md §5.3 item 4); measured: never by more than 1.
+    # Field counts may drift in float32 (docs/lwpr_algorithm.md §5.3 item 4); measured: never by more than 1.
     assert np.max(np.abs(r32.num_rfs - trace["num_rfs"])) <= 2
 
 
