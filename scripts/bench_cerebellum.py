@@ -69,7 +69,7 @@ def measure(batch: int, controller: str, k: int, steps: int, repeats: int, seed:
     rc = robot.RobotConfig(backend="mjx")  # the cerebellum's share of an MJX control step
     m = robot.load_model(rc)
     rcfg = rollout.RolloutConfig(duration=steps * rc.control_period, controller=controller)
-    spec = rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=k))
+    spec = rollout.for_call(rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=k)), batch)
     variants = robot.grid([0.15], [0.0], [1.0])
     model_b, in_axes = robot.batch_model(mjx.put_model(m), spec.index, variants)
     params = _population(jax.random.key(seed), batch, rcfg)

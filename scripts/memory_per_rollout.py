@@ -33,7 +33,7 @@ def measure(controller: str, k: int, trace_every: int, seconds: float, batches: 
             "evolve.evolve_pid=false"] + ([f"cerebellum.max_rfs={k}"] if k else [])
     cfg = config.load(None, over)
     m = robot.load_model(cfg.robot)
-    spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
+    spec = rollout.for_call(rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum), 1)
     fn = rollout.make_evaluate_flat(spec)
     from mjx_fable import genome
     from mjx_fable import problem as problem_lib

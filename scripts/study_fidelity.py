@@ -218,7 +218,7 @@ def run_main(args) -> dict:
             models.append(compile_model(cfg_by_name[cname], NOMINAL_DAMPING))
     model_b, in_axes = stack_models(models)
     variants = robot.stack_variants([robot.make_variant(NOMINAL_DAMPING, noise, 1.0) for _, noise, _ in rows])
-    spec = rollout.make_spec(BASE, rcfg_roll, models[0])
+    spec = rollout.for_call(rollout.make_spec(BASE, rcfg_roll, models[0]), len(rows) * len(names))
     params = genome_params(names, rcfg_roll)
     evaluate = rollout.make_evaluate(spec, in_axes)
     t0 = time.perf_counter()
@@ -261,7 +261,7 @@ def run_chatter(args) -> dict:
     models = [compile_model(dataclasses.replace(BASE, armature=a), b) for a, b in cases]
     model_b, in_axes = stack_models(models)
     variants = robot.stack_variants([robot.make_variant(b, 0.0, 1.0) for _, b in cases])
-    spec = rollout.make_spec(BASE, rcfg_roll, models[0])
+    spec = rollout.for_call(rollout.make_spec(BASE, rcfg_roll, models[0]), len(cases))
     t0 = time.perf_counter()
     metrics, trace = jax.block_until_ready(
         rollout.make_evaluate(spec, in_axes)(model_b, variants, params, jax.random.key(args.seed)))

@@ -282,7 +282,7 @@ def _stack(trees):
 def build_evaluate(rcfg: robot.RobotConfig, rcfg_roll: rollout.RolloutConfig, variants: robot.Variant):
     """(evaluate, batched model) for a robot config; evaluate(model, variants, params, key)."""
     m = robot.load_model(rcfg)
-    spec = rollout.make_spec(rcfg, rcfg_roll, m)
+    spec = rollout.for_call(rollout.make_spec(rcfg, rcfg_roll, m), variants.hip_damping.shape[0])
     model_b, in_axes = robot.batch_model(mjx.put_model(m), spec.index, variants)
     return rollout.make_evaluate(spec, in_axes), model_b
 

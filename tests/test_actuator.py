@@ -91,7 +91,7 @@ def _traced(backend, actuator_name, duration=0.4):
     rc = robot.RobotConfig(backend=backend, actuator=actuator_name, control_period=0.02)
     rcfg = rollout.RolloutConfig(duration=duration, controller="pid", trace_every=1)
     m = robot.load_model(rc)
-    spec = rollout.make_spec(rc, rcfg, m)
+    spec = rollout.for_call(rollout.make_spec(rc, rcfg, m), 1)
     gspec = genome.genome_spec(evolve_pid=True)
     x = jnp.asarray(genome.to_physical(gspec, genome.initial_search(gspec)))
     c, p = genome.decode(gspec, x, fixed_pid=genome.FIXED_PID, coupling=rcfg.coupling, gamma=rcfg.gamma)

@@ -131,7 +131,7 @@ def test_auto_batch_fits_the_memory_it_is_given(monkeypatch):
 
     cfg = _controllers()[0].cfg
     m = robot.load_model(cfg.robot)
-    spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
+    spec = rollout.for_call(rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum), 1)
     monkeypatch.setattr(experiments, "_available_bytes", lambda: 10**12)
     assert experiments.auto_batch(spec, 5000) == 5000  # plenty: the whole batch
     monkeypatch.setattr(experiments, "_available_bytes", lambda: 10**6)

@@ -41,7 +41,7 @@ def test_rollout_bytes_lies_above_what_xla_measured_and_within_3x(row):
     if row["max_rfs"]:
         over.append(f"cerebellum.max_rfs={row['max_rfs']}")
     cfg = config.load(None, over)
-    spec = rollout.make_spec(cfg.robot, cfg.rollout, robot.load_model(cfg.robot), cfg.cerebellum)
+    spec = rollout.for_call(rollout.make_spec(cfg.robot, cfg.rollout, robot.load_model(cfg.robot), cfg.cerebellum), 1)
     est = memory.rollout_bytes(spec)
     measured = row["bytes_per_rollout"]  # XLA's memory analysis: the slope of the compiled program's bytes
     assert measured <= est <= 3 * measured, (est, measured)

@@ -34,7 +34,7 @@ def _setup(x64: bool, backend: str):
     # took 1-2 min each with them), and what they test is the rollout's bookkeeping, not the contact.
     rc = robot.RobotConfig(backend=backend, control_period=DT, **({"collision": "feet"} if backend == "mjx" else {}))
     m = robot.load_model(rc)
-    spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=TRACE_EVERY), m)
+    spec = rollout.for_call(rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=TRACE_EVERY), m), 1)
     mx = mjx.put_model(m)
     gspec = genome.genome_spec(evolve_pid=True)
     z0 = jnp.asarray(genome.initial_search(gspec), jnp.float64 if x64 else jnp.float32)
@@ -141,7 +141,7 @@ def test_window_distance_uses_the_window(setup):
     s = setup
     rc = s["spec"].robot_cfg
     cfg = rollout.RolloutConfig(duration=DURATION, window_start=0.1, window_end=0.3)
-    spec = rollout.make_spec(rc, cfg, robot.load_model(rc))
+    spec = rollout.for_call(rollout.make_spec(rc, cfg, robot.load_model(rc)), 1)
     assert spec.window == (10, 30) and spec.n_steps == 40
     v = jax.tree.map(lambda a: a[1], s["variants"])
     p = jax.tree.map(lambda a: a[0], s["params"])
@@ -158,9 +158,9 @@ def test_window_distance_uses_the_window(setup):
     with _enable_x64(True):
         to64 = lambda t: jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, t)  # noqa: E731
         m64, v64, p64 = to64(m), to64(v), to64(p)
-        traced = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, window_start=0.1, window_end=0.3,
-                                                            trace_every=TRACE_EVERY), robot.load_model(rc))
-        met64, _ = jax.jit(lambda k: rollout.rollout(rollout.make_spec(rc, cfg, robot.load_model(rc)), m64, v64, p64, k))(key)
+        traced = rollout.for_call(rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, window_start=0.1, window_end=0.3,
+                                                            trace_every=TRACE_EVERY), robot.load_model(rc)), 1)
+        met64, _ = jax.jit(lambda k: rollout.rollout(rollout.for_call(rollout.make_spec(rc, cfg, robot.load_model(rc)), 1), m64, v64, p64, k))(key)
         _, tr64 = jax.jit(lambda k: rollout.rollout(traced, m64, v64, p64, k))(key)
     xy = np.asarray(tr64.xy)  # records after steps 1, 2, ..., 40
     expected = np.linalg.norm(xy[30 // TRACE_EVERY - 1] - xy[10 // TRACE_EVERY - 1])
@@ -287,7 +287,7 @@ def _started_turned(quat):
     rc = robot.RobotConfig(backend="native", collision="feet", leg_order="table1", actuator="direct")
     m = robot.load_model(rc)
     m.key_qpos[0, 3:7] = quat
-    spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=TRACE_EVERY), m)
+    spec = rollout.for_call(rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=TRACE_EVERY), m), 1)
     gspec = genome.genome_spec(evolve_pid=True)
     c, p = genome.decode(gspec, genome.to_physical(gspec, jnp.asarray(genome.initial_search(gspec))),
                          fixed_pid=genome.FIXED_PID, coupling=5.0, gamma=4.0)
@@ -355,7 +355,7 @@ def test_distance_until_fall_is_read_from_the_trace_at_the_first_flip():
     # The loop main had before issue 17 (docs/fidelity.md "old"), under which this gait flips at 2.1 s.
     old = cerebellum.CerebellumConfig(max_rfs=32, update_D=True, lwpr_target="clipped", purkinje_order="before",
                                       purkinje_fields="all", purkinje_leak=0.0, lwpr_inputs="measured")
-    spec = rollout.make_spec(rc, rcfg, m, old)
+    spec = rollout.for_call(rollout.make_spec(rc, rcfg, m, old), 1)
     g17 = genome.genome_spec(evolve_pid=True)
     c, p = genome.decode(g17, jnp.asarray(genome.from_dict(g17, params17), jnp.float32), fixed_pid=genome.FIXED_PID,
                          coupling=rcfg.coupling, gamma=rcfg.gamma)
@@ -394,7 +394,7 @@ def _one_rollout(rcfg, controller=None):
     controller in the spec."""
     rc = robot.RobotConfig()
     m = robot.load_model(rc)
-    spec = rollout.make_spec(rc, rcfg, m)
+    spec = rollout.for_call(rollout.make_spec(rc, rcfg, m), 1)
     if controller is not None:
         spec = dataclasses.replace(spec, controller=controller)
     gspec = genome.genome_spec(evolve_pid=True)

@@ -7,7 +7,8 @@ stage with its context (the study, the folder).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import functools
+from typing import Callable, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -294,68 +295,97 @@ def wall_time(ctx, stages: dict) -> list[str]:
     return lines
 
 
-def render(ctx, paper: dict) -> str:
-    out = ctx.out
-    stages = records.load_stages(out)
-    m = stages.get("machine", {})
-    n_runs = ctx.n_runs
-    st = ctx.study.study
-    lines = [
-        f"# mjx-fable reproduce: {ctx.study.sweep.name} ({ctx.study.scale} scale)",
+class Inputs:
+    """What the report's sections read, each file once, when a section first asks for it."""
+
+    def __init__(self, ctx, paper: dict):
+        self.ctx, self.paper, self.out = ctx, paper, ctx.out
+        self.st, self.n_runs = ctx.study.study, ctx.n_runs
+        self.stages = records.load_stages(ctx.out)
+
+    @functools.cached_property
+    def selection(self) -> dict:
+        return files.read_json(self.out / "select" / "winners.json", "selection", keys=("winners", "candidates"))
+
+    @functools.cached_property
+    def base(self):
+        return records.read_table(self.out / "base" / "table.csv")
+
+    @functools.cached_property
+    def grid(self):
+        return records.read_table(self.out / "grid" / "table.csv")
+
+    @functools.cached_property
+    def dynamic(self):
+        return records.read_table(self.out / "dynamic" / "table.csv")
+
+    @functools.cached_property
+    def tests(self) -> list[RunPairs]:
+        return run_means_per_test(self.out, self.st.grid_frictions)
+
+
+def header_section(r: Inputs) -> list[str]:
+    m = r.stages.get("machine", {})
+    return [
+        f"# mjx-fable reproduce: {r.ctx.study.sweep.name} ({r.ctx.study.scale} scale)",
         "",
         "Massi et al. (2019) against this run. Distances in m, RMSE in rad; mean ± std (sample std).",
         f"Machine: {m.get('device', '?')} ({m.get('backend', '?')}, {m.get('cpus', '?')} CPUs, jax {m.get('jax', '?')}); "
-        f"{n_runs} run(s) per arm{'' if n_runs == 1 else ' (the paper had one)'}.",
+        f"{r.n_runs} run(s) per arm{'' if r.n_runs == 1 else ' (the paper had one)'}.",
         "",
     ]
-    lines += wall_time(ctx, stages)
 
-    # Evolution
-    lines += ["## Evolution", "", "| arm | run | best distance (fitness, whole run) | RMSE | RMSE after learning |",
-              "|---|---:|---:|---:|---:|"]
+
+def evolution_section(r: Inputs) -> list[str]:
+    lines = ["## Evolution", "", "| arm | run | best distance (fitness, whole run) | RMSE | RMSE after learning |",
+             "|---|---:|---:|---:|---:|"]
     for arm in ARMS:
-        doc = files.read_json(ctx.evolution / arm / "best_genome.json", "genome file", keys=("runs",))
-        for r in doc["runs"]:
+        doc = files.read_json(r.ctx.evolution / arm / "best_genome.json", "genome file", keys=("runs",))
+        for run in doc["runs"]:
             f = lambda v: "–" if v is None else f"{v:.3f}"  # noqa: E731
-            lines.append(f"| {arm} | {r['run']} | {f(r['distance_m'])} | {f(r['rmse_rad'])} | {f(r.get('rmse_window_rad'))} |")
-    sel = files.read_json(out / "select" / "winners.json", "selection", keys=("winners", "candidates"))
-    lines += selection_section(sel, st)
-    lines += curse_section(sel)
+            lines.append(f"| {arm} | {run['run']} | {f(run['distance_m'])} | {f(run['rmse_rad'])} | "
+                         f"{f(run.get('rmse_window_rad'))} |")
+    return lines
 
-    # Base comparison
-    base = records.read_table(out / "base" / "table.csv")
+
+def base_section(r: Inputs) -> list[str]:
+    st, base, paper = r.st, r.base, r.paper
     w = st.base_window
-    lines += ["", f"## Base comparison (nominal robot, {st.base_repeats} x {st.base_duration:g} s, distance {w[0]:g}-{w[1]:g} s)", "",
-              "| controller | paper distance | distance | forward | RMSE | RMSE after learning | max abs u_pl (N m) | fallen |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for run in range(n_runs):
+    lines = ["", f"## Base comparison (nominal robot, {st.base_repeats} x {st.base_duration:g} s, distance {w[0]:g}-{w[1]:g} s)", "",
+             "| controller | paper distance | distance | forward | RMSE | RMSE after learning | max abs u_pl (N m) | fallen |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for run in range(r.n_runs):
         for arm in reversed(ARMS):
             sub = base[(base["run"] == run) & (base["arm"] == arm)]
             pm, ps = paper["base"][arm]
             upl = f"{sub['max_abs_u_pl'].max():.2f}" if "max_abs_u_pl" in sub else "–"
-            lines.append(f"| {ctx.label(arm, run)} | {pm:.2f} ± {ps:.2f} | {_ms(sub['distance'])} | "
+            lines.append(f"| {r.ctx.label(arm, run)} | {pm:.2f} ± {ps:.2f} | {_ms(sub['distance'])} | "
                          f"{_ms(_col(sub, 'forward'))} | {_ms(sub['rmse'])} | {_ms(sub['rmse_window'])} | {upl} | "
                          f"{int(sub['fallen'].sum())} / {len(sub)} |")
-    lines += ["", FORWARD_NOTE]
-    lines += budget_section(ctx, base, paper)
-    if st.base_noise == 0.0:
-        lines += ["", "The nominal robot has no encoder noise and this simulator is deterministic, so its repetitions "
-                  "are identical (std 0); Gazebo's run-to-run spread has no counterpart here (docs/decisions.md)."]
+    return lines + ["", FORWARD_NOTE]
 
-    # Grid
-    grid = records.read_table(out / "grid" / "table.csv")
+
+def base_noise_section(r: Inputs) -> list[str]:
+    if r.st.base_noise != 0.0:
+        return []
+    return ["", "The nominal robot has no encoder noise and this simulator is deterministic, so its repetitions "
+            "are identical (std 0); Gazebo's run-to-run spread has no counterpart here (docs/decisions.md)."]
+
+
+def grid_section(r: Inputs) -> list[str]:
+    st, grid, paper = r.st, r.grid, r.paper
     w = st.grid_window
-    lines += ["", f"## Robustness grid ({st.grid_robots} robots x {len(st.grid_frictions)} frictions x "
-              f"{st.grid_repeats} repetitions x {st.grid_duration:g} s, distance {w[0]:g}-{w[1]:g} s)", "",
-              "Mean ± std over robots of each robot's mean over its repetitions (the ANOVA's cells); forward: "
-              "the same of the signed forward displacement. p: the simple effect of the controller at that "
-              f"friction (paired t-test over the robots), Holm-corrected across the {len(st.grid_frictions)} frictions "
-              "(`stats/anova_run<S>.md` gives the uncorrected p beside it).", "",
-              "| run | friction | paper in-evo | in-evo | in-evo forward | paper after-evo | after-evo | after-evo forward "
-              "| paper p | p (simple effect, Holm) |",
-              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for run in range(n_runs):
-        anova = records.read_anova(out, run)
+    lines = ["", f"## Robustness grid ({st.grid_robots} robots x {len(st.grid_frictions)} frictions x "
+             f"{st.grid_repeats} repetitions x {st.grid_duration:g} s, distance {w[0]:g}-{w[1]:g} s)", "",
+             "Mean ± std over robots of each robot's mean over its repetitions (the ANOVA's cells); forward: "
+             "the same of the signed forward displacement. p: the simple effect of the controller at that "
+             f"friction (paired t-test over the robots), Holm-corrected across the {len(st.grid_frictions)} frictions "
+             "(`stats/anova_run<S>.md` gives the uncorrected p beside it).", "",
+             "| run | friction | paper in-evo | in-evo | in-evo forward | paper after-evo | after-evo | after-evo forward "
+             "| paper p | p (simple effect, Holm) |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for run in range(r.n_runs):
+        anova = records.read_anova(r.out, run)
         effects = {float(e["ground"]): e for e in anova["simple_effects"]}
         for mu in st.grid_frictions:
             pin = paper["grid"].get(float(mu))
@@ -369,15 +399,19 @@ def render(ctx, paper: dict) -> str:
                 f"{_ms(fin)} | {'–' if pin is None else f'{pin[1][0]:.2f} ± {pin[1][1]:.2f}'} | {_ms(caf)} | "
                 f"{_ms(faf)} | {'–' if pin is None else pin[2]} | {_fmt_p(e.get('p_holm'))} |"
             )
-    lines += ["", "### Two-way repeated-measures ANOVA, controller x ground (robots as subjects)", ""]
-    pi, pm = paper["interaction"], paper["mauchly"]
+    return lines
+
+
+def anova_section(r: Inputs) -> list[str]:
+    lines = ["", "### Two-way repeated-measures ANOVA, controller x ground (robots as subjects)", ""]
+    pi, pm = r.paper["interaction"], r.paper["mauchly"]
     lines += ["| run | interaction F (GG df) | p (GG) | ε | partial η² | Mauchly χ² (dof), p | Shapiro-Wilk p | outliers |",
               "|---|---|---:|---:|---:|---|---:|---:|",
               f"| paper | F({pi['ddof1']}, {pi['ddof2']}) = {pi['F']} | {pi['p']} | {pi['eps']} | {pi['np2']} | "
               f"{pm['chi2']} ({pm['dof']}), {pm['p']} | normal | 0 |"]
     significant = 0
-    for run in range(n_runs):
-        a = records.read_anova(out, run)
+    for run in range(r.n_runs):
+        a = records.read_anova(r.out, run)
         inter = stats.interaction(a)
         sph = next(iter(v for k, v in a.get("sphericity", {}).items() if "*" in k), None) or \
             next(iter(a.get("sphericity", {}).values()), None)
@@ -396,49 +430,84 @@ def render(ctx, paper: dict) -> str:
             f"{sph_text} | "
             f"{_fmt_p(a['normality'].get('p'))} | {len(a['outliers'])} |"
         )
+    n_runs = r.n_runs
+    return lines + ["", f"The interaction reaches p (GG) < {stats.ALPHA:g} in {significant} / {n_runs} run(s) "
+                    f"(each run's ANOVA in full: `stats/anova_run<S>.md`, S = 0{'' if n_runs == 1 else f'-{n_runs - 1}'})."]
 
-    lines += ["", f"The interaction reaches p (GG) < {stats.ALPHA:g} in {significant} / {n_runs} run(s) "
-              f"(each run's ANOVA in full: `stats/anova_run<S>.md`, S = 0{'' if n_runs == 1 else f'-{n_runs - 1}'})."]
 
-    # Table 3: RMSE of the representative robot
-    rep_path = out / "grid" / "representative.json"
-    if rep_path.is_file():
-        rep = files.read_json(rep_path, "representative", keys=("robot", "rows"))
-        lines += ["", f"### Table 3: tracking RMSE of the representative robot (robot {rep['robot']}: noise "
-                  f"{100 * rep['noise_level']:.1f} %, damping {rep['hip_damping']:.3f}; paper: 2 %, 0.19)", "",
-                  "| friction | paper after-evo | after-evo | paper in-evo | in-evo |", "|---:|---:|---:|---:|---:|"]
-        for mu in st.grid_frictions:
-            p3 = paper["table3"].get(float(mu))
-            vals = {}
-            for arm in ARMS:
-                key = f"{ctx.label(arm, 0)}|{float(mu)}"
-                row = rep["rows"].get(key)
-                vals[arm] = "–" if row is None else f"{grid['rmse'].iloc[row]:.3f}"
-            lines.append(f"| {mu:g} | {'–' if p3 is None else p3[0]} | {vals['adapt_after_evo']} | "
-                         f"{'–' if p3 is None else p3[1]} | {vals['adapt_in_evo']} |")
+def table3_section(r: Inputs) -> list[str]:
+    """Table 3: the tracking RMSE of the representative robot (empty before the grid stage wrote it)."""
+    rep_path = r.out / "grid" / "representative.json"
+    if not rep_path.is_file():
+        return []
+    rep = files.read_json(rep_path, "representative", keys=("robot", "rows"))
+    lines = ["", f"### Table 3: tracking RMSE of the representative robot (robot {rep['robot']}: noise "
+             f"{100 * rep['noise_level']:.1f} %, damping {rep['hip_damping']:.3f}; paper: 2 %, 0.19)", "",
+             "| friction | paper after-evo | after-evo | paper in-evo | in-evo |", "|---:|---:|---:|---:|---:|"]
+    for mu in r.st.grid_frictions:
+        p3 = r.paper["table3"].get(float(mu))
+        vals = {}
+        for arm in ARMS:
+            row = rep["rows"].get(f"{r.ctx.label(arm, 0)}|{float(mu)}")
+            vals[arm] = "–" if row is None else f"{r.grid['rmse'].iloc[row]:.3f}"
+        lines.append(f"| {mu:g} | {'–' if p3 is None else p3[0]} | {vals['adapt_after_evo']} | "
+                     f"{'–' if p3 is None else p3[1]} | {vals['adapt_in_evo']} |")
+    return lines
 
-    # Dynamic friction
-    dyn = records.read_table(out / "dynamic" / "table.csv")
+
+def dynamic_section(r: Inputs) -> list[str]:
+    st, dyn, paper = r.st, r.dynamic, r.paper
     w = st.dynamic_window
     sched = " -> ".join(f"{mu:g} at {t:g} s" for t, mu in st.dynamic_schedule)
-    lines += ["", f"## Dynamic friction ({sched}; {st.dynamic_repeats} x {st.dynamic_duration:g} s, distance {w[0]:g}-{w[1]:g} s)", "",
-              "| controller | paper distance | distance | forward | paper RMSE | RMSE | fallen |", "|---|---:|---:|---:|---:|---:|---:|"]
-    for run in range(n_runs):
+    lines = ["", f"## Dynamic friction ({sched}; {st.dynamic_repeats} x {st.dynamic_duration:g} s, distance {w[0]:g}-{w[1]:g} s)", "",
+             "| controller | paper distance | distance | forward | paper RMSE | RMSE | fallen |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for run in range(r.n_runs):
         for j, arm in enumerate(ARMS):
             sub = dyn[(dyn["run"] == run) & (dyn["arm"] == arm)]
             pd_, ps = paper["dynamic"][arm]
-            lines.append(f"| {ctx.label(arm, run)} | {pd_:.2f} ± {ps:.2f} | {_ms(sub['distance'])} | "
+            lines.append(f"| {r.ctx.label(arm, run)} | {pd_:.2f} ± {ps:.2f} | {_ms(sub['distance'])} | "
                          f"{_ms(_col(sub, 'forward'))} | {paper['dynamic']['rmse'][j]} | {_ms(sub['rmse'])} | "
                          f"{int(sub['fallen'].sum())} |")
+    return lines
 
-    # Orderings across runs
-    tests = run_means_per_test(out, st.grid_frictions)
-    lines += ["", *ordering_section(tests, n_runs), *effect_section(tests, n_runs), *distribution_section(tests, n_runs),
-              "", "Figures: `figures/` (PNG + the CSV behind each). Tables: `*/table.csv` (one row per rollout).", ""]
-    videos = stages.get("videos", {}).get("summary", {})
+
+def claim_section(r: Inputs) -> list[str]:
+    """The paper's claim over the runs: the orderings, the effect with its power, the distributions."""
+    return ["", *ordering_section(r.tests, r.n_runs), *effect_section(r.tests, r.n_runs),
+            *distribution_section(r.tests, r.n_runs),
+            "", "Figures: `figures/` (PNG + the CSV behind each). Tables: `*/table.csv` (one row per rollout).", ""]
+
+
+def videos_section(r: Inputs) -> list[str]:
+    videos = r.stages.get("videos", {}).get("summary", {})
     if videos.get("files"):
-        lines += ["## Videos", "", "Each winner's representative rollout, replayed from its trace:", ""]
-        lines += [f"- [{f}]({f})" for f in videos["files"]] + [""]
-    elif videos.get("skipped"):
-        lines += ["## Videos", "", f"Not rendered: {videos['skipped']}", ""]
-    return "\n".join(lines)
+        return ["## Videos", "", "Each winner's representative rollout, replayed from its trace:", "",
+                *[f"- [{f}]({f})" for f in videos["files"]], ""]
+    if videos.get("skipped"):
+        return ["## Videos", "", f"Not rendered: {videos['skipped']}", ""]
+    return []
+
+
+# report.md, top to bottom: a new statistic or table is a `*_section(Inputs) -> lines` function and one
+# entry here (its statistic in study/stats.py).
+SECTIONS: tuple[Callable[[Inputs], list[str]], ...] = (
+    header_section,
+    lambda r: wall_time(r.ctx, r.stages),
+    evolution_section,
+    lambda r: selection_section(r.selection, r.st),
+    lambda r: curse_section(r.selection),
+    base_section,
+    lambda r: budget_section(r.ctx, r.base, r.paper),
+    base_noise_section,
+    grid_section,
+    anova_section,
+    table3_section,
+    dynamic_section,
+    claim_section,
+    videos_section,
+)
+
+
+def render(ctx, paper: dict) -> str:
+    r = Inputs(ctx, paper)
+    return "\n".join(line for section in SECTIONS for line in section(r))

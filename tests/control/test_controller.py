@@ -23,7 +23,7 @@ def traced(request):
     rc = robot.RobotConfig(backend="native")
     rcfg = rollout.RolloutConfig(duration=DURATION, trace_every=1, controller=request.param)
     m = robot.load_model(rc)
-    spec = rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=K))
+    spec = rollout.for_call(rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=K)), 1)
     g14 = genome.genome_spec(evolve_pid=False)
     c, p = genome.decode(g14, genome.to_physical(g14, jnp.asarray(genome.initial_search(g14))),
                          fixed_pid=genome.FIXED_PID, coupling=rcfg.coupling, gamma=rcfg.gamma)

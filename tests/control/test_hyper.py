@@ -43,8 +43,8 @@ def test_lwpr_update_with_the_config_hyper_equals_the_static_update():
 def _setup(controller_cfg):
     rc = robot.RobotConfig(backend="native", control_period=0.01)  # deterministic, independent of the batch; 50 steps
     m = robot.load_model(rc)
-    spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, controller="pid+cerebellum"), m,
-                             controller_cfg)
+    spec = rollout.for_call(rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, controller="pid+cerebellum"), m,
+                             controller_cfg), 1)
     gspec = genome.genome_spec(evolve_pid=True)
     z0 = jnp.asarray(genome.initial_search(gspec), jnp.float64)
     c, p = genome.decode(gspec, genome.to_physical(gspec, z0), fixed_pid=genome.FIXED_PID, coupling=5.0, gamma=4.0)

@@ -127,7 +127,7 @@ def test_native_rollout_replays_in_mj_step_with_its_damping_and_friction_schedul
     on the robot and the ground the variant describes."""
     rc, m = model
     with _enable_x64(True):
-        spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=1), m)
+        spec = rollout.for_call(rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION, trace_every=1), m), 1)
         v = robot.make_variant(0.25, 0.05, ((0.0, 1.0), (0.2, 0.0)))
         met, tr = jax.block_until_ready(jax.jit(lambda k: rollout.rollout(spec, None, v, _gait(True), k))(jax.random.key(3)))
         torque, friction, qpos = (np.asarray(a, np.float64) for a in (tr.torque, tr.friction, tr.qpos))
@@ -154,7 +154,7 @@ def test_mjx_and_native_backends_agree_on_the_table1_gait():
     for backend in ("mjx", "native"):
         rc = robot.RobotConfig(backend=backend)
         m = robot.load_model(rc)
-        spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=1.0, trace_every=5), m)
+        spec = rollout.for_call(rollout.make_spec(rc, rollout.RolloutConfig(duration=1.0, trace_every=5), m), 1)
         v = robot.make_variant()
         mx = robot.apply_variant(mjx.put_model(m), spec.index, v)
         met, tr = jax.jit(lambda k: rollout.rollout(spec, mx, v, _gait(False), k))(jax.random.key(0))
@@ -200,7 +200,7 @@ def test_the_ffi_handler_gives_the_callbacks_rollouts_bit_for_bit(actuator):
     over the substeps (direct) or one row per substep (gazebo_effort)."""
     rc = robot.RobotConfig(backend="native", actuator=actuator)
     m = robot.load_model(rc)
-    spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=0.3, trace_every=1), m)
+    spec = rollout.for_call(rollout.make_spec(rc, rollout.RolloutConfig(duration=0.3, trace_every=1), m), 1)
     vs = [robot.make_variant(d, 0.05, ((0.0, 1.0), (0.1 * (i + 1), 0.3 * i)))
           for i, d in enumerate([0.08, 0.15, 0.2, 0.25])]
     vs[2] = vs[2]._replace(hip_damping=vs[2].hip_damping * np.nan)  # a poisoned robot (make_variant refuses NaN)
