@@ -12,7 +12,8 @@ def test_api_reference_builds_without_warnings(tmp_path):
     p = subprocess.run([sys.executable, "-W", "error", "-m", "pdoc", "mjx_fable", "-o", str(tmp_path)],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
-    documented = [m.name for m in pkgutil.walk_packages(mjx_fable.__path__, "mjx_fable.")]
+    # (a package's __main__ is the `python -m` entry point, not an API: pdoc gives it no page)
+    documented = [m.name for m in pkgutil.walk_packages(mjx_fable.__path__, "mjx_fable.") if not m.name.endswith(".__main__")]
     assert {"mjx_fable.render", "mjx_fable.files", "mjx_fable.physics.mjx", "mjx_fable.study.reproduce"} <= set(documented)
     for name in documented:
         page = tmp_path.joinpath(*name.split(".")).with_suffix(".html")

@@ -207,7 +207,10 @@ def test_ctrl_c_is_one_line_saying_how_to_continue(monkeypatch, capsys):
 def test_a_real_sigint_stops_evolve_with_one_line_and_resume_continues(tmp_path):
     """A real Ctrl-C (SIGINT to the process) in the middle of a stub evolution."""
     out = tmp_path / "run"
-    code = ("import signal, sys; sys.path.insert(0, sys.argv[1]); from _stubs import use_bowl; use_bowl();"
+    # (Python's own SIGINT handler, as in a terminal: a suite started in the background inherits SIGINT
+    # ignored, and the child would then run to its end.)
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler);"
+            "sys.path.insert(0, sys.argv[1]); from _stubs import use_bowl; use_bowl();"
             "from mjx_fable import cli, runfolder; real = runfolder.save_checkpoint\n"
             "def ck(*a, **k):\n    real(*a, **k); signal.raise_signal(signal.SIGINT)\n"
             "runfolder.save_checkpoint = ck; sys.exit(cli.main(sys.argv[2:]))")
