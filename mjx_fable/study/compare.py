@@ -33,13 +33,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import scipy.stats
 
 from mjx_fable import config as config_lib
 
 from mjx_fable import study_config
 from mjx_fable import experiments, files, plots
-from mjx_fable.study import records
+from mjx_fable.study import records, stats
 
 ALPHA = 0.05  # the cell-by-cell test's significance level
 OUTPUTS = ("compare.md", "compare.json", "runs.csv", "figures/compare_distance.png", "figures/compare_distance.csv")
@@ -186,15 +185,11 @@ def pairwise(cells: pd.Series, values: pd.DataFrame, cell_test: bool) -> list[di
             row = {"a": a, "b": b, "test": name, "pairs": int(diff.size), "wins": int((diff > 0).sum()),
                    "losses": int((diff < 0).sum()), "ties": int((diff == 0).sum()), "mann_whitney_p": None,
                    "cells_a": None, "cells_b": None, "cells_neither": None}
-            if len(va) + len(vb) > 2:
-                row["mann_whitney_p"] = float(scipy.stats.mannwhitneyu(va, vb, alternative="two-sided").pvalue)
+            row["mann_whitney_p"] = stats.mann_whitney_p(va, vb)
             if cell_test and name == GRID_ALL:
                 counts = {"cells_a": 0, "cells_b": 0, "cells_neither": 0}
                 for ra, rb in itertools.product(va.index, vb.index):
-                    d = (cells.loc[(a, ra)] - cells.loc[(b, rb)]).to_numpy()
-                    p = 1.0 if np.all(d == 0) else float(scipy.stats.wilcoxon(d).pvalue)
-                    key = "cells_neither" if p >= ALPHA else ("cells_a" if np.median(d) > 0 else "cells_b")
-                    counts[key] += 1
+                    counts["cells_" + stats.wilcoxon_side((cells.loc[(a, ra)] - cells.loc[(b, rb)]).to_numpy(), ALPHA)] += 1
                 row.update(counts)
             out.append(row)
     return out

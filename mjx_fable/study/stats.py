@@ -496,3 +496,24 @@ def runs_for_power(dz: float, power: float = POWER, alpha: float = ALPHA) -> int
     while analysis.power(effect_size=abs(dz), nobs=n, alpha=alpha, alternative="two-sided") < power:
         n += 1
     return n
+
+
+# ------------------------------------------------------------------------ across studies (compare)
+
+
+def mann_whitney_p(a, b) -> float | None:
+    """The two-sided Mann-Whitney U p of two groups of run means (`scipy.stats.mannwhitneyu`, exact for
+    small samples without ties), or None when both hold one run (no test)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.size + b.size <= 2:
+        return None
+    return float(scipy.stats.mannwhitneyu(a, b, alternative="two-sided").pvalue)
+
+
+def wilcoxon_side(d, alpha: float = ALPHA) -> str:
+    """Which side a paired Wilcoxon signed-rank test over the differences `d` (A - B, matched cells)
+    favours at `alpha`: "a" or "b" (by the median difference's sign), or "neither" (p >= alpha; all-zero
+    differences are p = 1)."""
+    d = np.asarray(d, np.float64)
+    p = 1.0 if np.all(d == 0) else float(scipy.stats.wilcoxon(d).pvalue)
+    return "neither" if p >= alpha else ("a" if np.median(d) > 0 else "b")
