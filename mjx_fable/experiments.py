@@ -87,8 +87,7 @@ def evaluate_genome(
     with _enable_x64(x64):
         dtype = jnp.float64 if x64 else jnp.float32
         params = jax.tree.map(lambda a: a[None], problem_lib.physical_to_params(cfg, gspec, jnp.asarray(x, dtype)))
-        m = robot.load_model(cfg.robot)
-        spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
+        m, spec = problem_lib.rollout_spec(cfg)
         n_grid = len(vcfg.hip_damping) * len(vcfg.friction)
         call = rollout.for_call(spec, repeats * n_grid)  # one call: every rollout at once
         memory.check("--repeats", f"{repeats:,} repeats x {n_grid} robots x frictions in one call", repeats * n_grid,
@@ -393,8 +392,7 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
         except ValueError as e:
             raise config_lib.ConfigError(str(e)) from None
     with _enable_x64(x64):
-        m = robot.load_model(cfg.robot)
-        spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
+        m, spec = problem_lib.rollout_spec(cfg)  # resolved per chunk (evaluate_rollouts)
         one = [[robot.make_variant(float(damping[r]), float(noise[r]), sched) for sched in schedules] for r in range(n_r)]
         base = robot.stack_variants([v for row in one for v in row])  # (R * F,), robot-major
         base_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.arange(n_r * n_f * n_n))

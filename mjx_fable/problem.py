@@ -11,6 +11,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from mujoco import mjx
 
@@ -30,18 +31,29 @@ class Problem(NamedTuple):
     in_axes: mjx.Model = None  # the model's batch axes (robot.batch_model): 0 on the variant-batched leaves
 
 
-def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
-    """Robot, variants and the jitted evaluator of an evolution (traces are never kept here)."""
+def rollout_spec(cfg: config_lib.ExperimentConfig, batch: int | None = None, sharded: bool = False,
+                 trace: bool = True) -> tuple[mujoco.MjModel, rollout.RolloutSpec]:
+    """The one way from a config to what its rollouts run: (the compiled MuJoCo model, the rollout spec
+    of its robot, rollout and cerebellum sections), a bad value a ConfigError naming its key. With
+    `batch` the engine is chosen once for a call of that many rollouts (`rollout.for_call`); without, the
+    spec keeps robot.backend as given (a caller that splits its rollouts into chunks resolves per chunk).
+    `trace=False` keeps no trace whatever rollout.trace_every says (an evolution's)."""
     m = robot.load_model(cfg.robot)
+    rollout_cfg = cfg.rollout if trace else dataclasses.replace(cfg.rollout, trace_every=0)
     try:
-        spec = rollout.make_spec(cfg.robot, dataclasses.replace(cfg.rollout, trace_every=0), m, cfg.cerebellum)
+        spec = rollout.make_spec(cfg.robot, rollout_cfg, m, cfg.cerebellum)
     except ValueError as e:
         raise config_lib.ConfigError(str(e)) from None
-    if cfg.evolve.shard:
+    if sharded:
         physics.check_shardable(spec.backend, "evolve.shard")
-    # The engine, chosen once for a generation's batch (a config that names one keeps it). mjx.put_*
-    # commit to the default device; a native run on a GPU machine keeps everything on the host.
-    spec = rollout.for_call(spec, generation_batch(cfg), cfg.evolve.shard)
+    return m, (spec if batch is None else rollout.for_call(spec, batch, sharded))
+
+
+def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
+    """Robot, variants and the jitted evaluator of an evolution (traces are never kept here). The engine
+    is chosen once for a generation's batch (a config that names one keeps it); mjx.put_* commit to the
+    default device, and a native run on a GPU machine keeps everything on the host."""
+    m, spec = rollout_spec(cfg, generation_batch(cfg), cfg.evolve.shard, trace=False)
     mx = physics.to_device(spec.backend, mjx.put_model(m))
     variants = evolution_variants(cfg)
     model_b, in_axes = robot.batch_model(mx, spec.index, variants)

@@ -360,11 +360,9 @@ def genome_trace(cfg, x: np.ndarray, *, damping: float, noise: float, schedule, 
     except ValueError as e:
         raise config_lib.ConfigError(str(e)) from None
     gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
-    m = robot.load_model(cfg.robot)
-    spec = rollout.make_spec(cfg.robot, cfg.rollout, m, cfg.cerebellum)
+    m, spec = problem_lib.rollout_spec(cfg, 1)
     params = jax.tree.map(lambda a: a[None], problem_lib.physical_to_params(cfg, gspec, np.asarray(x, np.float32)))
     variants = robot.stack_variants([variant])
-    spec = rollout.for_call(spec, 1)
     with physics.device(spec.backend):
         metrics, trace = rollout.make_evaluate_flat(spec)(
             *physics.to_device(spec.backend, (mjx.put_model(m), variants, params)), jax.random.key(seed)[None])
