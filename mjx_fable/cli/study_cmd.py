@@ -8,27 +8,15 @@ from pathlib import Path
 
 from rich.table import Table
 
-from mjx_fable import config as config_lib
-
-from mjx_fable import study_config
 from mjx_fable import files
 from mjx_fable.cli import common
 from mjx_fable.study import compare, reproduce
 
+
 def cmd_reproduce(args) -> int:
     scale = args.scale or "paper"
     out = Path(args.out) if args.out else Path("runs") / f"reproduce_{scale}_{time.strftime('%Y%m%d-%H%M%S')}"
-    saved = out / reproduce.STUDY_FILE
-    if saved.is_file():  # continuing a study: at its own scale
-        scale = study_config.study_scale(saved)
-        if args.scale is not None and args.scale != scale:
-            raise config_lib.ConfigError(
-                f"--scale {args.scale}: {out} holds a {scale}-scale study ({saved}); continue it without --scale "
-                f"(or with --scale {scale}), or choose another --out")
-    if saved.is_file() and args.config is None and not args.overrides:
-        study = study_config.load_study(saved, scale=scale)  # its saved settings
-    else:
-        study = study_config.load_study(args.config, args.overrides, scale=scale)
+    study = reproduce.study_for(out, args.config, args.overrides, args.scale)
     console = common.console()
     runs = study.sweep.arm("adapt_in_evo").evolve.n_runs
     console.print(f"[bold]mjx-fable reproduce[/] {study.sweep.name} ({study.scale} scale, {runs} run(s) per arm) -> {out}")

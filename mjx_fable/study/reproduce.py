@@ -456,6 +456,23 @@ STAGE_FNS = {
 # ---------------------------------------------------------------------------------------------
 
 
+def study_for(out: Path, config: str | Path | None, overrides: list[str], scale: str | None) -> study_config.Study:
+    """The study `mjx-fable reproduce --out OUT` runs: a folder that holds a study continues it at its own
+    scale (a --scale that differs is refused) and with its saved settings unless a config or overrides
+    are given (which must then equal them: `run` checks); else the one `config` <- `overrides` describe,
+    at `scale` (default paper)."""
+    saved = Path(out) / STUDY_FILE
+    if not saved.is_file():
+        return study_config.load_study(config, overrides, scale=scale or "paper")
+    own = study_config.study_scale(saved)
+    if scale is not None and scale != own:
+        raise config_lib.ConfigError(f"--scale {scale}: {out} holds a {own}-scale study ({saved}); continue it "
+                                     f"without --scale (or with --scale {own}), or choose another --out")
+    if config is None and not overrides:
+        return study_config.load_study(saved, scale=own)  # its saved settings
+    return study_config.load_study(config, overrides, scale=own)
+
+
 def run(study: study_config.Study, out: str | Path, redo: str | None = None, x64: bool = False,
         log: Callable[[str], None] = print, until: str | None = None) -> dict:
     """Run (or continue) the whole study in `out`, holding the folder's lock (files.folder_lock) throughout.
