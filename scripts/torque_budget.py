@@ -30,9 +30,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import fidelity_matrix  # noqa: E402  (the committed winners and the paper's Table 1 genomes)
 
 
-def _genomes(sources: list[str]) -> list[tuple[str, dict]]:
+def _genomes(sources: list[str], n_random: int = 0, evolved: Path | None = None) -> list[tuple[str, dict]]:
+    extra = [] if evolved is None else [(n, p) for n, _, p in fidelity_matrix.evolved_genomes(evolved)]
     if not sources:
-        return [(n, p) for n, _, p in fidelity_matrix.load_genomes(0, 0)]
+        return [(n, p) for n, _, p in fidelity_matrix.load_genomes(n_random, 0)] + extra
     out = []
     for src in sources:
         path = Path(src)
@@ -47,7 +48,7 @@ def _genomes(sources: list[str]) -> list[tuple[str, dict]]:
         rec = json.loads(path.read_text())
         best = max(rec["runs"], key=lambda r: r["distance_m"] or 0.0)
         out.append((str(path.parent.name), {**best["params"], **rec.get("pid", {})}))
-    return out
+    return out + extra
 
 
 def main():
@@ -56,6 +57,8 @@ def main():
     ap.add_argument("--duration", type=float, default=60.0, help="s of reference (the base test's 60 s)")
     ap.add_argument("--rmse-start", type=float, default=20.0, help="s, start of the floor's RMSE window")
     ap.add_argument("--damping", type=float, default=robot.NOMINAL_DAMPING, help="hip damping, N m s/rad")
+    ap.add_argument("--random", type=int, default=0, help="add fidelity_matrix's random generation-0 genomes (its seed 0)")
+    ap.add_argument("--evolved", type=Path, default=None, help="add each run's best genome of a reproduce folder")
     ap.add_argument("--out", type=Path, default=None, help="JSON output")
     a = ap.parse_args()
     cfg = robot.RobotConfig()
@@ -63,9 +66,9 @@ def main():
     g17 = genome.genome_spec(evolve_pid=True)
     doc = {"robot": dataclasses.asdict(cfg), "duration_s": a.duration, "genomes": {}}
     print("| genome | > 1.56 N m (swing, legs) | RMS (N m) | damping RMS | peak | floor 1.56 air | floor 1.56 floor | "
-          "floor 6.24 air | floor none air |")
-    print("|---|---|---|---|---|---:|---:|---:|---:|")
-    for name, params in _genomes(a.sources):
+          "floor 6.24 air | floor none air | flips on the floor (1.56 / 6.24 / none) |")
+    print("|---|---|---|---|---|---:|---:|---:|---:|---|")
+    for name, params in _genomes(a.sources, a.random, a.evolved):
         x = jnp.asarray(genome.from_dict(g17, params), jnp.float32)
         c, _ = genome.decode(g17, x, fixed_pid=genome.FIXED_PID, coupling=5.0, gamma=4.0)
         b = budget.budget(cfg, c, a.duration, a.rmse_start, limits, damping=a.damping)
@@ -74,7 +77,8 @@ def main():
         f = lambda v, d=2: " ".join(f"{x:.{d}f}" for x in v)  # noqa: E731
         print(f"| {name} | {f([100 * v for v in sw['above']['motor']], 0)} % | {f(sw['rms'])} | {f(sw['damping_rms'])} | "
               f"{f(sw['peak'], 1)} | {fl['swing']['motor']['rmse']:.3f} | {fl['stance']['motor']['rmse']:.3f} | "
-              f"{fl['swing']['gazebo_4x']['rmse']:.3f} | {fl['swing']['none']['rmse']:.4f} |", flush=True)
+              f"{fl['swing']['gazebo_4x']['rmse']:.3f} | {fl['swing']['none']['rmse']:.4f} | "
+              f"{' / '.join('yes' if fl['stance'][k]['fallen'] else 'no' for k in limits)} |", flush=True)
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps(doc, indent=1, default=float))
