@@ -218,13 +218,8 @@ def check_test_size(test: str, n: int, duration: float, trace_every: int, robot_
 
 
 def study_test_sizes(study: study_config.StudyConfig, n_controllers: int) -> dict[str, tuple[int, float, tuple[str, ...]]]:
-    """Per test after the selection: (rollouts, horizon s, keys that set its size)."""
-    return {
-        "base": (n_controllers * study.base_repeats, study.base_duration, ("study.base_repeats",)),
-        "dynamic": (n_controllers * study.dynamic_repeats, study.dynamic_duration, ("study.dynamic_repeats",)),
-        "grid": (n_controllers * study.grid_robots * len(study.grid_frictions) * study.grid_repeats, study.grid_duration,
-                 ("study.grid_robots", "study.grid_repeats", "study.grid_frictions")),
-    }
+    """Per test after the selection (STUDY_TESTS): (rollouts, horizon s, keys that set its size)."""
+    return {name: test.size(study, n_controllers) for name, test in STUDY_TESTS.items()}
 
 
 def _select_size(cfg: config_lib.ExperimentConfig, study: study_config.StudyConfig, n_candidates: int,
@@ -552,6 +547,28 @@ def dynamic_friction(controllers: list[Controller], study: study_config.StudyCon
                     study.dynamic_repeats, study.dynamic_duration, study.dynamic_window, study.seed + 3,
                     study.trace_every, study.max_batch, x64, progress, shard=study.shard)
 
+
+
+class StudyTest(NamedTuple):
+    """One of the study's tests after the selection: `run(controllers, study, x64, progress) -> TestRun`
+    and `size(study, n_controllers) -> (rollouts, horizon s, the keys that set its size)`."""
+
+    run: Callable
+    size: Callable[[study_config.StudyConfig, int], tuple[int, float, tuple[str, ...]]]
+
+
+# The study's tests, in the order its stages run them: `mjx-fable reproduce` runs a stage per entry,
+# `evaluate --experiment NAME` runs one, the memory checks and compare read their sizes. A new test is a
+# function built on run_test, its settings in study_config.StudyConfig, one entry here and its report
+# section (study/report.py).
+STUDY_TESTS = {
+    "base": StudyTest(base_comparison, lambda st, n: (n * st.base_repeats, st.base_duration, ("study.base_repeats",))),
+    "dynamic": StudyTest(dynamic_friction,
+                         lambda st, n: (n * st.dynamic_repeats, st.dynamic_duration, ("study.dynamic_repeats",))),
+    "grid": StudyTest(robustness_grid,
+                      lambda st, n: (n * st.grid_robots * len(st.grid_frictions) * st.grid_repeats, st.grid_duration,
+                                     ("study.grid_robots", "study.grid_repeats", "study.grid_frictions"))),
+}
 
 def representative(table: dict[str, np.ndarray]) -> tuple[int, dict[tuple[str, object], int]]:
     """The rollouts of Figures 7-9: the robot whose per-cell mean distances are closest (least squares) to

@@ -93,8 +93,7 @@ def _evaluate_experiment(args, genome_path: Path, base) -> int:
     ctrl = experiments.Controller(f"{arm}/run{run}", arm, run, cfg, np.asarray(x, np.float32))
     if args.csv:
         files.check_output_file(args.csv, "--csv", args.force)  # before compiling
-    fn = {"base": experiments.base_comparison, "grid": experiments.robustness_grid,
-          "dynamic": experiments.dynamic_friction}[args.experiment]
+    fn = experiments.STUDY_TESTS[args.experiment].run
     n, duration, _ = experiments.study_test_sizes(study, 1)[args.experiment]
     console = common.console()
     console.print(f"[bold]mjx-fable evaluate[/] {genome_path} (run {run}): the {args.experiment} test with the cerebellum, "

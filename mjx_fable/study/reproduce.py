@@ -316,16 +316,9 @@ def _run_test_stage(ctx: Context, name: str, fn) -> StageResult:
     return StageResult(summary, tuple(engines))
 
 
-def stage_base(ctx: Context) -> StageResult:
-    return _run_test_stage(ctx, "base", experiments.base_comparison)
-
-
-def stage_grid(ctx: Context) -> StageResult:
-    return _run_test_stage(ctx, "grid", experiments.robustness_grid)
-
-
-def stage_dynamic(ctx: Context) -> StageResult:
-    return _run_test_stage(ctx, "dynamic", experiments.dynamic_friction)
+def test_stage(name: str) -> Callable[[Context], StageResult]:
+    """The stage of the study's test `name` (experiments.STUDY_TESTS)."""
+    return lambda ctx: _run_test_stage(ctx, name, experiments.STUDY_TESTS[name].run)
 
 
 def test_rows(ctx: Context, test: str) -> int:
@@ -447,9 +440,9 @@ def stage_report(ctx: Context) -> StageResult:
 
 
 STAGE_FNS = {
-    "evolve": stage_evolve, "select": stage_select, "budget": stage_budget, "base": stage_base, "grid": stage_grid,
-    "dynamic": stage_dynamic, "stats": stage_stats, "figures": stage_figures, "videos": stage_videos,
-    "report": stage_report,
+    "evolve": stage_evolve, "select": stage_select, "budget": stage_budget,
+    **{name: test_stage(name) for name in experiments.STUDY_TESTS},
+    "stats": stage_stats, "figures": stage_figures, "videos": stage_videos, "report": stage_report,
 }
 
 

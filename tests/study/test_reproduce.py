@@ -12,9 +12,9 @@ import pytest
 import yaml
 
 import mjx_fable
-from mjx_fable import cli, config, files
+from mjx_fable import cli, config, experiments, files
 from mjx_fable import study_config
-from mjx_fable.study import reproduce
+from mjx_fable.study import records, reproduce
 from mjx_fable.study import report as reportlib
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -411,3 +411,11 @@ def test_the_stats_stage_tests_the_arm_within_each_ground(tmp_path):
     effects = res["simple_effects"]
     assert [e["ground"] for e in effects] == list(st.grid_frictions)
     assert all(e["mean_diff"] == pytest.approx(-0.5, abs=0.1) and e["p_holm"] < 0.01 for e in effects)
+
+
+def test_every_stage_has_a_function_and_every_study_test_a_stage():
+    """The stages run (records.STAGES, the order) are the ones reproduce can run (STAGE_FNS), and every
+    test of experiments.STUDY_TESTS is one of them: a new test is an entry there, not a new stage by hand."""
+    assert set(reproduce.STAGE_FNS) == set(records.STAGES)
+    assert set(experiments.STUDY_TESTS) <= set(records.STAGES)
+    assert list(experiments.study_test_sizes(study_config.StudyConfig(), 2)) == list(experiments.STUDY_TESTS)
