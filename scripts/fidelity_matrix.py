@@ -140,14 +140,18 @@ def load_genomes(n_random: int, seed: int) -> list[tuple[str, bool, dict]]:
 
 
 def evolved_genomes(study: Path) -> list[tuple[str, bool, dict]]:
-    """Each run's best genome of both arms of a reproduce folder's evolution (gaits evolved on the robot
-    the study ran; an evolution in progress gives its best so far)."""
+    """Both arms' winners of a reproduce folder, one per run (gaits evolved on the robot the study ran):
+    the ones its selection chose (select/winners.json) once it has run, else each run's best genome of
+    the evolution (in progress: its best so far)."""
     out = []
+    winners = study / "select" / "winners.json"
+    chosen = json.loads(winners.read_text())["winners"] if winners.is_file() else None
     for arm, evolve_pid in (("adapt_after_evo", True), ("adapt_in_evo", False)):
         rec = json.loads((study / "evolution" / arm / "best_genome.json").read_text())
-        for r in rec["runs"]:
+        runs = rec["runs"] if chosen is None else [w for w in chosen if w["arm"] == arm]
+        for r in runs:
             params = dict(r["params"]) if evolve_pid else {**r["params"], **rec["pid"]}
-            out.append((f"evolved:{arm}/run{r['run']}", evolve_pid, params))
+            out.append((f"{'evolved' if chosen is None else 'winner'}:{arm}/run{r['run']}", evolve_pid, params))
     return out
 
 
@@ -214,7 +218,7 @@ def run_setting(name, genomes, args) -> dict:
                            "std": float(np.nanstd(v[sl])) if np.isfinite(v[sl]).any() else None,
                            "values": [float(a) if np.isfinite(a) else None for a in v[sl]]} for k, v in per.items()}
         rows[gname]["fields_per_leg_max"] = np.max(met.n_rfs_max[sl], axis=0).tolist()
-    groups = {"evolved": [g for g, *_ in genomes if g.startswith("evolved:")],
+    groups = {"evolved": [g for g, *_ in genomes if g.startswith(("evolved:", "winner:"))],
               "winners": [g for g, *_ in genomes if g.startswith("reproduce")],
               "paper_table1": [g for g, *_ in genomes if g.startswith("paper")],
               "random_gen0": [g for g, *_ in genomes if g.startswith("random")]}
