@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 
 from _stubs import bowl, stub_problem
-from mjx_fable import bench, cli, robot, study_config
+from mjx_fable import bench, cli, experiments, robot, study_config
 from mjx_fable import problem as problem_lib
 from mjx_fable.study import reproduce
 
@@ -127,9 +127,11 @@ def test_help_names_what_each_option_does():
         assert "(default: the embedded paper config)" not in acts[name]["config"].help
         assert "evolve." not in acts[name]["overrides"].help and "robot." in acts[name]["overrides"].help
     assert "study.grid_robots" in acts["evaluate"]["overrides"].help and "rollout." in acts["evaluate"]["overrides"].help
-    assert all(stage in acts["reproduce"]["redo"].help for stage in reproduce.STAGES)
-    # The light parser's copies of its owners' facts (cli.py imports none of the stack) agree with them.
-    assert cli.STAGES == reproduce.STAGES and cli.SCALES == study_config.SCALES and cli.BENCH_PARTS == bench.PARTS
+    # The stages outside the study's tests are named in --redo's help (the tests' own come from the registry,
+    # experiments.STUDY_TESTS, and an unknown name is refused with the list: tests/test_hardening.py).
+    assert all(stage in acts["reproduce"]["redo"].help for stage in reproduce.STAGES if stage not in experiments.STUDY_TESTS)
+    # The light parser's copies of its owners' facts (cli imports none of the stack) agree with them.
+    assert cli.SCALES == study_config.SCALES and cli.BENCH_PARTS == bench.PARTS
     assert cli.NOMINAL_DAMPING == robot.NOMINAL_DAMPING and acts["render"]["damping"].default == robot.NOMINAL_DAMPING
     assert acts["bench"]["part"].choices == [*bench.PARTS, "all"]
     assert ".gif" in acts["render"]["out"].help and "12.5" in acts["render"]["out"].help

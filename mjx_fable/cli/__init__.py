@@ -8,9 +8,10 @@ line saying what it left, with exit status 130.
 This module is light on purpose: it parses the arguments and only then imports `mjx_fable.cli.commands`
 (jax, MuJoCo, pandas: seconds), so `--help` and a mistyped option answer at once; each command's
 module in this package (`evolve_cmd`, `evaluate_cmd`, `study_cmd`, `render_cmd`) prints what the rooms
-below compute. The few facts the
-parser shows (the stages, the scales, the nominal damping) are copies of their owners' (`records.STAGES`,
-`study_config.SCALES`, `robot.NOMINAL_DAMPING`, `bench.PARTS`); tests/test_cli_output.py checks they agree.
+below compute. The few facts the parser shows (the scales, the nominal damping, the bench parts) are
+copies of their owners' (`study_config.SCALES`, `robot.NOMINAL_DAMPING`, `bench.PARTS`);
+tests/test_cli_output.py checks they agree. The study's stages are not copied (a new study test adds
+one): `--redo`/`--until` with a name that is none of them is refused with the list.
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ from pathlib import Path
 
 from mjx_fable.errors import ConfigError, FileError
 
-STAGES = ("evolve", "select", "budget", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
 SCALES = ("paper", "quick")
 NOMINAL_DAMPING = 0.15  # N m s/rad
 BENCH_PARTS = ("throughput", "settings", "warm-start", "backends", "sweep", "crossing", "controller")
@@ -93,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "sizes applied on top of --config's (only overrides beat them); an existing study "
                          "continues at its own scale")
     rp.add_argument("--config", type=_path, default=None, help="a sweep file with the arms adapt_after_evo/adapt_in_evo and a study section")
-    rp.add_argument("--redo", default=None, help="rerun this stage and every later one (" + " ".join(STAGES) + ")")
+    rp.add_argument("--redo", default=None, help="rerun this stage and every later one (evolve, select, budget, the "
+                    "tests, stats, figures, videos, report; an unknown name is refused with the list)")
     rp.add_argument("--until", default=None, help="stop after this stage (e.g. simulate on a GPU, analyse elsewhere; "
                     "stages as for --redo)")
     rp.add_argument("--x64", action="store_true", help="run the tests after evolution in float64")

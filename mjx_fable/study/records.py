@@ -14,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from mjx_fable import files
+from mjx_fable import experiments, files
 
 # The stages of `mjx-fable reproduce`, in order (mjx_fable.study.reproduce runs them).
-STAGES = ("evolve", "select", "budget", "base", "dynamic", "grid", "stats", "figures", "videos", "report")
+# The stages in the order they run: the study's tests (experiments.STUDY_TESTS) after the selection.
+STAGES = ("evolve", "select", "budget", *experiments.STUDY_TESTS, "stats", "figures", "videos", "report")
 STUDY_FILE = "study.yaml"
 STAGES_FILE = "stages.json"
 TABLE_COLUMNS = ("controller", "arm", "run", "robot", "ground", "distance", "rmse")
