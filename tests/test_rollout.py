@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_fable import config, control, evolve, genome, robot, rollout
+from mjx_fable import config, control, evolve, genome, physics, robot, rollout
 
 from mjx_fable import problem as problem_lib
 from mjx_fable.control import pid
@@ -443,3 +443,18 @@ def test_max_abs_u_pl_is_the_largest_magnitude_of_either_sign():
                            control.Controller("negative_pl", pid_only.init, step))
     np.testing.assert_allclose(tr.u_pl[-1], u_pl)
     assert float(met.max_abs_u_pl) == pytest.approx(0.7)
+
+
+def test_an_unresolved_spec_is_refused_before_tracing_with_a_line_naming_for_call():
+    # "auto" is resolved once per call, by rollout.for_call; an evaluator built on a spec that skipped it
+    # refuses at once (not inside the trace), and for_call gives it the engine the auto rule picks here.
+    rc = robot.RobotConfig(backend="auto", control_period=DT)
+    spec = rollout.make_spec(rc, rollout.RolloutConfig(duration=DURATION), robot.load_model(rc))
+    assert spec.backend == "auto"
+    for build in (lambda s: rollout.make_evaluate(s, None), rollout.make_evaluate_flat,
+                  lambda s: rollout.one_scan_problem([s, s])):
+        with pytest.raises(ValueError, match=r"resolve auto with rollout.for_call"):
+            build(spec)
+    resolved = rollout.for_call(spec, 4)
+    assert resolved.backend == physics.choose("auto", 4) == "native"  # this CPU machine
+    assert resolved.engine is resolved.engines["native"]
