@@ -87,17 +87,15 @@ def evaluate_genome(
     with _enable_x64(x64):
         dtype = jnp.float64 if x64 else jnp.float32
         params = jax.tree.map(lambda a: a[None], problem_lib.physical_to_params(cfg, gspec, jnp.asarray(x, dtype)))
-        m, spec = problem_lib.rollout_spec(cfg)
         n_grid = len(vcfg.hip_damping) * len(vcfg.friction)
-        call = rollout.for_call(spec, repeats * n_grid)  # one call: every rollout at once
+        m, spec = problem_lib.rollout_spec(cfg, repeats * n_grid)  # one call: every rollout at once
         memory.check("--repeats", f"{repeats:,} repeats x {n_grid} robots x frictions in one call", repeats * n_grid,
-                     memory.rollout_bytes(call), physics.on_host(call.backend),
+                     memory.rollout_bytes(spec), physics.on_host(spec.backend),
                      "--repeats (or the robots and frictions: --damping, --noise, --friction)",
-                     parts=memory.rollout_parts(call))
+                     parts=memory.rollout_parts(spec))
         base = robot.grid(vcfg.hip_damping, vcfg.noise_level, vcfg.friction)
-        n_base = base.hip_damping.shape[0]
+        n_base = base.hip_damping.shape[0]  # = n_grid (robots paired with their noise, times frictions)
         variants = jax.tree.map(lambda a: jnp.concatenate([a] * repeats), base)  # repeat-major
-        spec = rollout.for_call(spec, repeats * n_base)
         model_b, in_axes = robot.batch_model(mjx.put_model(m), spec.index, variants)
         with physics.device(spec.backend):
             metrics, _ = rollout.make_evaluate(spec, in_axes)(
