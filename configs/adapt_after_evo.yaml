@@ -54,6 +54,7 @@ cerebellum:
   purkinje_output: pl     # pl (Eq. 8) | dcn (the authors' deep-nuclear weight; diverges here)
   purkinje_antiwindup: false
   purkinje_leak: 0.001    # per-step decay of r: bounds |u_pl| (a measured departure)
+  output_ramp: 5.0        # s: u_lwpr + u_pl faded into the command from 0 (a measured departure; 0 = the paper)
 variants:
   hip_damping:
   - 0.15

@@ -475,7 +475,8 @@ def read_yaml(path: Path) -> dict:
 # before the key existed (its default then), by section: a resolved config.yaml / sweep.yaml / study.yaml
 # (written by the tool, with every key it knew) that lacks one is read as it ran, not with today's default.
 AS_IT_RAN = {
-    "cerebellum": {"lwpr_inputs": "measured"},  # issue 25: the LWPR read the measured angles
+    # issue 25: the LWPR read the measured angles; u_im went into the command in full from the first step
+    "cerebellum": {"lwpr_inputs": "measured", "output_ramp": 0.0},
     "study": {"selection": "paper"},  # issue 25: adapt-in-evo's winner as scored, adapt-after-evo's by 1 draw
 }
 

@@ -44,15 +44,15 @@ STUDIES = ("reproduce_paper_cpu_native", "reproduce_paper_cpu_h200")
 # What main had before issue 17, and what the DTU group's code does (docs/decisions.md cites each).
 # Every choice pinned, so that a setting means the same whatever the defaults become.
 OLD_CB = dict(update_D=True, lwpr_target="clipped", purkinje_order="before", purkinje_fields="all",
-              purkinje_output="pl", purkinje_leak=0.0, purkinje_antiwindup=False)
+              purkinje_output="pl", purkinje_leak=0.0, purkinje_antiwindup=False, output_ramp=0.0)
 AUTHORS_CB = dict(update_D=False, lwpr_target="unclipped", purkinje_order="after", purkinje_fields="trusted",
-                  purkinje_output="pl", purkinje_leak=0.0, purkinje_antiwindup=False)
+                  purkinje_output="pl", purkinje_leak=0.0, purkinje_antiwindup=False, output_ramp=0.0)
 # Issue 25: the SDF's contact (convex hulls of the collision meshes) and its leg numbering are the robot;
 # the pre-issue-25 robot (1 cm feet, Table 1's leg names) is pinned where a setting means it.
 SDF = dict(collision="sdf_hulls", leg_order="sdf")
 OLD_ROBOT = dict(control_period=0.01, actuator="direct", collision="feet", leg_order="table1")
 SHIPPED_CB = dict(update_D=False, lwpr_target="clipped", purkinje_order="after", purkinje_fields="trusted",
-                  purkinje_output="pl", purkinje_leak=1e-3, purkinje_antiwindup=False)
+                  purkinje_output="pl", purkinje_leak=1e-3, purkinje_antiwindup=False, output_ramp=0.0)
 GAZEBO = dict(control_period=0.02, actuator="gazebo_effort", effort_duration=0.08, collision="feet", leg_order="table1")
 DIRECT_20 = dict(control_period=0.02, actuator="direct", collision="feet", leg_order="table1")
 
@@ -66,6 +66,13 @@ SETTINGS = {
     "sdf:cb_desired_direct": ({**DIRECT_20, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired"}, "pid+cerebellum"),
     "sdf:cb_measured_gazebo": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "measured"}, "pid+cerebellum"),
     "sdf:cb_desired_gazebo": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired"}, "pid+cerebellum"),
+    # The default since the fade-in (docs/decisions.md, "Fading the cerebellum in"): u_im faded in over 5 s.
+    "sdf:cb_desired_gazebo+ramp5": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired", "output_ramp": 5.0},
+                                    "pid+cerebellum"),
+    "sdf:cb_desired_gazebo+ramp2": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired", "output_ramp": 2.0},
+                                    "pid+cerebellum"),
+    "sdf:cb_desired_gazebo+ramp10": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired", "output_ramp": 10.0},
+                                     "pid+cerebellum"),
     "sdf:cb_desired_gazebo+no_leak": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired", "purkinje_leak": 0.0},
                                       "pid+cerebellum"),
     "sdf:cb_desired_gazebo+unclipped": ({**GAZEBO, **SDF}, {**SHIPPED_CB, "lwpr_inputs": "desired",

@@ -354,7 +354,8 @@ def test_distance_until_fall_is_read_from_the_trace_at_the_first_flip():
     m = robot.load_model(rc)
     # The loop main had before issue 17 (docs/fidelity.md "old"), under which this gait flips at 2.1 s.
     old = cerebellum.CerebellumConfig(max_rfs=32, update_D=True, lwpr_target="clipped", purkinje_order="before",
-                                      purkinje_fields="all", purkinje_leak=0.0, lwpr_inputs="measured")
+                                      purkinje_fields="all", purkinje_leak=0.0, lwpr_inputs="measured",
+                                      output_ramp=0.0)
     spec = rollout.for_call(rollout.make_spec(rc, rcfg, m, old), 1)
     g17 = genome.genome_spec(evolve_pid=True)
     c, p = genome.decode(g17, jnp.asarray(genome.from_dict(g17, params17), jnp.float32), fixed_pid=genome.FIXED_PID,

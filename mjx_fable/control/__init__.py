@@ -77,7 +77,7 @@ def _pid_cerebellum(cfg: cerebellum.CerebellumConfig) -> Controller:
 
     def step(pid_params, state, theta_ref, q_meas, dt, hyper=None):
         pid_state, u_fb = pid.step(pid_params, state.pid, theta_ref - q_meas, dt)
-        cb_state, out = cerebellum.step(spec, state.cerebellum, theta_ref, q_meas, u_fb, hyper)
+        cb_state, out = cerebellum.step(spec, state.cerebellum, theta_ref, q_meas, u_fb, hyper, dt)
         return PIDCerebellumState(pid_state, cb_state), ControlOutput(
             out.u_t, u_fb, out.u_lwpr, out.u_pl, out.n_rfs, out.n_overflow)
 

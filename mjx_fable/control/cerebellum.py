@@ -17,7 +17,8 @@ Order inside one control step (the defaults are the DTU group's own code, docs/d
   2. r += beta u_fb p_k (Eq. 9) with this step's PID output, then u_pl from the updated r (Eq. 8;
      ``purkinje_order="before"``: from the r before the update). ``purkinje_output="dcn"`` scales u_pl
      by the authors' deep-nuclear weight.
-  3. u_t from Eq. 10: the command, sent clipped to the motor limit (what happens to it after that is
+  3. u_t from Eq. 10, u_t = u_fb + g(t) (u_lwpr + u_pl) with g rising from 0 to 1 over the first
+     ``output_ramp`` seconds (``gain``; 1 throughout with output_ramp 0, the paper): the command, sent clipped to the motor limit (what happens to it after that is
      robot.actuator's business).
   4. ``lwpr.update`` on (x, u_t) clipped to the motor limit: the efference copy of what the motor can
      do (``lwpr_target="unclipped"``: u_fb + u_lwpr + u_pl as Eq. 10 writes it and the authors' code
@@ -29,7 +30,7 @@ Pure functions over a typed state, vmapped over the four legs (never a Python lo
 
     spec = cerebellum.make_spec(CerebellumConfig(), 1.56)  # static, hashable; motor limit in N m
     state = cerebellum.init(spec, jnp.float32)           # leaves with leading axis 4
-    state, out = cerebellum.step(spec, state, theta_ref, q_meas, u_fb)
+    state, out = cerebellum.step(spec, state, theta_ref, q_meas, u_fb, dt=0.02)
 """
 
 
@@ -96,6 +97,14 @@ class CerebellumConfig:
       integrates u_fb for as long as the motor saturates and |u_pl| grows without bound (measured 34 ->
       72 N m from 60 to 120 s); with it |u_pl| settles (11 -> 13 N m) and tracking is the best measured
       (docs/decisions.md). A departure from the paper and the authors' code.
+    output_ramp: seconds over which u_im = u_lwpr + u_pl is faded into the command, linearly from 0 at the
+      rollout's start (0: in full from the first step, the paper and the authors' code). The LWPR learns
+      from the first step either way; only what reaches the motor is scaled. Default 5 s: a new field's
+      linear model, fitted from its first ~10 samples while the CPG's amplitude is still growing,
+      extrapolates to several N m as the gait widens (7 N m at 0.46 s measured, 4.5 x the motor limit),
+      and under the summed-effort actuator those commands flip evolved gaits in the first 0.6-4 s that the
+      PID alone walks. A departure from the paper; docs/decisions.md ("Fading the cerebellum in") has the
+      measurements.
     """
 
     max_rfs: int = 32
@@ -115,12 +124,15 @@ class CerebellumConfig:
     purkinje_output: str = "pl"
     purkinje_antiwindup: bool = False
     purkinje_leak: float = 1e-3
+    output_ramp: float = 5.0
 
     def __post_init__(self):
         if not self.beta >= 0.0:
             raise ValueError(f"cerebellum.beta: must be >= 0, got {self.beta}")
         if not 0.0 <= self.purkinje_leak < 1.0:
             raise ValueError(f"cerebellum.purkinje_leak: must lie in [0, 1), got {self.purkinje_leak}")
+        if not (isinstance(self.output_ramp, (int, float)) and 0.0 <= self.output_ramp < 1e6):
+            raise ValueError(f"cerebellum.output_ramp: must be a number of seconds >= 0, got {self.output_ramp!r}")
         if not isinstance(self.purkinje_antiwindup, (bool, np.bool_)):
             raise ValueError(f"cerebellum.purkinje_antiwindup: must be a bool, got {self.purkinje_antiwindup!r}")
         for key, allowed in (("lwpr_inputs", LWPR_INPUTS), ("lwpr_target", LWPR_TARGETS), ("purkinje_order", PURKINJE_ORDERS),
@@ -155,13 +167,15 @@ class CerebellumSpec:
     purkinje_output: str = CerebellumConfig.purkinje_output
     purkinje_antiwindup: bool = CerebellumConfig.purkinje_antiwindup
     purkinje_leak: float = CerebellumConfig.purkinje_leak
+    output_ramp: float = CerebellumConfig.output_ramp
 
 
 def make_spec(cfg: CerebellumConfig, motor_limit: float) -> CerebellumSpec:
     return CerebellumSpec(lwpr=cfg.lwpr_config(), beta=float(cfg.beta), motor_limit=float(motor_limit),
                           lwpr_inputs=cfg.lwpr_inputs, lwpr_target=cfg.lwpr_target, purkinje_order=cfg.purkinje_order,
                           purkinje_fields=cfg.purkinje_fields, purkinje_output=cfg.purkinje_output,
-                          purkinje_antiwindup=bool(cfg.purkinje_antiwindup), purkinje_leak=float(cfg.purkinje_leak))
+                          purkinje_antiwindup=bool(cfg.purkinje_antiwindup), purkinje_leak=float(cfg.purkinje_leak),
+                          output_ramp=float(cfg.output_ramp))
 
 
 class ULMState(NamedTuple):
@@ -171,13 +185,14 @@ class ULMState(NamedTuple):
     r: jax.Array  # shape=(K,), N m: Purkinje weight of the field in each slot (0 in empty slots)
     w_dcn: jax.Array  # shape=(): the deep-nuclear weight (purkinje_output "dcn"; stays 0 under "pl")
     dcn: jax.Array  # shape=(), N m: the last deep-nuclear output (purkinje_output "dcn")
+    t: jax.Array  # shape=(), s: time since the rollout began (output_ramp)
 
 
 class Output(NamedTuple):
     """Per-leg outputs of one step, each shape (4,)."""
 
-    u_lwpr: jax.Array  # N m, Eq. 7
-    u_pl: jax.Array  # N m, Eq. 8
+    u_lwpr: jax.Array  # N m, Eq. 7, times the fade-in factor `gain` (what enters the command)
+    u_pl: jax.Array  # N m, Eq. 8, times the fade-in factor `gain`
     u_t: jax.Array  # N m, the command of Eq. 10 as sent (clipped to the motor limit)
     n_rfs: jax.Array  # int32, active receptive fields after the step
     n_overflow: jax.Array  # int32, updates so far that wanted a new field while all K slots were full
@@ -186,7 +201,7 @@ class Output(NamedTuple):
 def init(spec: CerebellumSpec, dtype=jnp.float32) -> ULMState:
     """Four empty ULMs (no field, all r = 0)."""
     zero = jnp.zeros((), dtype)
-    one = ULMState(lwpr=lwpr.init(spec.lwpr, dtype), r=jnp.zeros((spec.lwpr.max_rfs,), dtype), w_dcn=zero, dcn=zero)
+    one = ULMState(lwpr=lwpr.init(spec.lwpr, dtype), r=jnp.zeros((spec.lwpr.max_rfs,), dtype), w_dcn=zero, dcn=zero, t=zero)
     return jax.tree.map(lambda a: jnp.broadcast_to(a, (N_LEGS,) + a.shape), one)
 
 
@@ -261,9 +276,24 @@ def _dcn(w_dcn, dcn, c):
     return w_dcn, c * w_dcn
 
 
-def ulm_step(spec: CerebellumSpec, state: ULMState, x: jax.Array, u_fb: jax.Array, hyper: Hyper | None = None):
+def gain(spec: CerebellumSpec, t: jax.Array) -> jax.Array:
+    """The factor on u_im = u_lwpr + u_pl at time t (s) since the rollout began: t / output_ramp up to 1
+    (1 from the start when output_ramp is 0, the paper)."""
+    if spec.output_ramp <= 0.0:
+        return jnp.ones_like(t)
+    return jnp.clip(t / spec.output_ramp, 0.0, 1.0)
+
+
+def ulm_step(spec: CerebellumSpec, state: ULMState, x: jax.Array, u_fb: jax.Array, hyper: Hyper | None = None,
+             dt: float | None = None):
     """One leg: x shape (5,) rad, u_fb shape () N m -> (state, (u_lwpr, u_pl, u_t)), in the module's order.
-    `hyper` (per-rollout arrays) replaces the spec's beta and LWPR creation parameters."""
+    `hyper` (per-rollout arrays) replaces the spec's beta and LWPR creation parameters; dt (s) is the
+    control period, which the clock of output_ramp advances by (needed when output_ramp > 0)."""
+    if dt is None:
+        if spec.output_ramp > 0.0:
+            raise ValueError("cerebellum.step: output_ramp > 0 fades u_im in over time; pass the control period dt")
+        dt = 0.0
+    g = gain(spec, state.t)
     beta = spec.beta if hyper is None else hyper.beta
     # 1. Eq. 7 and the p_k of Eq. 5: every active field's, or those that entered the prediction.
     if spec.purkinje_fields == "trusted":
@@ -274,7 +304,7 @@ def ulm_step(spec: CerebellumSpec, state: ULMState, x: jax.Array, u_fb: jax.Arra
     teach = beta * u_fb * p  # 2. Eq. 9
     if spec.purkinje_antiwindup:
         # The command the weights would make, and whether the limit clips it the way u_fb pushes.
-        u_try = u_fb + u_lwpr + jnp.sum(((r_old + teach) if spec.purkinje_order == "after" else r_old) * p)
+        u_try = u_fb + g * (u_lwpr + jnp.sum(((r_old + teach) if spec.purkinje_order == "after" else r_old) * p))
         teach = jnp.where((jnp.abs(u_try) > spec.motor_limit) & (u_fb * u_try > 0.0), 0.0, teach)
     r = r_old + teach
     u_pl = jnp.sum((r if spec.purkinje_order == "after" else r_old) * p)  # Eq. 8
@@ -282,20 +312,22 @@ def ulm_step(spec: CerebellumSpec, state: ULMState, x: jax.Array, u_fb: jax.Arra
     if spec.purkinje_output == "dcn":
         w_dcn, dcn = _dcn(state.w_dcn, state.dcn, u_pl)
         u_pl = dcn
+    u_lwpr, u_pl = g * u_lwpr, g * u_pl  # faded in over output_ramp: what enters the command
     u_raw = u_fb + u_lwpr + u_pl  # Eq. 10
     u_t = jnp.clip(u_raw, -spec.motor_limit, spec.motor_limit)  # 3. what the motor is sent
     target = u_raw if spec.lwpr_target == "unclipped" else u_t
     model, _, _, origin = lwpr.update_with_origin(spec.lwpr, state.lwpr, x, target,
                                                   None if hyper is None else hyper.lwpr)  # 4.
     r = jnp.where(origin >= 0, r[jnp.maximum(origin, 0)], 0.0)
-    return ULMState(lwpr=model, r=r, w_dcn=w_dcn, dcn=dcn), (u_lwpr, u_pl, u_t)
+    return ULMState(lwpr=model, r=r, w_dcn=w_dcn, dcn=dcn, t=state.t + dt), (u_lwpr, u_pl, u_t)
 
 
 def step(spec: CerebellumSpec, state: ULMState, theta_ref: jax.Array, q_meas: jax.Array,
-         u_fb: jax.Array, hyper: Hyper | None = None) -> tuple[ULMState, Output]:
+         u_fb: jax.Array, hyper: Hyper | None = None, dt: float | None = None) -> tuple[ULMState, Output]:
     """All four legs at once (vmap). theta_ref, q_meas: shape (4,) rad; u_fb: shape (4,) N m; `hyper`
-    (the same for the four legs) replaces the config's hyper-parameters."""
-    state, (u_lwpr, u_pl, u_t) = jax.vmap(lambda s, x, u: ulm_step(spec, s, x, u, hyper))(
+    (the same for the four legs) replaces the config's hyper-parameters; dt (s) the control period
+    (`ulm_step`)."""
+    state, (u_lwpr, u_pl, u_t) = jax.vmap(lambda s, x, u: ulm_step(spec, s, x, u, hyper, dt))(
         state, inputs(theta_ref, q_meas, spec.lwpr_inputs), u_fb)
     return state, Output(u_lwpr=u_lwpr, u_pl=u_pl, u_t=u_t, n_rfs=state.lwpr.n_rfs,
                          n_overflow=state.lwpr.n_overflow)

@@ -23,12 +23,13 @@ _spec.loader.exec_module(vp)
 CFG = cerebellum.CerebellumConfig()
 # The unit tests run the paper's hyper-parameters at a small capacity: every slot is computed every
 # step, so K sets the cost, and nothing tested here depends on it.
-SPEC = cerebellum.make_spec(dataclasses.replace(CFG, max_rfs=16), robot.MOTOR_LIMIT)
+# Eq. 10 as the paper writes it (u_im in full from the first step); the fade-in has its own cases.
+SPEC = cerebellum.make_spec(dataclasses.replace(CFG, max_rfs=16, output_ramp=0.0), robot.MOTOR_LIMIT)
 # Pruning is off at the library's default w_prune = 1. With w_prune just above w_gen and inputs in a
 # box of +-0.6 rad, 300 steps create ~30 fields and prune ~50 times (measured), exercising both moves.
 PRUNING = cerebellum.CerebellumSpec(
     lwpr=lwpr.LWPRConfig(n_in=cerebellum.N_IN, max_rfs=40, init_D=2.0, w_gen=0.6, w_prune=0.65),
-    beta=0.07, motor_limit=robot.MOTOR_LIMIT)
+    beta=0.07, motor_limit=robot.MOTOR_LIMIT, output_ramp=0.0)
 PRUNING_BOX = 0.6
 
 
@@ -62,7 +63,7 @@ def _trained_leg():
     # two choices of p_k differ at its centre.
     rfs = leg.lwpr.rfs._replace(trustworthy=leg.lwpr.rfs.trustworthy.at[n - 1].set(False))
     return leg._replace(lwpr=leg.lwpr._replace(rfs=rfs), r=jnp.where(jnp.arange(16) < n, jnp.linspace(1.0, 2.5, 16), 0.0),
-                        w_dcn=jnp.float32(-0.2), dcn=jnp.float32(0.3))
+                        w_dcn=jnp.float32(-0.2), dcn=jnp.float32(0.3), t=jnp.float32(2.0))
 
 
 def _by_hand(spec, leg, x, u_fb):
@@ -70,10 +71,11 @@ def _by_hand(spec, leg, x, u_fb):
     y, p_all = lwpr.predict(spec.lwpr, leg.lwpr, x)  # Eq. 7 and every active field's p_k (Eq. 5)
     _, p_trusted = lwpr.predict_weights(spec.lwpr, leg.lwpr, x)  # the fields that entered y
     p = np.asarray(p_trusted if spec.purkinje_fields == "trusted" else p_all, np.float64)
+    g = 1.0 if spec.output_ramp == 0.0 else min(1.0, float(leg.t) / spec.output_ramp)  # the fade-in of u_im
     r = (1.0 - spec.purkinje_leak) * np.asarray(leg.r, np.float64)  # the leak, before Eq. 9
     teach = spec.beta * u_fb * p  # Eq. 9
     if spec.purkinje_antiwindup:  # no teaching while the limit clips the command the way u_fb pushes
-        u_try = u_fb + float(y) + np.sum(((r + teach) if spec.purkinje_order == "after" else r) * p)
+        u_try = u_fb + g * (float(y) + np.sum(((r + teach) if spec.purkinje_order == "after" else r) * p))
         if abs(u_try) > 1.56 and u_fb * u_try > 0:
             teach = 0.0 * teach
     r_new = r + teach
@@ -82,11 +84,12 @@ def _by_hand(spec, leg, x, u_fb):
         w, prev = float(leg.w_dcn), float(leg.dcn)
         w += cerebellum.DCN_LTP * c * (1 - 1 / (prev + 1)) - cerebellum.DCN_LTD * (1 - c)
         c = c * w
-    u_raw = u_fb + float(y) + c  # Eq. 10
+    y, c = g * float(y), g * c  # what enters the command
+    u_raw = u_fb + y + c  # Eq. 10
     u_t = np.clip(u_raw, -1.56, 1.56)
     target = u_raw if spec.lwpr_target == "unclipped" else u_t
     model, _, _ = lwpr.update(spec.lwpr, leg.lwpr, x, jnp.float32(target))
-    return float(y), c, u_t, r_new, model, p_all, p_trusted
+    return y, c, u_t, r_new, model, p_all, p_trusted
 
 
 @pytest.mark.parametrize("choices", [
@@ -95,6 +98,8 @@ def _by_hand(spec, leg, x, u_fb):
     {"purkinje_output": "dcn"}, {"purkinje_leak": 0.01}, {"purkinje_antiwindup": True},
     {"purkinje_antiwindup": True, "purkinje_order": "before"},
     {"purkinje_order": "before", "purkinje_fields": "all", "lwpr_target": "clipped"},  # main before issue 17
+    {"output_ramp": 5.0},  # the default fade-in, 2 s into it (the leg's clock): u_im at 0.4
+    {"output_ramp": 1.5},  # past its end: u_im in full
 ])
 def test_ulm_step_equals_the_composition_by_hand(choices):
     spec = dataclasses.replace(SPEC, **choices)
@@ -103,10 +108,12 @@ def test_ulm_step_equals_the_composition_by_hand(choices):
     newest = int(leg.lwpr.n_rfs) - 1
     x = leg.lwpr.rfs.c[newest]
     u_fb = jnp.float32(0.6)
-    new, (u_lwpr, u_pl, u_t) = _ulm_jit(spec, leg, x, u_fb)
+    new, (u_lwpr, u_pl, u_t) = _ulm_jit(spec, leg, x, u_fb, None, 0.02)
+    np.testing.assert_allclose(new.t, 2.02, rtol=1e-6)  # the clock advanced by one control period
     y, c, u_t_hand, r_hand, model, p_all, p_trusted = _by_hand(spec, leg, x, 0.6)
     assert np.any(np.asarray(p_all) != np.asarray(p_trusted))  # the premise of the "fields" choice
-    assert abs(0.6 + y + c) > 1.56 or spec.purkinje_output == "dcn"  # the premise of the "target" choice
+    # the premise of the "target" choice
+    assert abs(0.6 + y + c) > 1.56 or spec.purkinje_output == "dcn" or spec.output_ramp > 2.0
     # float32 sums of <= 16 terms of size <= 3: rounding well below 1e-5.
     np.testing.assert_allclose(u_lwpr, y, atol=1e-6)
     np.testing.assert_allclose(u_pl, c, atol=1e-5)
@@ -234,8 +241,20 @@ def test_a_legs_input_row_is_its_own_reference_then_the_four_measured_or_desired
     assert cerebellum.CerebellumConfig().lwpr_inputs == "desired"  # the default since issue 25
 
 
+def test_the_fade_in_needs_the_clock_and_reaches_one():
+    spec = cerebellum.make_spec(cerebellum.CerebellumConfig(max_rfs=4), robot.MOTOR_LIMIT)
+    assert spec.output_ramp == 5.0  # the default since issue 25 (docs/decisions.md, "Fading the cerebellum in")
+    with pytest.raises(ValueError, match="output_ramp.*control period dt"):
+        cerebellum.step(spec, cerebellum.init(spec), jnp.zeros(4), jnp.zeros(4), jnp.zeros(4))
+    g = [float(cerebellum.gain(spec, jnp.float32(t))) for t in (0.0, 1.0, 5.0, 60.0)]
+    np.testing.assert_allclose(g, [0.0, 0.2, 1.0, 1.0], atol=1e-7)
+    assert float(cerebellum.gain(dataclasses.replace(spec, output_ramp=0.0), jnp.float32(0.0))) == 1.0
+    with pytest.raises(ValueError, match="cerebellum.output_ramp"):
+        cerebellum.CerebellumConfig(output_ramp=-1.0)
+
+
 def test_overflow_is_counted_not_fatal():
-    tiny = cerebellum.make_spec(cerebellum.CerebellumConfig(max_rfs=2), robot.MOTOR_LIMIT)
+    tiny = cerebellum.make_spec(cerebellum.CerebellumConfig(max_rfs=2, output_ramp=0.0), robot.MOTOR_LIMIT)
     state = _run_jit(tiny, cerebellum.init(tiny), *_stream(jax.random.key(4), 200))
     assert np.all(np.asarray(state.lwpr.n_rfs) == 2)
     assert np.all(np.asarray(state.lwpr.n_overflow) > 0)
@@ -317,9 +336,9 @@ def test_it_learns():
     lower, u_lwpr's share grows and u_fb's shrinks (the paper's Fig. 5A/B and E/F trends).
 
     Measured (2-core CPU, float32, the default config since issue 25: gazebo_effort, the LWPR indexed by
-    the desired angles, K = 32, no overflow): RMSE over 5-10 s PID alone 0.148 rad, PID + cerebellum 0.096
-    rad (ratio 0.65); shares (fb, lwpr, pl) whole run (0.340, 0.546, 0.115), window (0.292, 0.569,
-    0.140). (Before issue 25, direct actuator and measured inputs: 0.590 vs 0.176 rad.) 10 s instead of
+    the desired angles, u_im faded in over the first 5 s, K = 32, no overflow): RMSE over 5-10 s PID alone
+    0.148 rad, PID + cerebellum 0.103 rad (ratio 0.70); shares (fb, lwpr, pl) whole run (0.377, 0.493,
+    0.130), window (0.276, 0.586, 0.138); without the fade-in 0.096 rad and (0.340, 0.546, 0.115). (Before issue 25, direct actuator and measured inputs: 0.590 vs 0.176 rad.) 10 s instead of
     60 s: the run costs ~2 s instead of ~13 s per controller and the gap is there after 5 s. The bound 0.8
     leaves room for platform rounding; a cerebellum that learns nothing is the PID (ratio 1).
     """
@@ -330,7 +349,7 @@ def test_it_learns():
     # The whole run's ratio is a mediant of the first part's and the window's, so window > whole run
     # means the share grew from the first part to the window (and < means it shrank).
     fb, lw = 0, 1
-    assert float(cereb.share_window[lw]) > float(cereb.share[lw]) > 0.5
+    assert float(cereb.share_window[lw]) > 0.5 and float(cereb.share_window[lw]) > float(cereb.share[lw]) > 0.4
     assert float(cereb.share_window[fb]) < float(cereb.share[fb])
     np.testing.assert_allclose(pid_only.share, [1.0, 0.0, 0.0], atol=1e-6)
 

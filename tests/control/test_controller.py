@@ -12,6 +12,7 @@ from mjx_fable import genome, robot, rollout
 from mjx_fable.control import cerebellum
 
 DURATION = 0.5  # s: 50 control steps, enough for the ULMs to grow fields and the Purkinje weights to act
+RAMP = 0.2  # s: cerebellum.output_ramp, over the first 20 of the 50 steps
 K = 8  # receptive fields per leg: small (the cost), and nothing here depends on it
 # float32 sums of three terms of size <= a few N m: rounding well below this.
 ATOL = 1e-5
@@ -23,7 +24,10 @@ def traced(request):
     rc = robot.RobotConfig(backend="native")
     rcfg = rollout.RolloutConfig(duration=DURATION, trace_every=1, controller=request.param)
     m = robot.load_model(rc)
-    spec = rollout.for_call(rollout.make_spec(rc, rcfg, m, cerebellum.CerebellumConfig(max_rfs=K)), 1)
+    # A fade-in that ends inside the run (the default 5 s would keep u_im below a tenth here): the trace's
+    # u_lwpr and u_pl are what entered the command, so Eq. 10 holds through the ramp and after it.
+    cb = cerebellum.CerebellumConfig(max_rfs=K, output_ramp=RAMP)
+    spec = rollout.for_call(rollout.make_spec(rc, rcfg, m, cb), 1)
     g14 = genome.genome_spec(evolve_pid=False)
     c, p = genome.decode(g14, genome.to_physical(g14, jnp.asarray(genome.initial_search(g14))),
                          fixed_pid=genome.FIXED_PID, coupling=rcfg.coupling, gamma=rcfg.gamma)
