@@ -19,3 +19,16 @@ class FileError(ValueError):
 class NewerFormatError(FileError):
     """A file written in a newer format than this mjx_fable reads: refused, never replaced or worked around
     (a checkpoint's fallback to its previous one does not apply: the newer file would be overwritten)."""
+
+
+class ClusterError(ValueError):
+    """A bad --coordinator / --num-processes / --process-id, or a cluster that could not be formed
+    (mjx_fable.cluster)."""
+
+
+class PeerLost(ClusterError):
+    """Another process of a run over several went away during an exchange: printed as one line, exit status
+    EXIT_PEER_LOST (the run resumes from its last checkpoint)."""
+
+
+EXIT_PEER_LOST = 75  # EX_TEMPFAIL: the run stopped because another process did; --resume continues it

@@ -30,9 +30,11 @@ import numpy as np
 import optax
 from evosax import algorithms as evosax_algorithms
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from mujoco import mjx
 
+from mjx_fable import cluster as cluster_lib
 from mjx_fable import config as config_lib
-from mjx_fable import files, genome, memory, physics, rollout, runfolder
+from mjx_fable import files, genome, memory, physics, robot, rollout, runfolder
 from mjx_fable import problem as problem_lib
 
 STRATEGIES = config_lib.STRATEGIES  # evosax class names usable in `evolve.strategy`
@@ -273,6 +275,64 @@ def sweep_program(sweep: config_lib.SweepConfig, one_scan: bool = True) -> tuple
     return jax.jit(sweep_generation_fn(problems, strategies, one_scan)), states, backend
 
 
+def _local_part(problem: problem_lib.Problem, cl: cluster_lib.Cluster) -> tuple[Callable, int]:
+    """This process's share of a generation of `problem` (cluster.Cluster.part of its S x P x V rollouts,
+    flattened run-major, padded to Cluster.chunk with copies of its last rollout): (jitted
+    part(asked) -> Metrics with leading chunk, the total). Each rollout gets the individual, variant and
+    noise key it has in `problem.evaluate` (the run's key split over the variants), on its own copy of
+    the model (rollout.make_evaluate_flat), so the parts put together are that evaluation's rollouts."""
+    cfg = problem.cfg.evolve
+    n_var = problem.variants.hip_damping.shape[0]
+    shape = (cfg.n_runs, cfg.population, n_var)
+    total = int(np.prod(shape))
+    lo, hi = cl.part(total)
+    idx = np.minimum(np.arange(lo, lo + cl.chunk(total)), hi - 1 if hi > lo else total - 1)
+    s_i, p_i, v_i = np.unravel_index(idx, shape)
+    model = physics.to_device(problem.spec.backend, mjx_put(problem.cfg))
+    evaluate = rollout.make_evaluate_flat(problem.spec)
+
+    def part(asked: _Asked) -> rollout.Metrics:
+        keys = jax.vmap(lambda k: jax.random.split(k, n_var))(asked.keys)[s_i, v_i]
+        params = jax.tree.map(lambda a: a[s_i, p_i], asked.params)
+        variants = jax.tree.map(lambda a: a[v_i], problem.variants)
+        return evaluate(model, variants, params, keys)[0]
+
+    return jax.jit(part), total
+
+
+def mjx_put(cfg: config_lib.ExperimentConfig):
+    """The config's robot as one unbatched mjx.Model (each rollout of a flat evaluation writes its own
+    variant into it)."""
+    return mjx.put_model(robot.load_model(cfg.robot))
+
+
+def cluster_generation_fn(problems: dict[str, problem_lib.Problem], strategies: dict, cl: cluster_lib.Cluster):
+    """One generation of every arm over the processes of `cl`: ({arm: EvoState}) -> {arm: (EvoState, GenLog)}.
+
+    Every process asks (the same states give the same asks), evaluates its share of each arm's rollouts
+    (`_local_part`), gathers all shares (cluster.Cluster.gather) and tells: the states stay equal on every
+    process. Three jitted programs around one gather per arm, instead of `sweep_generation_fn`'s one; the
+    rollouts are the same, the metrics equal up to the rounding of another batch layout (docs/decisions.md,
+    "Many processes")."""
+    names = list(problems)
+    halves = {n: _ask_tell(problems[n], strategies[n]) for n in names}
+    ask = jax.jit(lambda states: {n: halves[n][0](states[n]) for n in names})
+    tell = jax.jit(lambda states, asked, metrics: {n: halves[n][1](states[n], asked[n], metrics[n]) for n in names})
+    parts = {n: _local_part(problems[n], cl) for n in names}
+
+    def generation(states):
+        asked = ask(states)
+        metrics = {}
+        for n in names:
+            part, total = parts[n]
+            cfg = problems[n].cfg.evolve
+            full = cl.gather(part(asked[n]), total)
+            metrics[n] = jax.tree.map(lambda a: a.reshape((cfg.n_runs, cfg.population, -1) + a.shape[1:]), full)
+        return tell(states, asked, metrics)
+
+    return generation
+
+
 def make_generation(problem: problem_lib.Problem, strategy):
     """One generation of all S runs, jitted once: (EvoState) -> (EvoState, GenLog)."""
     return jax.jit(generation_fn(problem, strategy))
@@ -364,13 +424,18 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
     engines = {name: p.spec.backend for name, p in problems.items()}
     _check_memory(arms, problems, backend)  # before the strategies, whose states grow with the population
     strategies = {a.name: make_strategy(a.cfg.evolve, problems[a.name].gspec.size) for a in arms}
-    for folder in dict.fromkeys([out, *(a.folder for a in arms)]):
-        files.check_writable(folder)  # before compiling: a folder that cannot be written fails now
+    cl = cluster_lib.current()
+    if cl.writer:
+        for folder in dict.fromkeys([out, *(a.folder for a in arms)]):
+            files.check_writable(folder)  # before compiling: a folder that cannot be written fails now
     states = {a.name: init_state(problems[a.name], strategies[a.name], jax.random.key(a.cfg.evolve.seed)) for a in arms}
     generations = arms[0].cfg.evolve.generations
     identity, seeds = runfolder.run_identity([(a.name, a.cfg) for a in arms]), runfolder.run_seeds([(a.name, a.cfg) for a in arms])
-    # The generation that scored each run's best so far (-1: none), for best_genome.json.
-    states, start, scored = runfolder.open_run(arms, out, resume, extend, write_config, problems, states, identity, seeds)
+    # The generation that scored each run's best so far (-1: none), for best_genome.json. Only the writer
+    # opens the folder; the others get what it read (cluster.Cluster.broadcast).
+    states, start, scored = _open_on_writer(cl, lambda: runfolder.open_run(
+        arms, out, resume, extend, write_config, problems, states, identity, seeds),
+        (states, 0, {a.name: np.full(a.cfg.evolve.n_runs, -1) for a in arms}))
     if len(arms) > 1:
         reason = one_scan_problem(problems) if one_scan else "one scan per arm asked for"
         # Native (a host engine) steps each arm on its own by design, the CPU's default: no note there.
@@ -378,7 +443,10 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
         if reason is not None and not (one_scan and host):
             runfolder.note(f"sweep arms {', '.join(a.name for a in arms)}: each arm's rollouts in its own scan, one after "
                   f"the other ({reason})")
-    generation = jax.jit(sweep_generation_fn(problems, strategies, one_scan))
+    if cl.active:
+        generation = cluster_generation_fn(problems, strategies, cl)
+    else:
+        generation = jax.jit(sweep_generation_fn(problems, strategies, one_scan))
 
     for g in range(start, generations):
         if started is not None:
@@ -390,11 +458,12 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
         states = {name: st for name, (st, _) in outs.items()}
         logs = jax.device_get({name: lg for name, (_, lg) in outs.items()})
         wall = time.perf_counter() - tg
-        rows = {}
+        rows = {a.name: runfolder.log_row(g, a.cfg, states[a.name], logs[a.name], wall) for a in arms}
+        if not cl.writer:
+            continue
         try:
             for a in arms:
-                state, log = states[a.name], logs[a.name]
-                rows[a.name] = row = runfolder.log_row(g, a.cfg, state, log, wall)
+                state, log, row = states[a.name], logs[a.name], rows[a.name]
                 files.append_line(a.folder / "generations.jsonl", row)
                 files.append_line(a.folder / runfolder.INDIVIDUALS_FILE, runfolder.individuals_row(g, log))
                 files.write_json(a.folder / "best_genome.json", runfolder.best_genome_doc(problems[a.name], state, g + 1,
@@ -408,7 +477,7 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
             progress(g + 1, generations, rows)
 
     # The figure is drawn when the run ends (a resume with nothing left to run keeps the one it has).
-    for a in arms:
+    for a in arms if cl.writer else ():
         if start < generations or not (a.folder / f"{runfolder.FITNESS_FIGURE}.png").is_file():
             runfolder.write_fitness_figure(a.folder, a.name or a.cfg.name)
     wall = time.perf_counter() - t0
@@ -427,6 +496,25 @@ def _run_arms_on(arms, backend, out, resume, write_config, progress, t0, extend=
     }
 
 
+def _open_on_writer(cl: cluster_lib.Cluster, open_run: Callable[[], tuple], fresh: tuple) -> tuple:
+    """(states, generations done, scored) as `open_run` gives them on the writer, on every process of `cl`.
+    A writer that fails tells the others first, so they stop with a line instead of waiting."""
+    if not cl.active:
+        return open_run()
+    if cl.writer:
+        try:
+            opened = open_run()
+        except BaseException:
+            cl.broadcast(np.asarray(0))
+            raise
+        cl.broadcast(np.asarray(1))
+    elif not int(cl.broadcast(np.asarray(0))):
+        raise cluster_lib.ClusterError("process 0 could not open the run's folder (its error says why); "
+                                       f"process {cl.process_id} stops too")
+    states, start, scored = cl.broadcast(opened if cl.writer else fresh)
+    return states, int(start), scored
+
+
 def run(
     cfg: config_lib.ExperimentConfig,
     out: str | Path,
@@ -442,10 +530,12 @@ def run(
     config.yaml records the new count)."""
     out = Path(out)
     config_path = out / "config.yaml"
+    report = None if progress is None else (lambda done, total, rows: progress(done, total, rows[""]))
+    if not cluster_lib.current().writer:  # a cluster's other processes never touch the folder
+        return _run_arms([runfolder.Arm("", cfg, out)], out, resume, lambda: None, report, started=started)[""]
     runfolder.check_saved(out, config_path, resume)
     with files.folder_lock(out):  # one writer per folder, for the whole run
         extend = runfolder.check_resume(out, config_path, resume, lambda: config_lib.load(config_path), cfg)
-        report = None if progress is None else (lambda done, total, rows: progress(done, total, rows[""]))
         return _run_arms([runfolder.Arm("", cfg, out)], out, resume, lambda: None, report, extend, started=started)[""]
 
 
@@ -467,6 +557,9 @@ def run_sweep(
     run by `reproduce` (a folder inside a study is refused otherwise)."""
     out = Path(out)
     sweep_path = out / runfolder.SWEEP_FILE
+    if not cluster_lib.current().writer:  # a cluster's other processes never touch the folder
+        arms = [runfolder.Arm(name, cfg, out / name) for name, cfg in sweep.arms]
+        return _run_arms(arms, out, resume, lambda: None, progress, False, one_scan, started)
     runfolder.check_saved(out, sweep_path, resume, in_study)
     with files.folder_lock(out):  # one writer per folder (the arms' folders are inside it), for the whole run
         extend = runfolder.check_resume(out, sweep_path, resume, lambda: config_lib.load_sweep(sweep_path), sweep)

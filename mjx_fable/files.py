@@ -34,7 +34,8 @@ Fault injection (tests)
   execution reaches `point`. Points: `<kind>:partial` (half the bytes written, then killed),
   `<kind>:written` (temporary file complete, not yet in place), `<kind>:previous` (old checkpoint moved to
   .prev, new one not yet in place), `<kind>:replaced` / `<kind>:appended` (the write is done); `<kind>` is
-  the file's name without suffix (checkpoint, generations, individuals, best_genome, stages, ...).
+  the file's name without suffix (checkpoint, generations, individuals, best_genome, stages, ...);
+  `cluster:gather` (a process of a run over several, before it sends its share of a generation).
 """
 
 from __future__ import annotations

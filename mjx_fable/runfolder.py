@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_fable import cluster
 from mjx_fable import config as config_lib
 from mjx_fable import files, genome, plots
 from mjx_fable import problem as problem_lib
@@ -72,6 +73,7 @@ def has_checkpoint(out: Path) -> bool:
 
 _IDENTITY = "run_identity"
 _SEEDS = "run_seeds"
+_PROCESSES = "processes"  # how many processes split the generations (mjx_fable.cluster); absent: 1
 
 
 def run_identity(arms: list[tuple[str, config_lib.ExperimentConfig]]) -> str:
@@ -104,6 +106,7 @@ def save_checkpoint(out: Path, state: tuple | dict[str, tuple], generation: int,
     for name, st in states.items():
         arrays.update(_state_arrays(st, f"{name}/" if name else ""))
     arrays[_GENERATION] = np.asarray(generation)
+    arrays[_PROCESSES] = np.asarray(cluster.current().num_processes)
     if identity is not None:
         arrays[_IDENTITY] = np.asarray(identity)
         arrays[_SEEDS] = np.asarray(list(seeds), np.int64)
@@ -133,6 +136,12 @@ def load_checkpoint(out: Path, template: tuple | dict[str, tuple], warn: Callabl
     if _GENERATION not in arrays:
         raise config_lib.ConfigError(f"checkpoint {used}: no {_GENERATION} entry; not written by mjx-fable evolve")
     stored, stored_seeds = arrays.pop(_IDENTITY, None), arrays.pop(_SEEDS, None)
+    ran_on, now = int(arrays.pop(_PROCESSES, 1)), cluster.current().num_processes
+    if ran_on != now:
+        raise files.FileError(
+            f"checkpoint {used}: the run was started over {ran_on} process(es) and is resumed over {now}; resume it "
+            f"over {ran_on} (--num-processes {ran_on}): how the rollouts are split over processes changes their "
+            "float32 rounding, so another count would not continue the same run (docs/decisions.md, \"Many processes\")")
     if identity is not None and stored is None:
         warn(f"checkpoint {used} carries no run identity (written by an older mjx_fable): it cannot be checked "
              f"against {saved or 'the config'}")

@@ -8,7 +8,7 @@ Five rules, each a test that names every offence:
    on purpose.
 3. **No import inside a function** (a `def`, `async def` or `lambda` body), where it would hide a circle
    or an upward import from a reader: imports are at the top of the module. Exceptions: `IMPORT_EXCEPTIONS`
-   (one: the CLI's import of its commands, for start-up time), each with its reason.
+   (the CLI's import of its commands and of the cluster, for start-up time), each with its reason.
 4. **No module-level mutable state**: no `global` statement; a module-level name bound to a mutable
    container (a list, dict or set display or comprehension, or a call of list, dict, set, bytearray or a
    collections container) must be an UPPER_CASE constant by convention, and nothing in the package
@@ -33,8 +33,9 @@ PACKAGE = Path(__file__).resolve().parents[1] / "mjx_fable"
 
 # Bottom first. A module may import from its own layer and the layers below it (circles are rule 1's).
 LAYERS: tuple[tuple[str, ...], ...] = (
-    # The package root (environment set-up before jax and MuJoCo load), files and errors, the cache.
-    ("mjx_fable", "mjx_fable.errors", "mjx_fable.files", "mjx_fable.cache"),
+    # The package root (environment set-up before jax and MuJoCo load), files and errors, the cache, and
+    # the processes a run is spread over (jax.distributed).
+    ("mjx_fable", "mjx_fable.errors", "mjx_fable.files", "mjx_fable.cache", "mjx_fable.cluster"),
     # Physics engines: generic MuJoCo stepping (MJX on the JAX device, native MuJoCo on the host) behind
     # one interface, the rule that picks one, and where its program runs.
     ("mjx_fable.physics", "mjx_fable.physics.mjx", "mjx_fable.physics.native", "mjx_fable.physics.native_ffi",
@@ -74,6 +75,9 @@ IMPORT_EXCEPTIONS: dict[str, str] = {
     "mjx_fable.cli:main": "the command line answers --help and argument errors in a fraction of a second: "
                           "mjx_fable.cli.commands (jax, MuJoCo, pandas, matplotlib: 5-10 s) is imported only once the "
                           "arguments parse, for the command that runs (issue 26)",
+    "mjx_fable.cli:join_cluster": "the same start-up time, and jax.distributed must start before the stack's "
+                                  "modules make their first JAX arrays at import: mjx_fable.cluster (jax) is "
+                                  "imported only when a cluster option is given (issue 28)",
 }
 
 STATE_EXCEPTIONS = {

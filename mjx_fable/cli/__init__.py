@@ -21,7 +21,7 @@ import re
 import sys
 from pathlib import Path
 
-from mjx_fable.errors import ConfigError, FileError
+from mjx_fable.errors import EXIT_PEER_LOST, ClusterError, ConfigError, FileError, PeerLost
 
 SCALES = ("paper", "quick")
 NOMINAL_DAMPING = 0.15  # N m s/rad
@@ -33,6 +33,16 @@ def _path(text: str) -> Path:
     if not text.strip():
         raise argparse.ArgumentTypeError("an empty path (name a file or folder)")
     return Path(text)
+
+
+def cluster_options(sp) -> None:
+    """One run over several processes (mjx_fable.cluster, jax.distributed; docs/usage.md "Across a cluster")."""
+    g = sp.add_argument_group("across processes and hosts (jax.distributed; start the same command in each)")
+    g.add_argument("--distributed", action="store_true",
+                   help="join the cluster the launcher describes (SLURM, Open MPI: jax's auto-detection)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="process 0's address (explicit cluster)")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N", help="processes in the run (explicit cluster)")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process, 0..N-1; 0 writes the files")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
            "section.key=value overrides, e.g. evolve.generations=4 evolve.population=20")
     ev.add_argument("--out", type=_path, default=None, help="run folder (default: runs/<name>_<time>)")
     ev.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    cluster_options(ev)
 
     ea = sub.add_parser("evaluate", help="evaluate a saved genome on a grid of robot variants")
     ea.add_argument("genome", type=_path, help="best_genome.json, or the run folder holding it")
@@ -191,14 +202,18 @@ INTERRUPTED = {
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
+        join_cluster(args)
         # The heavy stack (jax, MuJoCo, pandas, matplotlib) loads here, for the command that runs: the
         # parser above answers --help and argument errors at once (docs/architecture.md, rule 3's exception).
         from mjx_fable.cli import commands
 
-        return commands.run(args)
-    except (ConfigError, FileError, FileNotFoundError, FileExistsError) as e:
+        status = commands.run(args)
+        if "mjx_fable.cluster" in sys.modules:  # a run over several processes: all of them end together
+            sys.modules["mjx_fable.cluster"].finish(status)
+        return status
+    except (ConfigError, FileError, FileNotFoundError, FileExistsError, ClusterError) as e:
         print(f"mjx-fable {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_PEER_LOST if isinstance(e, PeerLost) else 2
     except KeyboardInterrupt:
         print(f"mjx-fable {args.command}: interrupted; {INTERRUPTED.get(args.command, 'nothing was written')}",
               file=sys.stderr)
@@ -208,6 +223,17 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"mjx-fable {args.command}: error: out of memory ({_first_line(e)}); lower {_to_lower(args)}", file=sys.stderr)
         return 2
+
+
+def join_cluster(args) -> None:
+    """A command given the cluster options joins its cluster (mjx_fable.cluster.initialize) before the
+    rest of the stack is imported: some modules make JAX arrays at import, and jax.distributed must start
+    before the first one."""
+    keys = ("coordinator", "num_processes", "process_id")
+    if getattr(args, "distributed", False) or any(getattr(args, k, None) is not None for k in keys):
+        from mjx_fable import cluster
+
+        cluster.initialize(args.coordinator, args.num_processes, args.process_id, auto=args.distributed)
 
 
 def _out_of_memory(e: BaseException) -> bool:

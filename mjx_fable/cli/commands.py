@@ -25,7 +25,8 @@ COMMANDS = {"evolve": evolve_cmd.cmd_evolve, "evaluate": evaluate_cmd.cmd_evalua
 def run(args) -> int:
     """Run the command `args.command` (mjx_fable.cli's parse): the environment it reads is checked first
     (MJX_FABLE_FAULT, the native physics' variables), then the compilation cache is turned on (unless
-    --no-cache), then the command runs."""
+    --no-cache), then the command runs (a command with the cluster options has joined its cluster
+    before this module was imported: mjx_fable.cli.main, `join_cluster`)."""
     files.fault_spec()
     physics.check_environment()
     if not args.no_cache:

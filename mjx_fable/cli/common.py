@@ -9,14 +9,16 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
+from mjx_fable import cluster
 from mjx_fable import config as config_lib
 
 def console(stderr: bool = True):
     """A rich Console on stderr (messages, progress) or stdout (tables). Outside a terminal (piped, in a
     file) it neither wraps nor truncates: tables at their full width, one line per message and progress
     event (rich would cut both at 80 columns there)."""
-    console = Console(stderr=stderr)
-    return console if console.is_terminal else Console(stderr=stderr, width=100_000, soft_wrap=True)
+    quiet = not cluster.current().writer  # a cluster's other processes print only their errors
+    console = Console(stderr=stderr, quiet=quiet)
+    return console if console.is_terminal else Console(stderr=stderr, width=100_000, soft_wrap=True, quiet=quiet)
 
 
 def progress_bar(console):

@@ -1,0 +1,113 @@
+"""One run over two processes (mjx_fable.cluster: jax.distributed, gloo collectives on this CPU): the same
+evolution as one process, one folder and one log (process 0's); a process killed mid-run ends the other
+with one line naming the way on, a resume over another number of processes is refused, and the resume
+over two finishes the run as if it had never stopped. Each process is a real `mjx-fable evolve`."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from mjx_fable import cli, cluster
+from mjx_fable.errors import EXIT_PEER_LOST
+
+# A short evolution with the cerebellum (its float32 learning loop is what a batch layout could move).
+TINY = ["name=tiny", "rollout.duration=0.4", "evolve.generations=3", "evolve.population=5", "evolve.n_runs=2",
+        "rollout.controller=pid+cerebellum", "cerebellum.max_rfs=8"]
+# The issue's bound on a generation's mean distance between layouts; on this CPU the two agree exactly
+# (native physics, each rollout alone; measured), so a split that mixed up rollouts fails it by far.
+MEAN_ATOL_M = 1e-3
+WAIT_S = 300  # a launch: imports, compiling, the run (both processes share the 2 cores)
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _launch(out, process_id: int, port: int, log, *extra, env=None):
+    cmd = [sys.executable, "-m", "mjx_fable.cli", "evolve", "--out", str(out), "--coordinator", f"127.0.0.1:{port}",
+           "--num-processes", "2", "--process-id", str(process_id), *extra, *TINY]
+    e = {**os.environ, cluster.HEARTBEAT_ENV: "5", **(env or {})}
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=e)
+
+
+def _pair(tmp_path, name, *extra, env1=None):
+    """Process 0 into tmp_path/name, process 1 told another folder (it must write none): (p0, p1, logs)."""
+    port = _port()
+    logs = (tmp_path / f"{name}_p0.log", tmp_path / f"{name}_p1.log")
+    h0, h1 = (open(p, "w") for p in logs)
+    p1 = _launch(tmp_path / f"{name}_not_written", 1, port, h1, *extra, env=env1)
+    p0 = _launch(tmp_path / name, 0, port, h0, *extra)
+    return p0, p1, logs
+
+
+def _means(folder):
+    return [json.loads(line)["mean_distance"] for line in (folder / "generations.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def alone(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cluster") / "one"
+    assert cli.main(["evolve", "--out", str(out), *TINY]) == 0
+    return out
+
+
+def test_two_processes_run_the_evolution_one_process_runs(alone, tmp_path):
+    p0, p1, (log0, log1) = _pair(tmp_path, "two")
+    assert p0.wait(WAIT_S) == 0 and p1.wait(WAIT_S) == 0, log0.read_text()[-2000:] + log1.read_text()[-2000:]
+    two = tmp_path / "two"
+    assert len(_means(two)) == len(_means(alone)) == 3
+    for a, b in zip(_means(alone), _means(two)):
+        assert abs(a - b) <= MEAN_ATOL_M, (_means(alone), _means(two))
+    best = [json.loads((f / "best_genome.json").read_text())["runs"] for f in (alone, two)]
+    assert [r["params"] for r in best[0]] == [r["params"] for r in best[1]]
+    # One folder, one log: process 1 wrote nothing and printed none of the command's lines.
+    assert not (tmp_path / "two_not_written").exists()
+    assert "mjx-fable" not in log1.read_text() and "gen   2" in log0.read_text()
+
+
+def test_a_killed_process_ends_the_other_and_the_run_resumes_over_two(alone, tmp_path):
+    # Process 1 is killed (SIGKILL) as it reaches its second generation's exchange.
+    p0, p1, (log0, _) = _pair(tmp_path, "run", env1={"MJX_FABLE_FAULT": "cluster:gather@2"})
+    assert p1.wait(WAIT_S) == -9
+    t_dead = time.monotonic()
+    assert p0.wait(60) == EXIT_PEER_LOST
+    assert time.monotonic() - t_dead < 60
+    errors = [line for line in log0.read_text().splitlines() if "error:" in line]
+    assert len(errors) == 1 and "resume the run with --resume and 2 processes" in errors[0].replace("Resume", "resume")
+    run = tmp_path / "run"
+    assert len(_means(run)) == 1  # the generation before the kill is safe
+    # Over one process the resume is refused (another split rounds differently), with the count to use.
+    assert cli.main(["evolve", "--out", str(run), "--resume"]) == 2
+    # Over two it finishes the run: the same generations as the run that never stopped.
+    q0, q1, (log0, log1) = _pair(tmp_path, "run", "--resume")
+    assert q0.wait(WAIT_S) == 0 and q1.wait(WAIT_S) == 0, log0.read_text()[-2000:] + log1.read_text()[-2000:]
+    for a, b in zip(_means(alone), _means(run), strict=True):
+        assert abs(a - b) <= MEAN_ATOL_M
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--coordinator", "127.0.0.1:1234"], "--num-processes, --process-id: needed with --coordinator"),
+    (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "--coordinator: expected HOST:PORT"),
+    (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], "--process-id: must lie in [0, 2)"),
+    (["--coordinator", "h:1", "--num-processes", "0", "--process-id", "0"], "--num-processes: must be >= 1"),
+])
+def test_bad_cluster_options_are_one_line(argv, message, capsys):
+    assert cli.main(["evolve", *argv, *TINY]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_shares_cover_every_rollout_once():
+    for n in (1, 5, 10, 11):
+        for procs in (1, 2, 3, 4):
+            parts = [cluster.Cluster(procs, i).part(n) for i in range(procs)]
+            covered = [k for lo, hi in parts for k in range(lo, hi)]
+            assert covered == list(range(n)), (n, procs, parts)
+            assert all(hi - lo <= cluster.Cluster(procs, 0).chunk(n) for lo, hi in parts)
