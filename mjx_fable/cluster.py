@@ -94,6 +94,8 @@ class Cluster:
         try:
             return call()
         except Exception as e:  # noqa: BLE001 - jax raises ValueError / JaxRuntimeError with gloo's message
+            with _report:  # this thread says it; the watchdog stays quiet
+                _finishing.set()
             first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
             raise PeerLost(f"process {self.process_id} of {self.num_processes}: another process went away while "
                            f"exchanging {what} ({first}); resume the run with --resume and {self.num_processes} "
@@ -101,7 +103,9 @@ class Cluster:
 
 
 LOCAL = Cluster()
-_finishing = threading.Event()  # set once every process has reached `finish`: the watchdog stands down
+_finishing = threading.Event()  # set once every process has reached `finish`, or the main thread reports a
+# lost peer itself: the watchdog stands down (under _report, so that one line is printed, not two)
+_report = threading.Lock()
 FINISH_TIMEOUT_S = 3600  # how long a process that is done waits for the others (process 0 still writing)
 
 
@@ -189,10 +193,13 @@ def watch(cl: Cluster, every_s: float = WATCH_EVERY_S) -> threading.Thread:
             if _finishing.is_set():
                 return
             if lost:
-                print(f"mjx-fable: error: process {', '.join(map(str, lost))} of {cl.num_processes} {why}; process "
-                      f"{cl.process_id} stops too. Resume the run with --resume and {cl.num_processes} processes "
-                      "(its last checkpoint is kept)", file=sys.stderr, flush=True)
-                os._exit(EXIT_PEER_LOST)
+                with _report:  # one line: the main thread may be saying it already (Cluster._exchange)
+                    if _finishing.is_set():
+                        return
+                    print(f"mjx-fable: error: process {', '.join(map(str, lost))} of {cl.num_processes} {why}; "
+                          f"process {cl.process_id} stops too. Resume the run with --resume and {cl.num_processes} "
+                          "processes (its last checkpoint is kept)", file=sys.stderr, flush=True)
+                    os._exit(EXIT_PEER_LOST)
             time.sleep(every_s)
 
     thread = threading.Thread(target=loop, name="mjx-fable-cluster-watch", daemon=True)

@@ -30,7 +30,6 @@ import numpy as np
 import optax
 from evosax import algorithms as evosax_algorithms
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from mujoco import mjx
 
 from mjx_fable import cluster as cluster_lib
 from mjx_fable import config as config_lib
@@ -303,7 +302,17 @@ def _local_part(problem: problem_lib.Problem, cl: cluster_lib.Cluster) -> tuple[
 def mjx_put(cfg: config_lib.ExperimentConfig):
     """The config's robot as one unbatched mjx.Model (each rollout of a flat evaluation writes its own
     variant into it)."""
-    return mjx.put_model(robot.load_model(cfg.robot))
+    return physics.put_model(robot.load_model(cfg.robot))
+
+
+def _strong(tree):
+    """`tree` with every weakly typed leaf made strong (same dtype; typed PRNG keys as they are)."""
+    def one(x):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) or not getattr(x, "weak_type", False):
+            return x
+        return jax.lax.convert_element_type(x, x.dtype)
+
+    return jax.tree.map(one, tree)
 
 
 def cluster_generation_fn(problems: dict[str, problem_lib.Problem], strategies: dict, cl: cluster_lib.Cluster):
@@ -317,7 +326,10 @@ def cluster_generation_fn(problems: dict[str, problem_lib.Problem], strategies: 
     names = list(problems)
     halves = {n: _ask_tell(problems[n], strategies[n]) for n in names}
     ask = jax.jit(lambda states: {n: halves[n][0](states[n]) for n in names})
-    tell = jax.jit(lambda states, asked, metrics: {n: halves[n][1](states[n], asked[n], metrics[n]) for n in names})
+    # The states come back strongly typed, as process 0's broadcast hands them over (numpy arrays): the
+    # programs then see one type signature from the first generation on and compile once.
+    tell = jax.jit(lambda states, asked, metrics: _strong(
+        {n: halves[n][1](states[n], asked[n], metrics[n]) for n in names}))
     parts = {n: _local_part(problems[n], cl) for n in names}
 
     def generation(states):

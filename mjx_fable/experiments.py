@@ -96,7 +96,7 @@ def evaluate_genome(
         base = robot.grid(vcfg.hip_damping, vcfg.noise_level, vcfg.friction)
         n_base = base.hip_damping.shape[0]  # = n_grid (robots paired with their noise, times frictions)
         variants = jax.tree.map(lambda a: jnp.concatenate([a] * repeats), base)  # repeat-major
-        model_b, in_axes = robot.batch_model(mjx.put_model(m), spec.index, variants)
+        model_b, in_axes = robot.batch_model(physics.put_model(m), spec.index, variants)
         with physics.device(spec.backend):
             metrics, _ = rollout.make_evaluate(spec, in_axes)(
                 *physics.to_device(spec.backend, (model_b, variants, params)), jax.random.key(seed))
@@ -397,7 +397,7 @@ def run_test(controllers: list[Controller], damping, noise, schedules: list[tupl
         variants = jax.tree.map(lambda a: a[rf_i], base)
         flat_params = jax.tree.map(lambda a: a[c_i], params)
         metrics, trace, engine = evaluate_rollouts(
-            spec, mjx.put_model(m), variants, flat_params, base_keys[rfn], max_batch, progress,
+            spec, physics.put_model(m), variants, flat_params, base_keys[rfn], max_batch, progress,
             cache_key=(cfg.robot, cfg.rollout, cfg.cerebellum, x64), shard=shard)
     r_i, f_i, n_i = rf_i // n_f, rf_i % n_f, rfn % n_n
     table = {

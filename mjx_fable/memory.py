@@ -85,7 +85,7 @@ def available_bytes(on_host: bool = False) -> int:
     them: GPUs) unless `on_host` (native physics beside an accelerator, or host-side arrays), else the host's."""
     if not on_host:
         try:
-            stats = jax.devices()[0].memory_stats()
+            stats = jax.local_devices()[0].memory_stats()  # this process's (a run over several: each its own)
         except Exception:  # CPU devices report none
             stats = None
         if stats and "bytes_limit" in stats:
@@ -97,7 +97,7 @@ def where(on_host: bool = False) -> str:
     """Words for the memory `available_bytes(on_host)` reads."""
     if on_host or jax.default_backend() == "cpu":
         return "on the host"
-    dev = jax.devices()[0]
+    dev = jax.local_devices()[0]
     return f"on the {getattr(dev, 'device_kind', str(dev))}"
 
 

@@ -54,7 +54,7 @@ def build_problem(cfg: config_lib.ExperimentConfig) -> Problem:
     is chosen once for a generation's batch (a config that names one keeps it); mjx.put_* commit to the
     default device, and a native run on a GPU machine keeps everything on the host."""
     m, spec = rollout_spec(cfg, generation_batch(cfg), cfg.evolve.shard, trace=False)
-    mx = physics.to_device(spec.backend, mjx.put_model(m))
+    mx = physics.to_device(spec.backend, physics.put_model(m))
     variants = evolution_variants(cfg)
     model_b, in_axes = robot.batch_model(mx, spec.index, variants)
     return Problem(

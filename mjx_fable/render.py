@@ -30,7 +30,6 @@ import imageio_ffmpeg
 import jax
 import mujoco
 import numpy as np
-from mujoco import mjx
 from PIL import Image, ImageDraw, ImageFont
 
 import mjx_fable
@@ -365,7 +364,7 @@ def genome_trace(cfg, x: np.ndarray, *, damping: float, noise: float, schedule, 
     variants = robot.stack_variants([variant])
     with physics.device(spec.backend):
         metrics, trace = rollout.make_evaluate_flat(spec)(
-            *physics.to_device(spec.backend, (mjx.put_model(m), variants, params)), jax.random.key(seed)[None])
+            *physics.to_device(spec.backend, (physics.put_model(m), variants, params)), jax.random.key(seed)[None])
     trace = {k: np.asarray(v)[0] for k, v in trace._asdict().items()}
     metrics = {k: np.asarray(v)[0].tolist() for k, v in metrics._asdict().items()}
     return trace, metrics

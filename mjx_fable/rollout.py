@@ -253,11 +253,11 @@ def make_spec(
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, 0)
     mujoco.mj_forward(m, d)
-    data0 = mjx.put_data(m, d)
+    data0 = physics.put_data(m, d)
     if jax.config.jax_enable_x64:
         # Under x64 (parity tests) mjx.step returns int64 contact indices where put_data made int32;
         # give the scan carry the step's own dtypes from the start.
-        out = jax.eval_shape(mjx.step, mjx.put_model(m), data0)
+        out = jax.eval_shape(mjx.step, physics.put_model(m), data0)
         data0 = jax.tree.map(lambda a, o: jnp.asarray(a, o.dtype), data0, out)
     backend = robot_cfg.backend
     return RolloutSpec(robot_cfg=robot_cfg, cfg=cfg, index=index, data0=data0,

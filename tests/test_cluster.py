@@ -1,7 +1,8 @@
 """One run over two processes (mjx_fable.cluster: jax.distributed, gloo collectives on this CPU): the same
 evolution as one process, one folder and one log (process 0's); a process killed mid-run ends the other
 with one line naming the way on, a resume over another number of processes is refused, and the resume
-over two finishes the run as if it had never stopped. Each process is a real `mjx-fable evolve`."""
+over two finishes the run as one process makes it. Each process is a real `mjx-fable evolve`; one test
+does all of it, so the pair is started twice, not four times (each start imports and compiles)."""
 
 import json
 import os
@@ -9,15 +10,19 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
 from mjx_fable import cli, cluster
 from mjx_fable.errors import EXIT_PEER_LOST
 
-# A short evolution with the cerebellum (its float32 learning loop is what a batch layout could move).
-TINY = ["name=tiny", "rollout.duration=0.4", "evolve.generations=3", "evolve.population=5", "evolve.n_runs=2",
-        "rollout.controller=pid+cerebellum", "cerebellum.max_rfs=8"]
+# A short sweep of the paper's two arms: PID alone and PID + cerebellum (whose float32 learning loop is what
+# a batch layout could move), each arm's rollouts split over the processes.
+SWEEP = str(Path(__file__).resolve().parents[1] / "configs" / "paper_both.yaml")
+ARMS = ("adapt_after_evo", "adapt_in_evo")
+TINY = ["--config", SWEEP, "rollout.duration=0.4", "evolve.generations=3", "evolve.population=5", "evolve.n_runs=2",
+        "cerebellum.max_rfs=8"]
 # The issue's bound on a generation's mean distance between layouts; on this CPU the two agree exactly
 # (native physics, each rollout alone; measured), so a split that mixed up rollouts fails it by far.
 MEAN_ATOL_M = 1e-3
@@ -48,7 +53,14 @@ def _pair(tmp_path, name, *extra, env1=None):
 
 
 def _means(folder):
-    return [json.loads(line)["mean_distance"] for line in (folder / "generations.jsonl").read_text().splitlines()]
+    """Per generation, both arms' mean distances (m)."""
+    per_arm = [[json.loads(line)["mean_distance"] for line in (folder / arm / "generations.jsonl").read_text().splitlines()]
+               for arm in ARMS]
+    return list(zip(*per_arm))
+
+
+def _best(folder):
+    return [[r["params"] for r in json.loads((folder / arm / "best_genome.json").read_text())["runs"]] for arm in ARMS]
 
 
 @pytest.fixture(scope="module")
@@ -58,23 +70,10 @@ def alone(tmp_path_factory):
     return out
 
 
-def test_two_processes_run_the_evolution_one_process_runs(alone, tmp_path):
-    p0, p1, (log0, log1) = _pair(tmp_path, "two")
-    assert p0.wait(WAIT_S) == 0 and p1.wait(WAIT_S) == 0, log0.read_text()[-2000:] + log1.read_text()[-2000:]
-    two = tmp_path / "two"
-    assert len(_means(two)) == len(_means(alone)) == 3
-    for a, b in zip(_means(alone), _means(two)):
-        assert abs(a - b) <= MEAN_ATOL_M, (_means(alone), _means(two))
-    best = [json.loads((f / "best_genome.json").read_text())["runs"] for f in (alone, two)]
-    assert [r["params"] for r in best[0]] == [r["params"] for r in best[1]]
-    # One folder, one log: process 1 wrote nothing and printed none of the command's lines.
-    assert not (tmp_path / "two_not_written").exists()
-    assert "mjx-fable" not in log1.read_text() and "gen   2" in log0.read_text()
-
-
-def test_a_killed_process_ends_the_other_and_the_run_resumes_over_two(alone, tmp_path):
-    # Process 1 is killed (SIGKILL) as it reaches its second generation's exchange.
-    p0, p1, (log0, _) = _pair(tmp_path, "run", env1={"MJX_FABLE_FAULT": "cluster:gather@2"})
+def test_two_processes_run_one_process_s_evolution_and_survive_a_kill(alone, tmp_path):
+    # Process 1 is killed (SIGKILL) as it reaches its second generation's first exchange (one per arm): process 0 ends with
+    # one line naming the way on, within a minute, the generation before the kill safe.
+    p0, p1, (log0, _) = _pair(tmp_path, "run", env1={"MJX_FABLE_FAULT": "cluster:gather@3"})
     assert p1.wait(WAIT_S) == -9
     t_dead = time.monotonic()
     assert p0.wait(60) == EXIT_PEER_LOST
@@ -82,14 +81,19 @@ def test_a_killed_process_ends_the_other_and_the_run_resumes_over_two(alone, tmp
     errors = [line for line in log0.read_text().splitlines() if "error:" in line]
     assert len(errors) == 1 and "resume the run with --resume and 2 processes" in errors[0].replace("Resume", "resume")
     run = tmp_path / "run"
-    assert len(_means(run)) == 1  # the generation before the kill is safe
+    assert len(_means(run)) == 1
     # Over one process the resume is refused (another split rounds differently), with the count to use.
     assert cli.main(["evolve", "--out", str(run), "--resume"]) == 2
-    # Over two it finishes the run: the same generations as the run that never stopped.
+    # Over two it finishes the run, and the run is the one a single process makes.
     q0, q1, (log0, log1) = _pair(tmp_path, "run", "--resume")
     assert q0.wait(WAIT_S) == 0 and q1.wait(WAIT_S) == 0, log0.read_text()[-2000:] + log1.read_text()[-2000:]
-    for a, b in zip(_means(alone), _means(run), strict=True):
-        assert abs(a - b) <= MEAN_ATOL_M
+    assert len(_means(run)) == len(_means(alone)) == 3
+    for a, b in zip(_means(alone), _means(run)):
+        assert max(abs(x - y) for x, y in zip(a, b)) <= MEAN_ATOL_M, (_means(alone), _means(run))
+    assert _best(alone) == _best(run)
+    # One folder, one log: process 1 wrote nothing and printed none of the command's lines.
+    assert not (tmp_path / "run_not_written").exists()
+    assert "mjx-fable" not in log1.read_text() and "adapt_in_evo  gen   2" in log0.read_text()
 
 
 @pytest.mark.parametrize("argv, message", [

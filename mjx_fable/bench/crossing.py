@@ -41,10 +41,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 from mujoco import rollout as mj_rollout
 
-from mjx_fable import files, robot
+from mjx_fable import files, physics, robot
 from mjx_fable import rollout as rollout_lib
 from mjx_fable.bench import common, throughput
 from mjx_fable.errors import ConfigError
@@ -71,7 +70,7 @@ class StillEngine:
 
 def _in_axes(s: common.Setup):
     """The in_axes tree of the problem's model batched over its variants (robot.batch_model)."""
-    return robot.batch_model(mjx.put_model(s.m), s.problem.spec.index, s.problem.variants)[1]
+    return robot.batch_model(physics.put_model(s.m), s.problem.spec.index, s.problem.variants)[1]
 
 
 def with_engine(s: common.Setup, engine) -> common.Setup:

@@ -39,7 +39,7 @@ from rich.console import Console
 from rich.table import Table
 
 from mjx_fable import config as config_lib
-from mjx_fable import evolve, files, genome, robot
+from mjx_fable import evolve, files, genome, physics, robot
 from mjx_fable import problem as problem_lib
 from mjx_fable.bench import common
 from mjx_fable.physics import native
@@ -109,7 +109,7 @@ def rollout_stats(s: common.Setup, batch: int, t_lower: float, t_compile: float,
 
 
 def bench_mjx_step(s: common.Setup, batch: int, repeats: int, seed: int) -> dict:
-    mx = mjx.put_model(s.m)
+    mx = physics.put_model(s.m)
     data0 = s.problem.spec.data0
     rng = np.random.default_rng(seed)
     phase = jnp.asarray(rng.uniform(0, 2 * np.pi, batch), jnp.float32)  # U(0, 2 pi) per robot

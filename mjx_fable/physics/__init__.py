@@ -157,10 +157,22 @@ def on_host(backend: str) -> bool:
 def device(backend: str):
     """A context that makes JAX create arrays and run programs where `backend` should run: the host CPU
     device for `on_host` backends, else the default device (a no-op)."""
-    return jax.default_device(jax.devices("cpu")[0]) if on_host(backend) else contextlib.nullcontext()
+    return jax.default_device(jax.local_devices(backend="cpu")[0]) if on_host(backend) else contextlib.nullcontext()
+
+
+def put_model(m: mujoco.MjModel):
+    """mjx.put_model on this process's first device. MJX's own default is `jax.devices()[0]`, which in a run
+    over several processes (mjx_fable.cluster) is process 0's device: another process's arrays would then
+    live on a device it cannot address (its eager ops crashed, measured). One process: the same device."""
+    return mjx_lib.put_model(m, device=jax.local_devices()[0])
+
+
+def put_data(m: mujoco.MjModel, d: mujoco.MjData):
+    """mjx.put_data on this process's first device (`put_model`)."""
+    return mjx_lib.put_data(m, d, device=jax.local_devices()[0])
 
 
 def to_device(backend: str, tree):
     """`tree` moved onto the device `device(backend)` runs on (unchanged where that is the default):
     arrays built before the choice (an mjx.Model put on the accelerator) follow the program."""
-    return jax.device_put(tree, jax.devices("cpu")[0]) if on_host(backend) else tree
+    return jax.device_put(tree, jax.local_devices(backend="cpu")[0]) if on_host(backend) else tree

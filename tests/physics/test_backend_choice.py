@@ -140,8 +140,11 @@ import jax
 import numpy as np
 dev0, host = jax.devices()
 # device 0 plays the accelerator (the default device), device 1 the host CPU device
-real_devices = jax.devices
+real_devices, real_local = jax.devices, jax.local_devices
 jax.devices = lambda backend=None: [host] if backend == "cpu" else real_devices(backend)
+# (the package places by this process's devices, physics.put_model / to_device: the same two here)
+jax.local_devices = lambda process_index=None, backend=None, host_id=None: (
+    [host] if backend == "cpu" else real_local(process_index, backend, host_id))
 jax.default_backend = lambda: "gpu"
 from mujoco import mjx
 from mjx_fable import config, evolve, experiments, robot, rollout
