@@ -174,6 +174,18 @@ def test_a_real_sigkill_in_mid_checkpoint_resumes_exactly(reference, tmp_path):
     assert content(out) == content(reference)
 
 
+def _inside_largest_member(npz) -> int:
+    """The offset of the middle byte of the largest array stored in an .npz (a zip)."""
+    import struct
+    import zipfile
+
+    with zipfile.ZipFile(npz) as z:
+        info = max(z.infolist(), key=lambda i: i.compress_size)
+    raw = npz.read_bytes()
+    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26:info.header_offset + 30])
+    return info.header_offset + 30 + name_len + extra_len + info.compress_size // 2
+
+
 def test_a_damaged_newest_checkpoint_falls_back_to_the_previous_one(reference, tmp_path, monkeypatch, kill_at, capsys):
     use_bowl(monkeypatch)
     cfg = config.load(None, STUB)
@@ -184,7 +196,7 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_previous_one(reference, t
     monkeypatch.delenv(files.FAULT_ENV)
     ck = out / "checkpoint.npz"
     data = bytearray(ck.read_bytes())
-    data[len(data) // 2] ^= 0xFF  # one flipped byte on disk
+    data[_inside_largest_member(ck)] ^= 0xFF  # one flipped byte on disk, in an array's bytes (not the zip's headers)
     ck.write_bytes(bytes(data))
     evolve.run(cfg, out, resume=True)
     assert "checkpoint" in (err := capsys.readouterr().err) and "using the previous one" in err
