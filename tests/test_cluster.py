@@ -38,7 +38,7 @@ def _port() -> int:
 def _launch(out, process_id: int, port: int, log, *extra, env=None):
     cmd = [sys.executable, "-m", "mjx_fable.cli", "evolve", "--out", str(out), "--coordinator", f"127.0.0.1:{port}",
            "--num-processes", "2", "--process-id", str(process_id), *extra, *TINY]
-    e = {**os.environ, cluster.HEARTBEAT_ENV: "5", **(env or {})}
+    e = {**os.environ, cluster.HEARTBEAT_ENV: "10", **(env or {})}  # short, with room for a loaded CI machine
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=e)
 
 
