@@ -10,9 +10,10 @@ states stay equal without being sent. Only process 0 (`Cluster.writer`) touches 
 reads a checkpoint on resume and sends the state to the others (`broadcast`), so the other hosts need
 no shared filesystem.
 
-A process that dies: jax.distributed's heartbeats notice it within `HEARTBEAT_S` (or $MJX_FABLE_HEARTBEAT_S), and `watch`'s thread
-on every other process prints one line naming it and ends that process (exit status `EXIT_PEER_LOST`);
-the run resumes from its last checkpoint (`--resume`, the same number of processes).
+A process that dies: jax.distributed's heartbeats notice it within `HEARTBEAT_S` (or
+$MJX_FABLE_HEARTBEAT_S), and `watch`'s thread on every other process prints one line naming it and ends
+that process (exit status `EXIT_PEER_LOST`); the run resumes from its last checkpoint (`--resume`, the
+same number of processes).
 
     cl = cluster.initialize(coordinator="node0:7777", num_processes=2, process_id=0)   # explicit
     cl = cluster.initialize(auto=True)            # the launcher's environment (SLURM, Open MPI, ...)
@@ -60,7 +61,7 @@ class Cluster:
     def part(self, n: int) -> tuple[int, int]:
         """This process's contiguous share [lo, hi) of n items: ceil(n / N) each, the last ones shorter
         (possibly empty)."""
-        chunk = -(-n // self.num_processes)
+        chunk = self.chunk(n)
         lo = min(n, self.process_id * chunk)
         return lo, min(n, lo + chunk)
 
@@ -87,7 +88,6 @@ class Cluster:
         got = self._exchange("process 0's state", lambda: multihost_utils.broadcast_one_to_all(raw, is_source=self.writer))
         out = [jax.random.wrap_key_data(jax.numpy.asarray(a)) if k else np.asarray(a) for a, k in zip(got, is_key)]
         return jax.tree.unflatten(treedef, out)
-
 
     def _exchange(self, what: str, call):
         """A collective; a peer that went away mid-way (gloo: connection closed) is one PeerLost line."""

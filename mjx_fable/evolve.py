@@ -287,22 +287,18 @@ def _local_part(problem: problem_lib.Problem, cl: cluster_lib.Cluster) -> tuple[
     lo, hi = cl.part(total)
     idx = np.minimum(np.arange(lo, lo + cl.chunk(total)), hi - 1 if hi > lo else total - 1)
     s_i, p_i, v_i = np.unravel_index(idx, shape)
-    model = physics.to_device(problem.spec.backend, mjx_put(problem.cfg))
+    # The unbatched model (each rollout writes its own variant into it) and this share's variants: the
+    # same every generation.
+    model = physics.to_device(problem.spec.backend, physics.put_model(robot.load_model(problem.cfg.robot)))
+    variants = jax.tree.map(lambda a: a[v_i], problem.variants)
     evaluate = rollout.make_evaluate_flat(problem.spec)
 
     def part(asked: _Asked) -> rollout.Metrics:
         keys = jax.vmap(lambda k: jax.random.split(k, n_var))(asked.keys)[s_i, v_i]
         params = jax.tree.map(lambda a: a[s_i, p_i], asked.params)
-        variants = jax.tree.map(lambda a: a[v_i], problem.variants)
         return evaluate(model, variants, params, keys)[0]
 
     return jax.jit(part), total
-
-
-def mjx_put(cfg: config_lib.ExperimentConfig):
-    """The config's robot as one unbatched mjx.Model (each rollout of a flat evaluation writes its own
-    variant into it)."""
-    return physics.put_model(robot.load_model(cfg.robot))
 
 
 def _strong(tree):

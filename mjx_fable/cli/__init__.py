@@ -36,7 +36,7 @@ def _path(text: str) -> Path:
 
 
 def cluster_options(sp) -> None:
-    """One run over several processes (mjx_fable.cluster, jax.distributed; docs/usage.md "Across a cluster")."""
+    """One run over several processes (mjx_fable.cluster, jax.distributed; docs/cluster.md)."""
     g = sp.add_argument_group("across processes and hosts (jax.distributed; start the same command in each)")
     g.add_argument("--distributed", action="store_true",
                    help="join the cluster the launcher describes (SLURM, Open MPI: jax's auto-detection)")
