@@ -30,6 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from mjx_fable import files
+
 ROOT = Path(__file__).resolve().parents[1]
 CONTROL_PERIOD = 0.02  # s, the default robot's
 
@@ -109,7 +111,7 @@ def main() -> None:
                         doc["results"].append(row)
                         print(f"controller B={b:3d} {controller:15s} {mode:4s} {row['ms_per_control_step']:.3f} ms/step",
                               flush=True)
-                        a.out.write_text(json.dumps(doc, indent=1))
+                        files.write_json(a.out, doc, indent=1)  # atomic: a failed write keeps the last
             elif part == "study":
                 for mode in modes:
                     args = ["--config", str(ROOT / "configs" / "paper_both.yaml"), "evolve.n_runs=10",
@@ -120,7 +122,7 @@ def main() -> None:
                            "s_per_generation": statistics.median(walls), "command_wall_s": time.perf_counter() - t0}
                     doc["results"].append(row)
                     print(f"study evolve (paper_both, S=10) {mode:4s} {row['s_per_generation']:.1f} s/generation", flush=True)
-                    a.out.write_text(json.dumps(doc, indent=1))
+                    files.write_json(a.out, doc, indent=1)  # atomic: a failed write keeps the last
             else:
                 sys.exit(f"--part: unknown {part!r} (controller, study)")
     finally:
@@ -134,7 +136,7 @@ def main() -> None:
                 ratio = by[(mode, b, "pid+cerebellum")] / by[(mode, b, "pid")]
                 doc.setdefault("cerebellum_over_pid", {})[f"{mode} B={b}"] = ratio
                 print(f"PID + cerebellum / PID alone, {mode}, B={b}: {ratio:.2f}x")
-    a.out.write_text(json.dumps(doc, indent=1))
+    files.write_json(a.out, doc, indent=1)  # atomic: a failed write keeps the last
 
 
 if __name__ == "__main__":

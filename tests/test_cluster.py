@@ -70,7 +70,7 @@ def alone(tmp_path_factory):
     return out
 
 
-def test_two_processes_run_one_process_s_evolution_and_survive_a_kill(alone, tmp_path):
+def test_two_processes_run_one_process_s_evolution_and_survive_a_kill(alone, tmp_path, capsys):
     # Process 1 is killed (SIGKILL) as it reaches its second generation's first exchange (one per arm): process 0 ends with
     # one line naming the way on, within a minute, the generation before the kill safe.
     p0, p1, (log0, _) = _pair(tmp_path, "run", env1={"MJX_FABLE_FAULT": "cluster:gather@3"})
@@ -83,7 +83,9 @@ def test_two_processes_run_one_process_s_evolution_and_survive_a_kill(alone, tmp
     run = tmp_path / "run"
     assert len(_means(run)) == 1
     # Over one process the resume is refused (another split rounds differently), with the count to use.
+    capsys.readouterr()
     assert cli.main(["evolve", "--out", str(run), "--resume"]) == 2
+    assert "started over 2 process(es) and is resumed over 1" in capsys.readouterr().err
     # Over two it finishes the run, and the run is the one a single process makes.
     q0, q1, (log0, log1) = _pair(tmp_path, "run", "--resume")
     assert q0.wait(WAIT_S) == 0 and q1.wait(WAIT_S) == 0, log0.read_text()[-2000:] + log1.read_text()[-2000:]
@@ -106,6 +108,12 @@ def test_bad_cluster_options_are_one_line(argv, message, capsys):
     assert cli.main(["evolve", *argv, *TINY]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+
+
+def test_a_malformed_heartbeat_is_one_line(monkeypatch, capsys):
+    monkeypatch.setenv(cluster.HEARTBEAT_ENV, "soon")
+    assert cli.main(["evolve", "--coordinator", "h:1", "--num-processes", "2", "--process-id", "0", *TINY]) == 2
+    assert f"{cluster.HEARTBEAT_ENV}: expected whole seconds >= 2, got 'soon'" in capsys.readouterr().err
 
 
 def test_shares_cover_every_rollout_once():

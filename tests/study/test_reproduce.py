@@ -363,7 +363,9 @@ def test_a_study_yaml_written_before_a_key_existed_reads_as_it_ran():
                             / "study.yaml", scale="paper")
     assert old.study.selection == "paper" and old.study.select_repeats == 1
     assert {cfg.cerebellum.lwpr_inputs for _, cfg in old.sweep.arms} == {"measured"}
+    assert {cfg.cerebellum.output_ramp for _, cfg in old.sweep.arms} == {0.0}  # u_im in full from the start
     new = study_config.load_study()
+    assert new.sweep.arm("adapt_in_evo").cerebellum.output_ramp == 5.0
     assert new.study.selection == "repeats" and new.sweep.arm("adapt_in_evo").cerebellum.lwpr_inputs == "desired"
     dumped = yaml.safe_load(study_config.dump_study(new))
     assert dumped["study"]["selection"] == "repeats" and dumped["arms"]["adapt_in_evo"]["cerebellum"]["lwpr_inputs"] == "desired"
