@@ -19,15 +19,30 @@ same number of processes).
     cl = cluster.initialize(auto=True)            # the launcher's environment (SLURM, Open MPI, ...)
     lo, hi = cl.part(n)                           # this process's rollouts of n
     full = cl.gather(local_tree, n)               # every process's parts, in order, on every process
+
+Two ways to run a command over a cluster:
+- **Every process runs the command** (`evolve`): the same code on every process, each evaluating its
+  share of every generation (SPMD); the commands's own code skips the writes on processes other than 0.
+- **Process 0 leads, the others serve** (`reproduce`, `evaluate`): process 0 alone runs the command
+  (its stages read and write the folder, draw the figures) inside `lead()`; the others wait in `serve()`.
+  A function marked `@shared` that process 0 calls there (a test's rollouts, a study's evolution) is sent
+  to them first, through jax.distributed's key-value store (pickled: the processes of one cluster trust
+  each other), and every process runs it, each its share of its rollouts; when the command ends, process
+  0 tells them to stop with its exit status. The others need no shared filesystem: a shared call carries
+  its data (genomes, configs), never a path to read.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import os
+import pickle
 import sys
 import threading
 import time
+from typing import Callable
 
 import jax
 import numpy as np
@@ -35,7 +50,7 @@ from jax._src import distributed as jax_distributed  # its coordination client: 
 from jax.experimental import multihost_utils
 
 from mjx_fable import files
-from mjx_fable.errors import EXIT_PEER_LOST, ClusterError, PeerLost  # noqa: F401  (re-exported)
+from mjx_fable.errors import EXIT_PEER_LOST, ClusterError, ConfigError, FileError, PeerLost  # noqa: F401  (re-exported)
 
 HEARTBEAT_S = 20  # seconds without a heartbeat before a process counts as dead (jax.distributed)
 HEARTBEAT_ENV = "MJX_FABLE_HEARTBEAT_S"  # overrides HEARTBEAT_S (an integer >= 2; tests use a short one)
@@ -69,13 +84,13 @@ class Cluster:
         """The size every process's share is padded to (`gather` needs equal shapes)."""
         return -(-n // self.num_processes)
 
-    def gather(self, tree, n: int):
+    def gather(self, tree, n: int, what: str = "the generation's results"):
         """Every process's share of a pytree with leading axis `chunk(n)` (padded), concatenated in process
-        order and cut to n, on every process (numpy)."""
+        order and cut to n, on every process (numpy); `what` names it in the line of a lost process."""
         if not self.active:
             return jax.tree.map(lambda a: np.asarray(a)[:n], tree)
         files.fault("cluster:gather")  # the test hook (files.FAULT_ENV): a process killed before its share is sent
-        full = self._exchange("the generation's results", lambda: multihost_utils.process_allgather(tree, tiled=True))
+        full = self._exchange(what, lambda: multihost_utils.process_allgather(tree, tiled=True))
         return jax.tree.map(lambda a: np.asarray(a)[:n], full)
 
     def broadcast(self, tree):
@@ -98,11 +113,16 @@ class Cluster:
                 _finishing.set()
             first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
             raise PeerLost(f"process {self.process_id} of {self.num_processes}: another process went away while "
-                           f"exchanging {what} ({first}); resume the run with --resume and {self.num_processes} "
-                           "processes (its last checkpoint is kept)") from None
+                           f"exchanging {what} ({first})") from None
 
 
 LOCAL = Cluster()
+TASK_KEY = "mjx-fable/task/{}"  # process 0's n-th call to the serving processes (the key-value store)
+WAIT_SLICE_MS = 2000  # a serving process waits for its next call in slices (a Ctrl-C is seen between them)
+RESUME_HINT = "resume the run with --resume and {n} processes (its last checkpoint is kept)"  # (evolve's)
+# Process 0 inside `lead`: .on, .sent (calls sent), .depth (shared calls open), .broken. Ambient on purpose:
+# the shared calls sit deep in a command's stages, which know nothing of the cluster they run on.
+_lead = threading.local()
 _finishing = threading.Event()  # set once every process has reached `finish`, or the main thread reports a
 # lost peer itself: the watchdog stands down (under _report, so that one line is printed, not two)
 _report = threading.Lock()
@@ -146,12 +166,13 @@ def heartbeat_s() -> int:
 
 
 def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
-               auto: bool = False) -> Cluster:
+               auto: bool = False, resume_hint: str = RESUME_HINT) -> Cluster:
     """Join the cluster (jax.distributed.initialize) before anything touches a JAX device, and start the
     watchdog. Explicit: all of coordinator / num_processes / process_id; `auto`: the launcher's
     environment (jax's cluster detection: SLURM, Open MPI, ...). A 1-process cluster stays LOCAL.
     CPU collectives go over gloo; the runtime is made recoverable so a peer's death reaches `watch`
-    instead of aborting this process mid-write."""
+    instead of aborting this process mid-write. `resume_hint`: how the command continues after a lost
+    process ("{n}": the number of processes), for the watchdog's line."""
     check_args(coordinator, num_processes, process_id)
     heartbeat = heartbeat_s()
     if not auto and coordinator is None:
@@ -171,11 +192,122 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         raise ClusterError(f"could not join the cluster {where}: {first[:300]}") from None
     cl = current()
     if cl.active:
-        watch(cl)
+        watch(cl, resume_hint=resume_hint)
     return cl
 
 
-def watch(cl: Cluster, every_s: float = WATCH_EVERY_S) -> threading.Thread:
+def shared(fn: Callable) -> Callable:
+    """Mark `fn` as a call every process of a led command makes (module docstring): called by process 0
+    inside `lead`, it is first sent to the serving processes, which run it too. Its arguments must be
+    picklable data (callables among them, e.g. a progress display, reach the others as None); its
+    rollouts are split over the processes by the code it calls (experiments.evaluate_rollouts, the
+    evolution's generations). Anywhere else (one process, or every process running the command) it is
+    `fn` itself."""
+    name = (fn.__module__, fn.__qualname__)
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        if not getattr(_lead, "on", False) or _lead.depth:
+            return fn(*args, **kwargs)
+        _send(("call", name, _without_callables(args), _without_callables(kwargs)))
+        _lead.depth += 1
+        try:
+            return fn(*args, **kwargs)
+        except BaseException:
+            _lead.broken = True  # the others may be inside this call's exchanges: no "stop" can reach them
+            raise
+        finally:
+            _lead.depth -= 1
+
+    call.shared_call = True  # what `serve` runs, and nothing else
+    return call
+
+
+def _without_callables(obj):
+    if isinstance(obj, tuple):
+        return tuple(None if callable(a) else a for a in obj)
+    return {k: None if callable(v) else v for k, v in obj.items()}
+
+
+def _send(message) -> None:
+    """Process 0: the next message to the serving processes."""
+    client = jax_distributed.global_state.client
+    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+    cl = current()
+    try:
+        client.key_value_set_bytes(TASK_KEY.format(_lead.sent), data)
+    except Exception as e:  # noqa: BLE001 - the coordination service's error, as one line
+        raise PeerLost(f"process 0 of {cl.num_processes}: could not reach the other processes "
+                       f"({(str(e).splitlines() or [type(e).__name__])[0][:200]})") from None
+    _lead.sent += 1
+
+
+@contextlib.contextmanager
+def lead(cl: Cluster | None = None):
+    """Process 0's side of a led command (module docstring): the @shared calls inside are sent to the
+    serving processes; when the block ends they are told to stop with its status (0, or the status of
+    the error leaving it: 130 for a Ctrl-C, 2 for a ConfigError and the like, 1 otherwise). An error
+    inside a shared call sends nothing: the others may be waiting in its exchanges, and they stop when
+    process 0 has gone (its watchdog line)."""
+    cl = current() if cl is None else cl
+    if not cl.active or not cl.writer:
+        raise ClusterError("lead(): process 0 of a cluster only")
+    _lead.on, _lead.sent, _lead.depth, _lead.broken = True, 0, 0, False
+    status = 0
+    try:
+        yield
+    except KeyboardInterrupt:
+        status = 130
+        raise
+    except (ConfigError, FileError, FileNotFoundError, FileExistsError, ClusterError) as e:  # the CLI's one-line errors
+        status = EXIT_PEER_LOST if isinstance(e, PeerLost) else 2
+        raise
+    except BaseException:
+        status = 1
+        raise
+    finally:
+        _lead.on = False
+        if not _lead.broken and status != EXIT_PEER_LOST:
+            try:
+                _send(("stop", status))
+            except PeerLost:
+                pass  # the others have gone already (the watchdog has said so)
+
+
+def serve(cl: Cluster | None = None) -> int:
+    """The serving processes' side of a led command (module docstring): run every call process 0 sends,
+    in order, until it says stop; returns its exit status. An error in a call leaves this process (its
+    line is printed where this process prints); process 0 then stops at its next exchange."""
+    cl = current() if cl is None else cl
+    client = jax_distributed.global_state.client
+    n = 0
+    while True:
+        message = pickle.loads(_receive(client, TASK_KEY.format(n)))
+        n += 1
+        if message[0] == "stop":
+            return int(message[1])
+        _, (module, qualname), args, kwargs = message
+        fn = sys.modules.get(module)
+        for part in qualname.split("."):
+            fn = getattr(fn, part, None)
+        if not getattr(fn, "shared_call", False):
+            raise ClusterError(f"process {cl.process_id}: process 0 sent a call of {module}.{qualname}, which is not "
+                               "a shared call of this mjx_fable (are all processes running the same version?)")
+        fn.__wrapped__(*args, **kwargs)
+
+
+def _receive(client, key: str) -> bytes:
+    """Wait for process 0's message under `key` (in slices: the watchdog ends this process if process 0
+    dies meanwhile)."""
+    while True:
+        try:
+            return client.blocking_key_value_get_bytes(key, WAIT_SLICE_MS)
+        except Exception as e:  # noqa: BLE001 - DEADLINE_EXCEEDED: not sent yet
+            if "DEADLINE_EXCEEDED" not in str(e) and "deadline" not in str(e).lower():
+                raise
+
+
+def watch(cl: Cluster, every_s: float = WATCH_EVERY_S, resume_hint: str = RESUME_HINT) -> threading.Thread:
     """A daemon thread that asks the coordination service which processes are alive every `every_s` s
     (a barrier among the live ones) and, once one has stopped sending heartbeats, prints one line and
     ends this process with EXIT_PEER_LOST."""
@@ -197,8 +329,7 @@ def watch(cl: Cluster, every_s: float = WATCH_EVERY_S) -> threading.Thread:
                     if _finishing.is_set():
                         return
                     print(f"mjx-fable: error: process {', '.join(map(str, lost))} of {cl.num_processes} {why}; "
-                          f"process {cl.process_id} stops too. Resume the run with --resume and {cl.num_processes} "
-                          "processes (its last checkpoint is kept)", file=sys.stderr, flush=True)
+                          f"process {cl.process_id} stops too; {resume_hint.format(n=cl.num_processes)}", file=sys.stderr, flush=True)
                     os._exit(EXIT_PEER_LOST)
             time.sleep(every_s)
 

@@ -547,6 +547,7 @@ def run(
         return _run_arms([runfolder.Arm("", cfg, out)], out, resume, lambda: None, report, extend, started=started)[""]
 
 
+@cluster_lib.shared  # a study's evolution: every process of a led `reproduce` runs it (mjx_fable.cluster)
 def run_sweep(
     sweep: config_lib.SweepConfig,
     out: str | Path,

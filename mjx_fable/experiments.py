@@ -28,7 +28,7 @@ from mujoco import mjx
 from mjx_fable import config as config_lib
 
 from mjx_fable import study_config
-from mjx_fable import files, genome, memory, physics, robot, rollout
+from mjx_fable import cluster, files, genome, memory, physics, robot, rollout
 from mjx_fable import problem as problem_lib
 
 
@@ -84,31 +84,15 @@ def evaluate_genome(
         raise config_lib.ConfigError(str(e)) from None
     gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
     x, record = load_genome(genome_path, gspec, run)
-    with _enable_x64(x64):
-        dtype = jnp.float64 if x64 else jnp.float32
-        params = jax.tree.map(lambda a: a[None], problem_lib.physical_to_params(cfg, gspec, jnp.asarray(x, dtype)))
-        n_grid = len(vcfg.hip_damping) * len(vcfg.friction)
-        m, spec = problem_lib.rollout_spec(cfg, repeats * n_grid)  # one call: every rollout at once
-        memory.check("--repeats", f"{repeats:,} repeats x {n_grid} robots x frictions in one call", repeats * n_grid,
-                     memory.rollout_bytes(spec), physics.on_host(spec.backend),
-                     "--repeats (or the robots and frictions: --damping, --noise, --friction)",
-                     parts=memory.rollout_parts(spec))
-        base = robot.grid(vcfg.hip_damping, vcfg.noise_level, vcfg.friction)
-        n_base = base.hip_damping.shape[0]  # = n_grid (robots paired with their noise, times frictions)
-        variants = jax.tree.map(lambda a: jnp.concatenate([a] * repeats), base)  # repeat-major
-        model_b, in_axes = robot.batch_model(physics.put_model(m), spec.index, variants)
-        with physics.device(spec.backend):
-            metrics, _ = rollout.make_evaluate(spec, in_axes)(
-                *physics.to_device(spec.backend, (model_b, variants, params)), jax.random.key(seed))
-        metrics = jax.tree.map(lambda a: np.asarray(a[0]).reshape((repeats, n_base) + a.shape[2:]), metrics)
-
+    (hip_damping, noise_level, friction0), metrics = evaluate_physical(cfg, np.asarray(x), vcfg, repeats, seed, x64)
+    n_base = hip_damping.shape[0]
     rows = []
     for i in range(n_base):
         rows.append(
             {
-                "hip_damping": float(base.hip_damping[i]),
-                "noise_level": float(base.noise_level[i]),
-                "friction": float(base.friction_values[i, 0]),
+                "hip_damping": float(hip_damping[i]),
+                "noise_level": float(noise_level[i]),
+                "friction": float(friction0[i]),
                 "distance_mean": float(np.mean(metrics.distance[:, i])),
                 "distance_std": float(np.std(metrics.distance[:, i])),
                 "distance_min": float(np.min(metrics.distance[:, i])),
@@ -131,6 +115,35 @@ def evaluate_genome(
         "dtype": "float64" if x64 else "float32",
         "rows": rows,
     }
+
+
+@cluster.shared
+def evaluate_physical(cfg: config_lib.ExperimentConfig, x: np.ndarray, vcfg: config_lib.VariantsConfig, repeats: int,
+                      seed: int, x64: bool) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], rollout.Metrics]:
+    """One genome's physical parameters `x` on the grid of `vcfg` (robots paired with their noise, times
+    frictions) x `repeats`, in one call (over a cluster: each process its share): ((hip_damping,
+    noise_level, first friction) per grid cell, numpy Metrics with leading shape (repeats, cells)).
+    Rollout b (repeat-major) draws its encoder noise from split(key(seed), repeats * cells)[b]."""
+    with _enable_x64(x64):
+        dtype = jnp.float64 if x64 else jnp.float32
+        gspec = genome.genome_spec(evolve_pid=cfg.evolve.evolve_pid)
+        one = problem_lib.physical_to_params(cfg, gspec, jnp.asarray(x, dtype))
+        n_grid = len(vcfg.hip_damping) * len(vcfg.friction)
+        n = repeats * n_grid
+        m, spec = problem_lib.rollout_spec(cfg, n, trace=False)  # one call: every rollout at once
+        memory.check("--repeats", f"{repeats:,} repeats x {n_grid} robots x frictions in one call", n,
+                     memory.rollout_bytes(spec), physics.on_host(spec.backend),
+                     "--repeats (or the robots and frictions: --damping, --noise, --friction)",
+                     parts=memory.rollout_parts(spec))
+        base = robot.grid(vcfg.hip_damping, vcfg.noise_level, vcfg.friction)
+        n_base = base.hip_damping.shape[0]  # = n_grid (robots paired with their noise, times frictions)
+        variants = jax.tree.map(lambda a: jnp.concatenate([a] * repeats), base)  # repeat-major
+        params = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), one)
+        keys = jax.random.split(jax.random.key(seed), n)
+        metrics, _, _ = evaluate_rollouts(spec, physics.put_model(m), variants, params, keys, max_batch=n)
+    metrics = jax.tree.map(lambda a: np.asarray(a).reshape((repeats, n_base) + a.shape[1:]), metrics)
+    cells = (np.asarray(base.hip_damping), np.asarray(base.noise_level), np.asarray(base.friction_values[:, 0]))
+    return cells, metrics
 
 
 # ---------------------------------------------------------------------------------------------
@@ -273,9 +286,9 @@ def _setting_evaluator(robot_cfg, rollout_cfg, cerebellum_cfg, x64: bool, backen
 
 
 def batch_shardings():
-    """(split, replicated): NamedShardings over a 1-D mesh of all `jax.devices()` that split a leading
-    batch axis, or replicate."""
-    mesh = Mesh(np.asarray(jax.devices()), ("batch",))
+    """(split, replicated): NamedShardings over a 1-D mesh of this process's devices (`jax.local_devices()`,
+    all of them in a run of one process) that split a leading batch axis, or replicate."""
+    mesh = Mesh(np.asarray(jax.local_devices()), ("batch",))
     return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
 
 
@@ -297,15 +310,37 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     the same shape and compiles once. Returns `Rollouts` (numpy Metrics, Trace | None with leading
     axis B, and the engine's name).
 
-    shard: each chunk is split over all of `jax.devices()` (the chunk then is max_batch or auto_batch
-    per device, rounded to a multiple of the device count); the program is the same, XLA partitions it.
+    shard: each chunk is split over all of this process's devices (`jax.local_devices()`; the chunk then
+    is max_batch or auto_batch per device, rounded to a multiple of the device count); the program is the
+    same, XLA partitions it.
+
+    Over a cluster of processes (mjx_fable.cluster; every process calls this with the same arguments),
+    each process evaluates its contiguous share of the B rollouts as above, and gets every share back
+    (`Cluster.gather`): a rollout keeps its variant, params and key, so the results are those of one
+    process, up to the float32 batch effect below.
 
     In float64 the results do not depend on the chunking (tested at 1e-8); in float32 a walking robot's
     rollout depends on the batch it is computed in at the rounding level, amplified by the chaos of
     contacts (module docstring), so a different chunk size gives statistically equal, not equal, results.
     """
+    cl = cluster.current()
+    if cl.active:  # each process its contiguous share (padded to equal shapes), then every share on every process
+        n = int(keys.shape[0])
+        lo, size = cl.process_id * cl.chunk(n), cl.chunk(n)
+        idx = np.minimum(np.arange(lo, lo + size), n - 1)
+        take = lambda a: a[idx]  # noqa: E731
+        report = None if progress is None else (lambda done, _: progress(min(n, round(done / size * n)), n))
+        local = _evaluate_local(spec, model, jax.tree.map(take, variants), jax.tree.map(take, params), keys[idx],
+                                max_batch, report, cache_key, shard)
+        metrics, trace = cl.gather((local.metrics, local.trace), n, "the rollouts' results")
+        return Rollouts(metrics, trace, local.physics)
+    return _evaluate_local(spec, model, variants, params, keys, max_batch, progress, cache_key, shard)
+
+
+def _evaluate_local(spec, model, variants, params, keys, max_batch, progress, cache_key, shard) -> Rollouts:
+    """evaluate_rollouts in this process, on its own devices."""
     n = int(keys.shape[0])
-    n_dev = jax.device_count() if shard else 1
+    n_dev = jax.local_device_count() if shard else 1
     chunk = int(max_batch) if max_batch else auto_batch(spec, -(-n // n_dev))
     chunk = max(1, min(chunk, -(-n // n_dev))) * n_dev  # per device, times the devices
     _check_chunk(spec if shard else rollout.for_call(spec, chunk), chunk // n_dev, max_batch)
@@ -353,6 +388,7 @@ def robot_population(n: int, seed: int, damping_range=robot.PERTURBED_DAMPING,
     return np.asarray(d, np.float64), np.asarray(z, np.float64)
 
 
+@cluster.shared
 def run_test(controllers: list[Controller], damping, noise, schedules: list[tuple[tuple[float, float], ...]],
              ground_labels: list, repeats: int, duration: float, window: tuple[float, float], seed: int,
              trace_every: int = 0, max_batch: int = 0, x64: bool = False,

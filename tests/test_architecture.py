@@ -72,7 +72,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
 
 # "module:function" -> why its import cannot be at the top.
 IMPORT_EXCEPTIONS: dict[str, str] = {
-    "mjx_fable.cli:main": "the command line answers --help and argument errors in a fraction of a second: "
+    "mjx_fable.cli:_main": "the command line answers --help and argument errors in a fraction of a second: "
                           "mjx_fable.cli.commands (jax, MuJoCo, pandas, matplotlib: 5-10 s) is imported only once the "
                           "arguments parse, for the command that runs (issue 26)",
     "mjx_fable.cli:join_cluster": "the same start-up time, and jax.distributed must start before the stack's "
@@ -417,11 +417,11 @@ def test_the_rules_catch_what_they_are_for(tmp_path):
     assert "mjx_fable.stray: in no layer of tests/test_architecture.py's LAYERS" in up
     assert any(u.startswith("mjx_fable.robot:1 imports mjx_fable.config, a higher layer") for u in up)
     assert imports_in_functions(pkg) == ["mjx_fable.config:5 imports mjx_fable.study inside f()"]
-    # The one exception covers exactly its function: cli.main may import its commands late, any other
+    # The one exception covers exactly its function: cli._main may import its commands late, any other
     # function of cli may not.
-    (pkg / "cli.py").write_text("def main():\n    from mjx_fable import config\n\n"
+    (pkg / "cli.py").write_text("def _main():\n    from mjx_fable import config\n\n"
                                 "def other():\n    from mjx_fable import config\n")
-    assert "mjx_fable.cli:main" in IMPORT_EXCEPTIONS
+    assert "mjx_fable.cli:_main" in IMPORT_EXCEPTIONS
     assert [f for f in imports_in_functions(pkg) if f.startswith("mjx_fable.cli")] == [
         "mjx_fable.cli:5 imports mjx_fable.config inside other()"]
     state = mutable_state(pkg)

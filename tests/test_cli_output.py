@@ -13,7 +13,8 @@ import pandas as pd
 import pytest
 
 from _stubs import bowl, stub_problem
-from mjx_fable import bench, cli, experiments, robot, study_config
+from mjx_fable import bench, cli, cluster, experiments, robot, study_config
+from mjx_fable.cli import commands
 from mjx_fable import problem as problem_lib
 from mjx_fable.study import reproduce
 
@@ -134,4 +135,8 @@ def test_help_names_what_each_option_does():
     assert cli.SCALES == study_config.SCALES and cli.BENCH_PARTS == bench.PARTS
     assert cli.NOMINAL_DAMPING == robot.NOMINAL_DAMPING and acts["render"]["damping"].default == robot.NOMINAL_DAMPING
     assert acts["bench"]["part"].choices == [*bench.PARTS, "all"]
+    # The simulating commands take the cluster options, each with its way on after a lost process; the ones
+    # process 0 leads are the rest of them (commands.LED).
+    simulating = {name for name, a in acts.items() if "coordinator" in a}
+    assert simulating == set(cli.RESUME) == {"evolve", *commands.LED} and cli.RESUME["evolve"] == cluster.RESUME_HINT
     assert ".gif" in acts["render"]["out"].help and "12.5" in acts["render"]["out"].help

@@ -35,20 +35,21 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _launch(out, process_id: int, port: int, log, *extra, env=None):
-    cmd = [sys.executable, "-m", "mjx_fable.cli", "evolve", "--out", str(out), "--coordinator", f"127.0.0.1:{port}",
-           "--num-processes", "2", "--process-id", str(process_id), *extra, *TINY]
+def _launch(command, out, process_id: int, port: int, log, *extra, env=None):
+    where = [] if command == ("evaluate",) else ["--out", str(out)]  # (evaluate writes only its --json)
+    cmd = [sys.executable, "-m", "mjx_fable.cli", *command, *where, "--coordinator", f"127.0.0.1:{port}",
+           "--num-processes", "2", "--process-id", str(process_id), *extra]
     e = {**os.environ, cluster.HEARTBEAT_ENV: "10", **(env or {})}  # short, with room for a loaded CI machine
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=e)
 
 
-def _pair(tmp_path, name, *extra, env1=None):
+def _pair(tmp_path, name, *extra, env1=None, command=("evolve",), args=TINY):
     """Process 0 into tmp_path/name, process 1 told another folder (it must write none): (p0, p1, logs)."""
     port = _port()
     logs = (tmp_path / f"{name}_p0.log", tmp_path / f"{name}_p1.log")
     h0, h1 = (open(p, "w") for p in logs)
-    p1 = _launch(tmp_path / f"{name}_not_written", 1, port, h1, *extra, env=env1)
-    p0 = _launch(tmp_path / name, 0, port, h0, *extra)
+    p1 = _launch(command, tmp_path / f"{name}_not_written", 1, port, h1, *extra, *args, env=env1)
+    p0 = _launch(command, tmp_path / name, 0, port, h0, *extra, *args)
     return p0, p1, logs
 
 
@@ -123,3 +124,67 @@ def test_shares_cover_every_rollout_once():
             covered = [k for lo, hi in parts for k in range(lo, hi)]
             assert covered == list(range(n)), (n, procs, parts)
             assert all(hi - lo <= cluster.Cluster(procs, 0).chunk(n) for lo, hi in parts)
+
+
+# `reproduce` over two processes: process 0 runs the stages, process 1 serves their rollouts (cluster.lead /
+# serve). The tiny study of tests/study/test_reproduce.py up to the selection (the evolution, then the tests'
+# path: experiments.run_test), videos off.
+STUDY = ["--scale", "quick", "evolve.generations=2", "evolve.population=4", "rollout.duration=0.5", "cerebellum.max_rfs=8",
+         "study.select_top=2", "study.select_repeats=2", "study.max_batch=4", "study.trace_every=5", "study.video_runs=0",
+         "--until", "select"]
+# A selection score is a mean of float32 distances whose batch differs between one process and two (each
+# process its share): they agree to ~1e-8 m here (measured); a split that mixed up rollouts moves them by mm.
+SCORE_ATOL_M = 1e-6
+
+
+def _winners(folder):
+    return json.loads((folder / "select" / "winners.json").read_text())
+
+
+def test_reproduce_over_two_processes_is_one_process_s_study_and_survives_a_kill(tmp_path, capsys):
+    one = tmp_path / "one"
+    assert cli.main(["reproduce", "--out", str(one), *STUDY]) == 0
+    capsys.readouterr()
+    # Process 1 killed at its first exchange after the evolution (2 generations x 2 arms): the selection's rollouts.
+    p0, p1, (log0, _) = _pair(tmp_path, "run", env1={"MJX_FABLE_FAULT": "cluster:gather@5"}, command=("reproduce",),
+                              args=STUDY)
+    assert p1.wait(WAIT_S) == -9
+    assert p0.wait(60) == EXIT_PEER_LOST
+    errors = [line for line in log0.read_text().splitlines() if "error:" in line]
+    assert len(errors) == 1 and "rollouts' results" in errors[0], errors
+    assert "rerun the same command with 2 processes" in errors[0], errors
+    run = tmp_path / "run"
+    stages = json.loads((run / "stages.json").read_text())
+    assert stages["evolve"]["done"] and "select" not in stages
+    # The same command continues it over two: the study one process makes.
+    q0, q1, (log0, log1) = _pair(tmp_path, "run", command=("reproduce",), args=STUDY)
+    assert q0.wait(WAIT_S) == 0 and q1.wait(WAIT_S) == 0, log0.read_text()[-2000:] + log1.read_text()[-2000:]
+    assert _best(one / "evolution") == _best(run / "evolution")
+    a, b = _winners(one)["winners"], _winners(run)["winners"]
+    assert [(w["arm"], w["run"], w["candidate"]) for w in a] == [(w["arm"], w["run"], w["candidate"]) for w in b]
+    assert {w["arm"] for w in a} == set(ARMS)
+    for wa, wb in zip(a, b):
+        assert abs(wa["distance_with_cerebellum_m"] - wb["distance_with_cerebellum_m"]) <= SCORE_ATOL_M, (wa, wb)
+    stages = json.loads((run / "stages.json").read_text())
+    assert stages["select"]["machine"]["processes"] == 2
+    # One folder, one log.
+    assert not (tmp_path / "run_not_written").exists()
+    assert "mjx-fable" not in log1.read_text() and "select: done" in log0.read_text()
+
+
+GENOME = Path(__file__).resolve().parents[1] / "benchmarks" / "evolve_default_cpu"
+EVALUATE = [str(GENOME), "rollout.duration=0.3", "--damping", "0.1,0.2", "--noise", "0.05", "--friction", "0.5,1",
+            "--repeats", "2", "--x64"]
+# float64: the two layouts (4 rollouts in one batch, or 2 + 2) agree to the last bits (1 ulp seen).
+EVAL_ATOL_M = 1e-10
+
+
+def test_evaluate_over_two_processes_is_one_process_s(tmp_path):
+    assert cli.main(["evaluate", *EVALUATE, "--json", str(tmp_path / "one.json")]) == 0
+    p0, p1, (log0, log1) = _pair(tmp_path, "two", command=("evaluate",), args=[*EVALUATE, "--json", str(tmp_path / "two.json")])
+    assert p0.wait(WAIT_S) == 0 and p1.wait(WAIT_S) == 0, log0.read_text()[-2000:] + log1.read_text()[-2000:]
+    one, two = (json.loads((tmp_path / f).read_text())["rows"] for f in ("one.json", "two.json"))
+    assert len(one) == len(two) == 4
+    for ra, rb in zip(one, two):
+        assert max(abs(x - y) for x, y in zip(ra["distance"], rb["distance"])) <= EVAL_ATOL_M, (ra, rb)
+    assert "mjx-fable" not in log1.read_text() and "wrote" in log0.read_text()

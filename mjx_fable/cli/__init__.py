@@ -17,8 +17,10 @@ one): `--redo`/`--until` with a name that is none of them is refused with the li
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
+import traceback
 from pathlib import Path
 
 from mjx_fable.errors import EXIT_PEER_LOST, ClusterError, ConfigError, FileError, PeerLost
@@ -96,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "alone scales its window and friction switches)")
     ea.add_argument("--force", action="store_true",
                     help="let --json/--csv replace an existing file of a run or study (refused otherwise)")
+    cluster_options(ea)
 
     rp = sub.add_parser("reproduce", help="the paper's whole protocol: evolutions, tests, statistics, figures, report")
     rp.add_argument("--out", type=_path, default=None, help="output folder (default runs/reproduce_<scale>_<time>); an existing one continues")
@@ -110,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "stages as for --redo)")
     rp.add_argument("--x64", action="store_true", help="run the tests after evolution in float64")
     rp.add_argument("overrides", nargs="*", help="overrides: study.grid_robots=30, evolve.n_runs=8, arms.adapt_in_evo.evolve.seed=1")
+    cluster_options(rp)
 
     rd = sub.add_parser("render", help="a video of a gait (a saved genome evaluated now, or a reproduce trace replayed)")
     rd.add_argument("source", type=_path, help="run folder or best_genome.json (evaluated), or a reproduce traces.npz (replayed)")
@@ -189,6 +193,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+# How a command over a cluster continues after one of its processes was lost ("{n}": the processes; the
+# line that says so: mjx_fable.cluster's watchdog, or a PeerLost here). Evolve's is cluster.RESUME_HINT.
+RESUME = {
+    "evolve": "resume the run with --resume and {n} processes (its last checkpoint is kept)",
+    "reproduce": "rerun the same command with {n} processes: it continues from the stages done and the evolution's "
+                 "last checkpoint",
+    "evaluate": "rerun it (nothing was written)",
+}
+
 # What a Ctrl-C leaves, per command (the line printed instead of a traceback; exit status 130).
 INTERRUPTED = {
     "evolve": "--resume continues from the last checkpoint (`mjx-fable evolve --out OUT --resume`)",
@@ -202,6 +215,33 @@ INTERRUPTED = {
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
+        status = _main(args)
+    except BaseException:
+        if _other_process():
+            traceback.print_exc()
+            _leave(1)
+        raise
+    if _other_process():
+        _leave(status)
+    return status
+
+
+def _other_process() -> bool:
+    """Whether this is a cluster's process other than 0 (mjx_fable.cluster)."""
+    cl = sys.modules.get("mjx_fable.cluster")
+    return cl is not None and cl.current().active and not cl.current().writer
+
+
+def _leave(status: int) -> None:
+    """A cluster's process other than 0 ends without jax.distributed's shutdown, which aborts it (with a
+    page of C++ log) once process 0 has gone; its error line, if any, is printed already."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
+
+
+def _main(args) -> int:
+    try:
         join_cluster(args)
         # The heavy stack (jax, MuJoCo, pandas, matplotlib) loads here, for the command that runs: the
         # parser above answers --help and argument errors at once (docs/architecture.md, rule 3's exception).
@@ -211,9 +251,13 @@ def main(argv: list[str] | None = None) -> int:
         if "mjx_fable.cluster" in sys.modules:  # a run over several processes: all of them end together
             sys.modules["mjx_fable.cluster"].finish(status)
         return status
+    except PeerLost as e:
+        n = getattr(args, "num_processes", None) or "the same number of"
+        print(f"mjx-fable {args.command}: error: {e}; {RESUME[args.command].format(n=n)}", file=sys.stderr)
+        return EXIT_PEER_LOST
     except (ConfigError, FileError, FileNotFoundError, FileExistsError, ClusterError) as e:
         print(f"mjx-fable {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_PEER_LOST if isinstance(e, PeerLost) else 2
+        return 2
     except KeyboardInterrupt:
         print(f"mjx-fable {args.command}: interrupted; {INTERRUPTED.get(args.command, 'nothing was written')}",
               file=sys.stderr)
@@ -233,7 +277,8 @@ def join_cluster(args) -> None:
     if getattr(args, "distributed", False) or any(getattr(args, k, None) is not None for k in keys):
         from mjx_fable import cluster
 
-        cluster.initialize(args.coordinator, args.num_processes, args.process_id, auto=args.distributed)
+        cluster.initialize(args.coordinator, args.num_processes, args.process_id, auto=args.distributed,
+                           resume_hint=RESUME[args.command])
 
 
 def _out_of_memory(e: BaseException) -> bool:

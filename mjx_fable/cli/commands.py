@@ -10,7 +10,7 @@ run lives in the rooms below, under public names.
 
 from __future__ import annotations
 
-from mjx_fable import bench, cache, files, physics
+from mjx_fable import bench, cache, cluster, files, physics
 from mjx_fable.cli import evaluate_cmd, evolve_cmd, render_cmd, study_cmd
 
 
@@ -20,6 +20,10 @@ def cmd_bench(args) -> int:
 
 COMMANDS = {"evolve": evolve_cmd.cmd_evolve, "evaluate": evaluate_cmd.cmd_evaluate, "reproduce": study_cmd.cmd_reproduce,
             "render": render_cmd.cmd_render, "bench": cmd_bench, "compare": study_cmd.cmd_compare}
+# Over a cluster (mjx_fable.cluster), every process runs `evolve` (each its share of every generation);
+# of these, process 0 runs the command and the others serve its shared calls (the tests' rollouts, the
+# study's evolution): their stages read and write the folder, which only process 0 has.
+LED = ("evaluate", "reproduce")
 
 
 def run(args) -> int:
@@ -31,4 +35,10 @@ def run(args) -> int:
     physics.check_environment()
     if not args.no_cache:
         cache.enable(args.cache_dir)
+    cl = cluster.current()
+    if cl.active and args.command in LED:
+        if not cl.writer:
+            return cluster.serve(cl)
+        with cluster.lead(cl):
+            return COMMANDS[args.command](args)
     return COMMANDS[args.command](args)

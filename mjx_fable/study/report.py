@@ -224,8 +224,8 @@ def stage_device(stage: dict) -> str:
     mach = stage.get("machine", {})
     device = mach.get("device", "?")
     if stage.get("physics") == ["native"] and mach.get("backend") not in (None, "cpu"):
-        return f"host CPU ({mach.get('cpus', '?')} cores; {device} idle)"
-    return device
+        device = f"host CPU ({mach.get('cpus', '?')} cores; {device} idle)"
+    return device + (f" x {mach['processes']} processes" if mach.get("processes", 1) > 1 else "")
 
 
 def budget_section(ctx, base, paper: dict) -> list[str]:
@@ -326,11 +326,13 @@ class Inputs:
 
 def header_section(r: Inputs) -> list[str]:
     m = r.stages.get("machine", {})
+    procs = f"; {m['processes']} processes" if m.get("processes", 1) > 1 else ""  # over a cluster (mjx_fable.cluster)
     return [
         f"# mjx-fable reproduce: {r.ctx.study.sweep.name} ({r.ctx.study.scale} scale)",
         "",
         "Massi et al. (2019) against this run. Distances in m, RMSE in rad; mean ± std (sample std).",
-        f"Machine: {m.get('device', '?')} ({m.get('backend', '?')}, {m.get('cpus', '?')} CPUs, jax {m.get('jax', '?')}); "
+        f"Machine: {m.get('device', '?')} ({m.get('backend', '?')}, {m.get('cpus', '?')} CPUs, jax {m.get('jax', '?')}"
+        f"{procs}); "
         f"{r.n_runs} run(s) per arm{'' if r.n_runs == 1 else ' (the paper had one)'}.",
         "",
     ]

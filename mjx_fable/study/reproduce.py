@@ -73,8 +73,9 @@ def machine() -> dict:
     return {
         "backend": jax.default_backend(),
         "device": getattr(dev, "device_kind", str(dev)),
-        "devices": jax.device_count(),
-        "cpus": os.cpu_count(),
+        "devices": jax.device_count(),  # over a cluster: every process's (mjx_fable.cluster)
+        "cpus": os.cpu_count(),  # process 0's host
+        **({"processes": jax.process_count()} if jax.process_count() > 1 else {}),
         "platform": platform.platform(),
         "python": platform.python_version(),
         "jax": jax.__version__,
