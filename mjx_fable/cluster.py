@@ -319,7 +319,7 @@ def watch(cl: Cluster, every_s: float = WATCH_EVERY_S, resume_hint: str = RESUME
             try:
                 alive = set(client.get_live_nodes(everyone))
             except Exception as e:  # the coordinator itself went away (process 0 died)
-                lost, why = [0], f"the coordinator stopped answering ({str(e).splitlines()[0][:120]})"
+                lost, why = [0], f"(the coordinator) stopped answering ({str(e).splitlines()[0][:120]})"
             else:
                 lost, why = sorted(set(everyone) - alive), "stopped sending heartbeats"
             if _finishing.is_set():
@@ -336,6 +336,13 @@ def watch(cl: Cluster, every_s: float = WATCH_EVERY_S, resume_hint: str = RESUME
     thread = threading.Thread(target=loop, name="mjx-fable-cluster-watch", daemon=True)
     thread.start()
     return thread
+
+
+def stand_down() -> None:
+    """This process is leaving on an error it has printed (or was told to stop): the watchdog stays quiet
+    from now on (the others' going away is no news then)."""
+    with _report:
+        _finishing.set()
 
 
 def finish(status: int = 0, cl: Cluster | None = None) -> None:

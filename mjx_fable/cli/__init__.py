@@ -217,13 +217,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         status = _main(args)
     except BaseException:
+        _stand_down()
         if _other_process():
             traceback.print_exc()
             _leave(1)
         raise
+    if status:
+        _stand_down()
     if _other_process():
         _leave(status)
     return status
+
+
+def _stand_down() -> None:
+    """A command over a cluster that ends on an error (its line printed, or process 0's stop received):
+    the watchdog stays quiet while the processes go (mjx_fable.cluster.stand_down)."""
+    if "mjx_fable.cluster" in sys.modules:
+        sys.modules["mjx_fable.cluster"].stand_down()
 
 
 def _other_process() -> bool:
@@ -248,7 +258,7 @@ def _main(args) -> int:
         from mjx_fable.cli import commands
 
         status = commands.run(args)
-        if "mjx_fable.cluster" in sys.modules:  # a run over several processes: all of them end together
+        if status == 0 and "mjx_fable.cluster" in sys.modules:  # a run over several processes: all end together
             sys.modules["mjx_fable.cluster"].finish(status)
         return status
     except PeerLost as e:
