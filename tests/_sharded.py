@@ -15,9 +15,11 @@ cache.enable()  # as the suite's conftest: reruns load compiled programs
 
 assert jax.device_count() == 4, jax.devices()
 # robot.backend=mjx on both sides: a sharded run steps MJX (auto resolves to it), and the single-device
-# reference must step the same physics (auto would pick native MuJoCo on a CPU).
+# reference must step the same physics (auto would pick native MuJoCo on a CPU). The split is what is
+# tested, not the contacts: the feet alone (robot.collision=feet) compile in 31 s against the SDF hulls'
+# 45 s per program here (measured), and this test compiles two.
 cfg = config.load(overrides=["evolve.evolve_pid=false", "rollout.controller=pid+cerebellum", "cerebellum.max_rfs=8",
-                             "robot.backend=mjx"])
+                             "robot.backend=mjx", "robot.collision=feet"])
 x = np.asarray(genome.genome_spec(evolve_pid=False).initial, np.float32)
 ctrls = [experiments.Controller("a", "adapt_in_evo", 0, cfg, x)]
 args = dict(damping=[0.15, 0.22, 0.1], noise=[0.0, 0.05, 0.02], schedules=[((0.0, 1.0),), ((0.0, 0.3),)],
