@@ -229,11 +229,11 @@ def test_evaluate_and_render_choose_by_the_rule_too(fake_gpu, monkeypatch):
     monkeypatch.setenv("MJX_FABLE_NATIVE_MAX_BATCH", "1")
     picked = []
 
-    def stop(spec, in_axes):
+    def stop(spec, *args):
         picked.append(spec.backend)
         raise RuntimeError("stop")
 
-    monkeypatch.setattr(rollout, "make_evaluate", stop)
+    monkeypatch.setattr(rollout, "make_evaluate_flat", stop)  # evaluate's evaluator (experiments.evaluate_rollouts)
     with pytest.raises(RuntimeError, match="stop"):
         experiments.evaluate_genome(cfg, folder / "best_genome.json", damping=[0.15], noise=[0.0], friction=[1.0, 0.5])
     assert picked == ["mjx"]  # 2 rollouts > 1: MJX (stopped before it compiles)
