@@ -13,6 +13,7 @@ jax.distributed (gloo) when P > 1; the default is 1xN (one process on every core
 
     python scripts/bench_cluster.py --out benchmarks/cluster_cpu.json                 # both parts
     python scripts/bench_cluster.py --part controller --batches 10,64 --out c.json
+    python scripts/bench_cluster.py --part controller --modes 2x1 --out k16.json cerebellum.max_rfs=16
 """
 
 from __future__ import annotations
@@ -79,6 +80,7 @@ def main() -> None:
     ap.add_argument("--study-generations", type=int, default=2, help="study: generations per run (the first compiles)")
     ap.add_argument("--modes", default=None, help="PxT,... (P processes x T cores each; default 1xN,Nx1 for N cores)")
     ap.add_argument("--out", type=Path, default=Path("cluster.json"))
+    ap.add_argument("overrides", nargs="*", help="config overrides for every run, e.g. cerebellum.max_rfs=16")
     a = ap.parse_args()
     cores = os.cpu_count() or 1
     modes = a.modes.split(",") if a.modes else [f"1x{cores}", f"{cores}x1"]
@@ -100,7 +102,7 @@ def main() -> None:
                     for mode in modes:
                         args = [f"name=bench_{controller.replace('+', '_')}_{b}", f"rollout.duration={a.seconds}",
                                 f"evolve.generations={a.generations}", f"evolve.population={b}", "evolve.n_runs=1",
-                                f"rollout.controller={controller}", "robot.backend=native"]
+                                f"rollout.controller={controller}", "robot.backend=native", *a.overrides]
                         t0 = time.perf_counter()
                         walls = run_mode(mode, args, work / f"c_{controller}_{b}_{mode}", 1800)
                         steps = round(a.seconds / CONTROL_PERIOD)
@@ -115,7 +117,7 @@ def main() -> None:
             elif part == "study":
                 for mode in modes:
                     args = ["--config", str(ROOT / "configs" / "paper_both.yaml"), "evolve.n_runs=10",
-                            f"evolve.generations={a.study_generations}"]
+                            f"evolve.generations={a.study_generations}", *a.overrides]
                     t0 = time.perf_counter()
                     walls = run_mode(mode, args, work / f"s_{mode}", 3600)
                     row = {"part": "study", "mode": mode, "generation_wall_s": walls,
