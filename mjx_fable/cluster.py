@@ -22,7 +22,7 @@ same number of processes).
 
 Two ways to run a command over a cluster:
 - **Every process runs the command** (`evolve`): the same code on every process, each evaluating its
-  share of every generation (SPMD); the commands's own code skips the writes on processes other than 0.
+  share of every generation (SPMD); the command's own code skips the writes on processes other than 0.
 - **Process 0 leads, the others serve** (`reproduce`, `evaluate`): process 0 alone runs the command
   (its stages read and write the folder, draw the figures) inside `lead()`; the others wait in `serve()`.
   A function marked `@shared` that process 0 calls there (a test's rollouts, a study's evolution) is sent

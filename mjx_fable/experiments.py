@@ -327,14 +327,19 @@ def evaluate_rollouts(spec: rollout.RolloutSpec, model: mjx.Model, variants: rob
     if cl.active:  # each process its contiguous share (padded to equal shapes), then every share on every process
         n = int(keys.shape[0])
         lo, size = cl.process_id * cl.chunk(n), cl.chunk(n)
-        idx = np.minimum(np.arange(lo, lo + size), n - 1)
-        take = lambda a: a[idx]  # noqa: E731
         report = None if progress is None else (lambda done, _: progress(min(n, round(done / size * n)), n))
-        local = _evaluate_local(spec, model, jax.tree.map(take, variants), jax.tree.map(take, params), keys[idx],
-                                max_batch, report, cache_key, shard)
+        local = _evaluate_local(spec, model, *_padded_rows((variants, params, keys), lo, size, n), max_batch, report,
+                                cache_key, shard)
         metrics, trace = cl.gather((local.metrics, local.trace), n, "the rollouts' results")
         return Rollouts(metrics, trace, local.physics)
     return _evaluate_local(spec, model, variants, params, keys, max_batch, progress, cache_key, shard)
+
+
+def _padded_rows(tree, lo: int, size: int, n: int):
+    """Rows lo .. lo + size - 1 of every leaf (leading axis n), the ones past the end copies of row n - 1:
+    every call then has the same shape."""
+    idx = np.minimum(np.arange(lo, lo + size), n - 1)
+    return jax.tree.map(lambda a: a[idx], tree)
 
 
 def _evaluate_local(spec, model, variants, params, keys, max_batch, progress, cache_key, shard) -> Rollouts:
@@ -356,9 +361,7 @@ def _evaluate_local(spec, model, variants, params, keys, max_batch, progress, ca
         model = jax.device_put(model, replicated)
     outs = []
     for start in range(0, n, chunk):
-        idx = np.minimum(np.arange(start, start + chunk), n - 1)
-        take = lambda a: a[idx]  # noqa: E731
-        args = (jax.tree.map(take, variants), jax.tree.map(take, params), keys[idx])
+        args = _padded_rows((variants, params, keys), start, chunk, n)
         if shard:
             args = jax.device_put(args, split)
         with physics.device(spec.backend):
